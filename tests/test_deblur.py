@@ -10,7 +10,7 @@ from bubblebox_cal.reconstruction import deblur, detection, simulator
 from bubblebox_cal.virtual_tank.rig_file import load_rig
 
 pytestmark = pytest.mark.xdist_group("deblur")  # one worker renders the shared images once
-NOISE_DN = 1.5
+NOISE_DN = 1.5  # read noise (DN); the estimate tests also run at 1.0 and 2.0
 
 
 def truth_disc(r_px, size=15, ss=8):
@@ -62,17 +62,17 @@ def area_errors(img, ref):
     return np.array(e)
 
 
-@pytest.mark.parametrize("r_true", [3.0, 5.0])
-def test_defocus_radius_recovered_blind(sharp, r_true):
-    fit = deblur.fit_psf(blur(sharp[0], truth_disc(r_true)), size=15)
+@pytest.mark.parametrize("r_true, noise", [(3.0, 1.0), (5.0, 2.0)])
+def test_defocus_radius_recovered_blind(sharp, r_true, noise):
+    fit = deblur.fit_psf(blur(sharp[0], truth_disc(r_true), noise=noise), size=15)
     assert fit.kind == "defocus", fit.summary()
     assert abs(fit.radius_px - r_true) <= 0.75, fit.summary()
     assert fit.kernel.shape == (15, 15) and abs(fit.kernel.sum() - 1) < 1e-12
 
 
-@pytest.mark.parametrize("length, angle_deg", [(9.0, 90.0), (7.0, 30.0)])
-def test_motion_length_and_angle_recovered_blind(sharp, length, angle_deg):
-    fit = deblur.fit_psf(blur(sharp[0], truth_line(length, np.radians(angle_deg))), size=15)
+@pytest.mark.parametrize("length, angle_deg, noise", [(9.0, 90.0, 1.5), (7.0, 30.0, 2.0)])
+def test_motion_length_and_angle_recovered_blind(sharp, length, angle_deg, noise):
+    fit = deblur.fit_psf(blur(sharp[0], truth_line(length, np.radians(angle_deg)), noise=noise), size=15)
     assert fit.kind == "motion", fit.summary()
     assert abs(fit.length_px - length) <= 1.5, fit.summary()
     da = (np.degrees(fit.angle_rad) - angle_deg + 90) % 180 - 90

@@ -233,7 +233,11 @@ class _Objective:
     def __call__(self, psf: np.ndarray) -> float:
         K = _otf(psf, self.shape)
         S = sfft.irfft2(self.F * (np.conj(K) / (np.abs(K) ** 2 + self.nsr)), s=self.shape)
-        sil = ndi.binary_fill_holes(S < self.thr, structure=self._FILL)  # a bright core is inside its bubble
+        # silhouette threshold halfway between the back-light and the darkest deconvolved rim: under heavy
+        # blur the observed image's own dark level is far too bright
+        dark = min(float(np.percentile(S[self.valid], 1.0)), self.thr)
+        thr = 0.5 * (self.bg + max(dark, 0.0))
+        sil = ndi.binary_fill_holes(S < thr, structure=self._FILL)  # a bright core is inside its bubble
         P = np.where(sil, np.clip(S, 0.0, self.bg), self.bg)
         R = sfft.irfft2(sfft.rfft2(P) * K, s=self.shape)
         d = (R - self.O)[self.valid]
@@ -273,7 +277,7 @@ def _fit_motion(obj, size):
 
 
 def fit_psf(images, *, size: int = 15, kind: str = "auto", max_blobs: int = 8, nsr: float = 3e-3,
-            mask: np.ndarray | None = None, min_gain: float = 0.8) -> PsfFit:
+            mask: np.ndarray | None = None, min_gain: float = 0.9) -> PsfFit:
     """Blind PSF estimate from one back-lit image or a list of them (the first frames of a sequence).
 
     `kind`: "defocus" (disc), "motion" (segment) or "auto" (the family with the lower residual; motion only
@@ -313,13 +317,28 @@ class Deblurrer:
     deconvolution to every frame (8-bit in, 8-bit out; float images stay float)."""
 
     def __init__(self, fit: PsfFit, *, method: str = "wiener", nsr: float = 3e-3, iterations: int = 30):
+        if method not in ("wiener", "richardson-lucy", "rl"):
+            raise ValueError(f"deconvolution method {method!r}: use 'wiener' or 'richardson-lucy'")
         self.psf_fit, self.method, self.nsr, self.iterations = fit, method, nsr, iterations
+        self._filters = {}
 
     @classmethod
     def fit(cls, frames, *, size: int = 15, kind: str = "auto", method: str = "wiener", nsr: float = 3e-3,
             iterations: int = 30, mask=None, max_blobs: int = 8) -> "Deblurrer":
         return cls(fit_psf(frames, size=size, kind=kind, mask=mask, max_blobs=max_blobs), method=method, nsr=nsr,
                    iterations=iterations)
+
+    def _wiener(self, img):
+        """Wiener with the filter cached per frame size (every frame of a camera has the same size): one FFT
+        pair per frame."""
+        p = self.psf.shape[0]
+        shape = _fft_shape(img.shape[0] + 2 * p, img.shape[1] + 2 * p)
+        G = self._filters.get(shape)
+        if G is None:
+            K = _otf(self.psf, shape)
+            G = self._filters[shape] = np.conj(K) / (np.abs(K) ** 2 + self.nsr)
+        out = sfft.irfft2(sfft.rfft2(_pad(img, p, shape)) * G, s=shape)
+        return out[p:p + img.shape[0], p:p + img.shape[1]]
 
     @property
     def psf(self) -> np.ndarray:
@@ -330,7 +349,10 @@ class Deblurrer:
         return self.psf_fit.kind != "none"
 
     def apply(self, img: np.ndarray) -> np.ndarray:
-        out = deconvolve(img, self.psf, method=self.method, nsr=self.nsr, iterations=self.iterations)
+        if self.method == "wiener":
+            out = self._wiener(np.asarray(img, np.float64))
+        else:
+            out = deconvolve(img, self.psf, method=self.method, nsr=self.nsr, iterations=self.iterations)
         if np.asarray(img).dtype == np.uint8:
             return np.clip(np.rint(out), 0, 255).astype(np.uint8)
         return out
