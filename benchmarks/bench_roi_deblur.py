@@ -86,11 +86,14 @@ def main():
               for ang in (0, 45, 90, 135)]
     cases += [("disc R=8 (size 31)", truth_disc(8, 31), 31), ("line L=17 at 90 deg (size 31)",
                                                               truth_line(17, np.pi / 2, 31), 31)]
+    cases += [(f"Gaussian sigma={sg} (cv2.GaussianBlur)", sg, 15) for sg in (1.0, 2.0, 3.0)]
     for name, kk, size in cases:
-        b = np.clip(np.rint(cv2.filter2D(sharp, -1, kk) + rng.normal(0, 1.5, sharp.shape)), 0, 255).astype(np.uint8)
+        bl = cv2.GaussianBlur(sharp, (0, 0), kk) if np.isscalar(kk) else cv2.filter2D(sharp, -1, kk)
+        b = np.clip(np.rint(bl + rng.normal(0, 1.5, sharp.shape)), 0, 255).astype(np.uint8)
         f = deblur.fit_psf(b, size=size)
         est = (f"{f.kind} R={f.radius_px:.2f}" if f.kind == "defocus" else
-               f"{f.kind} L={f.length_px:.2f} at {np.degrees(f.angle_rad):.1f} deg" if f.kind == "motion" else f.kind)
+               f"{f.kind} L={f.length_px:.2f} at {np.degrees(f.angle_rad):.1f} deg" if f.kind == "motion" else
+               f"{f.kind} sigma={f.sigma_px:.2f}" if f.kind == "gaussian" else f.kind)
         res = " / ".join(f"{v:.2f}" for v in f.residuals.values())
         print(f"| {name} | {est} | {res} |")
 

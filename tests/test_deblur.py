@@ -70,6 +70,14 @@ def test_defocus_radius_recovered_blind(sharp, r_true, noise):
     assert fit.kernel.shape == (15, 15) and abs(fit.kernel.sum() - 1) < 1e-12
 
 
+def test_gaussian_defocus_recognised_blind(sharp):
+    """cv2.GaussianBlur sigma 2 px: the Gaussian family wins over the disc, sigma within 0.6 px."""
+    img = cv2.GaussianBlur(sharp[0], (0, 0), 2.0) + np.random.default_rng(5).normal(0, NOISE_DN, sharp[0].shape)
+    fit = deblur.fit_psf(np.clip(np.rint(img), 0, 255).astype(np.uint8), size=15)
+    assert fit.kind == "gaussian", fit.summary()
+    assert abs(fit.sigma_px - 2.0) <= 0.6, fit.summary()
+
+
 @pytest.mark.parametrize("length, angle_deg, noise", [(9.0, 90.0, 1.5), (7.0, 30.0, 2.0)])
 def test_motion_length_and_angle_recovered_blind(sharp, length, angle_deg, noise):
     fit = deblur.fit_psf(blur(sharp[0], truth_line(length, np.radians(angle_deg)), noise=noise), size=15)

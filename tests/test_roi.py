@@ -226,3 +226,17 @@ def test_preprocessor_given_and_no_roi(seq):
     pre = Preprocessor.fit({"cam0": still}, roi="auto")
     assert pre.roi("cam0") == (0, 0, 1024, 1024)
     assert "no motion" in pre.to_json()["cameras"]["cam0"]["notes"][0]
+
+
+def test_preprocessing_imports_only_numpy_scipy_opencv():
+    """The box installs the reconstruction package alone: no calibration code, no virtual tank, no plotting."""
+    import subprocess
+    import sys
+    code = ("import sys; before = set(sys.modules); import bubblebox_cal.reconstruction.preprocess as p; "
+            "p.Preprocessor; new = {m.split('.')[0] for m in set(sys.modules) - before}; "
+            "bad = sorted(m for m in set(sys.modules) - before if m.startswith(('bubblebox_cal.calibration', "
+            "'bubblebox_cal.virtual_tank', 'bubblebox_cal.intrinsics', 'matplotlib', 'skimage'))); "
+            "third = sorted(new & {'matplotlib', 'skimage', 'PIL', 'mrcal', 'torch', 'sklearn'}); "
+            "print(bad, third); sys.exit(1 if bad or third or not {'numpy', 'scipy', 'cv2'} <= new else 0)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr

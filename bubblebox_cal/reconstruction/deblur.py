@@ -24,7 +24,7 @@ import scipy.fft as sfft
 import scipy.ndimage as ndi
 import scipy.optimize as sopt
 
-KINDS = ("auto", "defocus", "motion")
+KINDS = ("auto", "defocus", "gaussian", "motion")
 
 
 class DeblurError(ValueError):
@@ -54,6 +54,19 @@ def disc_psf(radius_px: float, size: int = 15, *, supersample: int = 8) -> np.nd
     return cov / cov.sum()
 
 
+def gaussian_psf(sigma_px: float, size: int = 15) -> np.ndarray:
+    """Gaussian PSF of standard deviation `sigma_px`, integrated over each pixel (erf), normalized."""
+    from scipy.special import erf
+
+    size = _odd(size)
+    h = size // 2
+    x = np.arange(-h, h + 1, dtype=float)
+    s = max(float(sigma_px), 1e-3) * np.sqrt(2.0)
+    g = 0.5 * (erf((x + 0.5) / s) - erf((x - 0.5) / s))
+    k = np.outer(g, g)
+    return k / k.sum()
+
+
 def motion_psf(length_px: float, angle_rad: float, size: int = 15) -> np.ndarray:
     """Linear motion PSF: a centred segment of `length_px` at `angle_rad` (from +x towards +y), bilinear
     splatting of dense samples along it, normalized."""
@@ -78,13 +91,14 @@ def motion_psf(length_px: float, angle_rad: float, size: int = 15) -> np.ndarray
 @dataclasses.dataclass
 class PsfFit:
     """A blind PSF estimate. `kind` is "none" (no significant blur), "defocus" (disc, `radius_px`) or
-    "motion" (segment, `length_px`, `angle_rad`). `residual` is the RMS (grey levels) of the prior-projected
+    "motion" (segment, `length_px`, `angle_rad`) or "gaussian" (`sigma_px`). `residual` is the RMS (grey levels) of the prior-projected
     re-blur; `residuals` holds the best residual of each family tried; `blobs` the number of bubbles used."""
     kind: str
     kernel: np.ndarray
     radius_px: float | None = None
     length_px: float | None = None
     angle_rad: float | None = None
+    sigma_px: float | None = None
     residual: float = float("nan")
     residuals: dict = dataclasses.field(default_factory=dict)
     blobs: int = 0
@@ -95,6 +109,7 @@ class PsfFit:
         return {"kind": self.kind, "size_px": int(self.kernel.shape[0]),
                 "radius_px": None if self.radius_px is None else round(float(self.radius_px), 3),
                 "length_px": None if self.length_px is None else round(float(self.length_px), 3),
+                "sigma_px": None if self.sigma_px is None else round(float(self.sigma_px), 3),
                 "angle_deg": None if self.angle_rad is None else round(float(np.degrees(self.angle_rad)), 2),
                 "residual_rms": round(float(self.residual), 4),
                 "family_residuals_rms": {k: round(float(v), 4) for k, v in self.residuals.items()},
@@ -244,13 +259,13 @@ class _Objective:
         return float(np.sqrt(np.mean(d * d)))
 
 
-def _fit_defocus(obj, size):
-    rs = np.arange(0.0, size / 2 - 0.49, 0.5)
-    vals = np.array([obj(disc_psf(r, size)) for r in rs])
+def _fit_defocus(obj, size, make=disc_psf, step=0.5, top=None):
+    rs = np.arange(0.0, (size / 2 - 0.49) if top is None else top, step)
+    vals = np.array([obj(make(r, size)) for r in rs])
     k = int(vals.argmin())
     lo, hi = rs[max(k - 1, 0)], rs[min(k + 1, len(rs) - 1)]
     if hi > lo:
-        res = sopt.minimize_scalar(lambda r: obj(disc_psf(r, size)), bounds=(lo, hi), method="bounded",
+        res = sopt.minimize_scalar(lambda r: obj(make(r, size)), bounds=(lo, hi), method="bounded",
                                    options={"xatol": 0.05})
         if res.fun < vals[k]:
             return float(res.x), float(res.fun)
@@ -280,8 +295,9 @@ def fit_psf(images, *, size: int = 15, kind: str = "auto", max_blobs: int = 8, n
             mask: np.ndarray | None = None, min_gain: float = 0.9) -> PsfFit:
     """Blind PSF estimate from one back-lit image or a list of them (the first frames of a sequence).
 
-    `kind`: "defocus" (disc), "motion" (segment) or "auto" (the family with the lower residual; motion only
-    when it beats defocus by the factor `min_gain`, a disc below 0.75 px radius is reported as "none").
+    `kind`: "defocus" (disc), "gaussian", "motion" (segment) or "auto": the isotropic family (disc or
+    Gaussian) with the lower residual, motion only when it beats that by the factor `min_gain`; a disc below
+    0.75 px radius, a Gaussian below 0.5 px sigma or a segment below 1.5 px is reported as "none".
     `mask` (uint8, 1 = use) restricts the bubbles used, e.g. to the motion ROI: a static marker is not motion
     blurred and must not vote."""
     size = _odd(size)
@@ -291,20 +307,25 @@ def fit_psf(images, *, size: int = 15, kind: str = "auto", max_blobs: int = 8, n
     crops, bg, thr = _crops(imgs, size, max_blobs, mask)
     obj = _Objective(crops, bg, thr, nsr)
     res = {}
-    if kind in ("auto", "defocus"):
-        r, vd = _fit_defocus(obj, size)
-        res["defocus"] = vd
-    if kind in ("auto", "motion"):
-        L, a, vm = _fit_motion(obj, size)
-        res["motion"] = vm
     common = dict(residuals=res, blobs=len(crops), background=bg)
-    if kind == "motion" or (kind == "auto" and res["motion"] < min_gain * res["defocus"]):
+    if kind in ("auto", "defocus"):
+        r, res["defocus"] = _fit_defocus(obj, size)
+    if kind in ("auto", "gaussian"):
+        sg, res["gaussian"] = _fit_defocus(obj, size, gaussian_psf, 0.4, size / 4)
+    if kind in ("auto", "motion"):
+        L, a, res["motion"] = _fit_motion(obj, size)
+    iso = min((v, k) for k, v in res.items() if k != "motion")[1] if kind != "motion" else None
+    if kind == "motion" or (kind == "auto" and res["motion"] < min_gain * res[iso]):
         if kind == "auto" and L < 1.5:
-            return PsfFit("none", disc_psf(0.0, size), length_px=L, angle_rad=a, residual=vm, **common)
-        return PsfFit("motion", motion_psf(L, a, size), length_px=L, angle_rad=a, residual=vm, **common)
+            return PsfFit("none", disc_psf(0.0, size), length_px=L, angle_rad=a, residual=res["motion"], **common)
+        return PsfFit("motion", motion_psf(L, a, size), length_px=L, angle_rad=a, residual=res["motion"], **common)
+    if iso == "gaussian":
+        if kind == "auto" and sg < 0.5:
+            return PsfFit("none", disc_psf(0.0, size), sigma_px=sg, residual=res[iso], **common)
+        return PsfFit("gaussian", gaussian_psf(sg, size), sigma_px=sg, residual=res[iso], **common)
     if kind == "auto" and r < 0.75:
-        return PsfFit("none", disc_psf(0.0, size), radius_px=r, residual=vd, **common)
-    return PsfFit("defocus", disc_psf(r, size), radius_px=r, residual=vd, **common)
+        return PsfFit("none", disc_psf(0.0, size), radius_px=r, residual=res[iso], **common)
+    return PsfFit("defocus", disc_psf(r, size), radius_px=r, residual=res[iso], **common)
 
 
 def estimate_psf(img, *, size: int = 15, kind: str = "auto", **kw) -> np.ndarray:
