@@ -78,7 +78,7 @@ def main():
     if a.no_accuracy:
         return
     print("\n## blind PSF accuracy (8 bubbles of 7-14 px radius, 1.5 DN noise, auto kind)")
-    print("| truth | estimate | residual defocus / motion (DN rms) |")
+    print("| truth | estimate | residual disc / Gaussian / motion (DN rms) |")
     sharp = simulator.render(rig, "cam0", [simulator.bubble_state(b, 0.0) for b in simulator.random_bubbles(8, seed=2)])
     sharp = sharp[250:1000, 300:800].astype(float)
     cases = [(f"disc R={r_}", truth_disc(r_), 15) for r_ in (2, 3, 4, 5, 6)]
