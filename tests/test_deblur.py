@@ -107,6 +107,10 @@ def test_hybrid_deconvolution_restores_silhouette_areas(sharp, kernel):
     assert e_wiener.max() < 0.08 and e_wiener.max() < 0.5 * e_blur.max(), (e_blur, e_wiener)
     assert e_rl.mean() < e_blur.mean(), (e_blur, e_rl)
     assert d.apply(b1).dtype == np.uint8
+    if kernel == "disc4":  # 12-bit data in uint16: same restoration in its own grey scale
+        deep = d.apply(b1.astype(np.uint16) * 16)
+        assert deep.dtype == np.uint16
+        assert np.abs(deep.astype(float) / 16 - d.apply(b1)).max() <= 1.0
 
 
 def _edge_width_10_90(profile, n_plateau=8):

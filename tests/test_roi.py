@@ -65,6 +65,10 @@ def test_background_model_ignores_global_light_flicker(seq):
     flick = [np.clip(f.astype(int) + (8 if k % 2 else -8), 0, 255).astype(np.uint8) for k, f in enumerate(frames)]
     r = roi.roi_from_heat_map(roi.motion_heat_map(flick, method="background"), margin_px=MARGIN)
     assert _contains(r, truth) and r[2] * r[3] < 0.5 * 1024 * 1024, r
+    # 12-bit data in uint16 (x 16), every 2nd frame: same ROI within a few px
+    deep = [f.astype(np.uint16) * 16 for f in frames]
+    r2 = roi.roi_from_heat_map(roi.motion_heat_map(deep, method="background", stride=2), margin_px=MARGIN)
+    assert r2 is not None and np.abs(np.subtract(r2, r)).max() <= 24, (r, r2)
 
 
 def test_isolated_noise_does_not_grow_the_roi():
@@ -195,6 +199,15 @@ def test_preprocessor_roi_and_hybrid_deblur(seq, tmp_path):
     assert len(a_deb) == len(a_sharp)
     assert len(a_blur) != len(a_sharp) or np.abs(np.array(a_blur) / a_sharp - 1).mean() > \
         2 * np.abs(a_deb / a_sharp - 1).mean(), (a_sharp, a_blur, a_deb)
+
+    # the document carries the fit: a Preprocessor rebuilt from it gives the same frames (+-1 DN: rounding)
+    again = Preprocessor.from_json(j)
+    o0, q0 = again.apply("cam0", frames[f])
+    o1, q1 = again.apply("cam1", blurred[f])
+    assert q0 == r0 and q1 == r1 and np.array_equal(o0, out0)
+    assert np.abs(o1.astype(int) - out1.astype(int)).max() <= 1
+    with pytest.raises(ValueError, match="bubblebox-preprocessing"):
+        Preprocessor.from_json({"cameras": {}})
 
     names = sorted(p.name for p in pre.save_pngs(tmp_path))
     assert names == ["psf_cam0.png", "psf_cam1.png", "roi_heat_cam0.png", "roi_heat_cam1.png"]

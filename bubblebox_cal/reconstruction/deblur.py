@@ -335,7 +335,10 @@ def estimate_psf(img, *, size: int = 15, kind: str = "auto", **kw) -> np.ndarray
 
 class Deblurrer:
     """The paper's hybrid scheme: `fit` the PSF blind once on the first frames, then `apply` non-blind
-    deconvolution to every frame (8-bit in, 8-bit out; float images stay float)."""
+    deconvolution to every frame (integer images come back in their dtype, clipped; float stays float).
+
+    `to_json()` / `from_json()` carry the fitted PSF parameters, so a fit made on deck can be applied on the
+    box without refitting."""
 
     def __init__(self, fit: PsfFit, *, method: str = "wiener", nsr: float = 3e-3, iterations: int = 30):
         if method not in ("wiener", "richardson-lucy", "rl"):
@@ -361,6 +364,32 @@ class Deblurrer:
         out = sfft.irfft2(sfft.rfft2(_pad(img, p, shape)) * G, s=shape)
         return out[p:p + img.shape[0], p:p + img.shape[1]]
 
+    def to_json(self) -> dict:
+        return {"psf": self.psf_fit.summary(), "method": self.method, "nsr": self.nsr,
+                "iterations": self.iterations}
+
+    @classmethod
+    def from_json(cls, doc: dict) -> "Deblurrer":
+        """Rebuild from `to_json()` (the kernel is regenerated from its parameters)."""
+        p = doc["psf"]
+        kind, size = p["kind"], int(p["size_px"])
+        if kind == "defocus":
+            k = disc_psf(p["radius_px"], size)
+        elif kind == "gaussian":
+            k = gaussian_psf(p["sigma_px"], size)
+        elif kind == "motion":
+            k = motion_psf(p["length_px"], np.radians(p["angle_deg"]), size)
+        elif kind == "none":
+            k = disc_psf(0.0, size)
+        else:
+            raise ValueError(f"PSF kind {kind!r} in the JSON: expected none, defocus, gaussian or motion")
+        fit = PsfFit(kind, k, radius_px=p.get("radius_px"), length_px=p.get("length_px"),
+                     angle_rad=None if p.get("angle_deg") is None else float(np.radians(p["angle_deg"])),
+                     sigma_px=p.get("sigma_px"), residual=p.get("residual_rms", float("nan")),
+                     residuals=dict(p.get("family_residuals_rms", {})), blobs=p.get("bubbles_used", 0))
+        return cls(fit, method=doc.get("method", "wiener"), nsr=doc.get("nsr", 3e-3),
+                   iterations=doc.get("iterations", 30))
+
     @property
     def psf(self) -> np.ndarray:
         return self.psf_fit.kernel
@@ -374,6 +403,8 @@ class Deblurrer:
             out = self._wiener(np.asarray(img, np.float64))
         else:
             out = deconvolve(img, self.psf, method=self.method, nsr=self.nsr, iterations=self.iterations)
-        if np.asarray(img).dtype == np.uint8:
-            return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+        dt = np.asarray(img).dtype
+        if dt.kind in "ui":
+            info = np.iinfo(dt)
+            return np.clip(np.rint(out), info.min, info.max).astype(dt)
         return out

@@ -135,15 +135,34 @@ class Preprocessor:
         return _roi.touches_roi_border(bbox, self.roi(cam), tol_px=tol_px)
 
     def to_json(self) -> dict:
-        """ROIs, PSF summaries and notes per camera, for summary.json."""
+        """ROIs, PSF summaries and notes per camera, for summary.json (and `from_json`)."""
         cams = {}
         for cam in self.sizes:
             d = self.deblurrers.get(cam)
             cams[cam] = {"roi_xywh": list(self.roi(cam)), "roi_auto": self.rois.get(cam) is not None
                          and self.settings.get("roi") == "auto",
                          "image_wh": list(self.sizes[cam]), "deblurred": self.deblurs(cam),
-                         "psf": None if d is None else d.psf_fit.summary(), "notes": self.notes.get(cam, [])}
-        return {"settings": self.settings, "cameras": cams}
+                         "psf": None if d is None else d.psf_fit.summary(),
+                         "deconvolution": None if d is None else {"method": d.method, "nsr": d.nsr,
+                                                                  "iterations": d.iterations},
+                         "notes": self.notes.get(cam, [])}
+        return {"format": "bubblebox-preprocessing", "version": 1, "settings": self.settings, "cameras": cams}
+
+    @classmethod
+    def from_json(cls, doc: dict) -> "Preprocessor":
+        """A Preprocessor from `to_json()`: the same ROIs and PSFs (fit on deck, apply on the box)."""
+        if doc.get("format") != "bubblebox-preprocessing":
+            raise ValueError(f"not a preprocessing document (format {doc.get('format')!r}, expected "
+                             "'bubblebox-preprocessing')")
+        rois, debl, sizes, notes = {}, {}, {}, {}
+        for cam, c in doc["cameras"].items():
+            sizes[cam] = tuple(int(v) for v in c["image_wh"])
+            r = tuple(int(v) for v in c["roi_xywh"])
+            rois[cam] = None if r == (0, 0, *sizes[cam]) else r
+            if c.get("psf") is not None:
+                debl[cam] = _deblur.Deblurrer.from_json({"psf": c["psf"], **(c.get("deconvolution") or {})})
+            notes[cam] = list(c.get("notes", []))
+        return cls(rois, debl, sizes=sizes, notes=notes, settings=doc.get("settings", {}))
 
     def save_pngs(self, out_dir) -> list[Path]:
         """out_dir/roi_heat_<cam>.png (heat map + ROI) and, for deblurred cameras, psf_<cam>.png (the kernel,

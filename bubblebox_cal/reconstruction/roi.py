@@ -16,13 +16,21 @@ import numpy as np
 METHODS = ("flow", "background")
 
 
-def _gray(f) -> np.ndarray:
+def _gray(f, gain: float | None = None) -> np.ndarray:
+    """8-bit grey. Other depths (Mono12/16 in uint16, float) are scaled by `gain` (one factor for the whole
+    sequence, so that scaling cannot look like flicker); default: 255 / the frame's maximum."""
     f = np.asarray(f)
     if f.ndim == 3:
         f = cv2.cvtColor(f, cv2.COLOR_BGR2GRAY)
     if f.dtype != np.uint8:
-        f = np.clip(np.rint(f), 0, 255).astype(np.uint8)
+        g = gain if gain is not None else 255.0 / max(float(f.max()), 1e-12)
+        f = np.clip(np.rint(f.astype(np.float64) * g), 0, 255).astype(np.uint8)
     return f
+
+
+def _gain(f) -> float | None:
+    f = np.asarray(f)
+    return None if f.dtype == np.uint8 else 255.0 / max(float(f.max()), 1e-12)
 
 
 def _small(f, scale):
@@ -44,7 +52,8 @@ def _noise_sigma(f: np.ndarray) -> float:
 
 def motion_heat_map(frames, *, method: str = "background", stride: int = 1, max_frames: int = 40, scale: float = 0.5,
                     min_flow_px: float = 1.0, k_sigma: float = 5.0) -> np.ndarray:
-    """Per-pixel motion accumulated over `frames` (iterable of 2D uint8 arrays, same size), float64 H x W in
+    """Per-pixel motion accumulated over `frames` (iterable of 2D arrays, same size; uint8, or deeper data scaled
+    to 8 bits by one factor from the first frame), float64 H x W in
     [0, 1]: the fraction of the analysed frames in which the pixel moved.
 
     method "flow": Farneback optical flow between consecutive frames (every `stride`-th pair), moving =
@@ -58,12 +67,13 @@ def motion_heat_map(frames, *, method: str = "background", stride: int = 1, max_
     first = next(it, None)
     if first is None:
         raise ValueError("motion_heat_map: no frames")
-    first = _gray(first)
+    gain = _gain(first)
+    first = _gray(first, gain)
     H, W = first.shape
     stride = max(int(stride), 1)
 
     def check(f):
-        f = _gray(f)
+        f = _gray(f, gain)
         if f.shape != (H, W):
             raise ValueError(f"motion_heat_map: frame of {f.shape[1]}x{f.shape[0]} in a sequence of {W}x{H}")
         return f
@@ -152,7 +162,8 @@ def mean_flow(prev: np.ndarray, nxt: np.ndarray, roi=None, *, min_flow_px: float
     """First motion prediction (paper §3.1): the median optical flow (dx, dy) in pixels per frame pair over the
     moving pixels of `roi` (whole image if None), and the number of moving pixels. (nan, nan), 0 when nothing
     moves. Large displacements (more than ~ a bubble diameter per frame) make it an underestimate."""
-    a, b = _gray(prev), _gray(nxt)
+    g = _gain(prev)
+    a, b = _gray(prev, g), _gray(nxt, g)
     if roi is not None:
         x, y, w, h = roi
         a, b = a[y:y + h, x:x + w], b[y:y + h, x:x + w]
