@@ -110,7 +110,9 @@ def test_hybrid_deconvolution_restores_silhouette_areas(sharp, kernel):
     if kernel == "disc4":  # 12-bit data in uint16: same restoration in its own grey scale
         deep = d.apply(b1.astype(np.uint16) * 16)
         assert deep.dtype == np.uint16
-        assert np.abs(deep.astype(float) / 16 - d.apply(b1)).max() <= 1.0
+        u8 = d.apply(b1)
+        live = (u8 > 0) & (u8 < 255)     # 8 bits clip the ringing overshoot, 16 bits do not
+        assert live.mean() > 0.99 and np.abs(deep.astype(float) / 16 - u8)[live].max() <= 1.0
 
 
 def _edge_width_10_90(profile, n_plateau=8):
