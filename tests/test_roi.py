@@ -210,7 +210,8 @@ def test_preprocessor_roi_and_hybrid_deblur(seq, tmp_path):
         Preprocessor.from_json({"cameras": {}})
 
     names = sorted(p.name for p in pre.save_pngs(tmp_path))
-    assert names == ["psf_cam0.png", "psf_cam1.png", "roi_heat_cam0.png", "roi_heat_cam1.png"]
+    assert names == ["psf_cam0.png", "psf_cam1.png", "roi_heat.png", "roi_heat_cam0.png", "roi_heat_cam1.png"]
+    assert cv2.imread(str(tmp_path / "roi_heat.png")).shape == (512, 1024, 3)
     assert cv2.imread(str(tmp_path / "roi_heat_cam1.png")).shape == (1024, 1024, 3)
     # a detection the ROI cut is identifiable
     assert pre.touches_roi_border("cam0", (x, y + 50, 20, 20))

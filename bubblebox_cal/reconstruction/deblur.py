@@ -139,7 +139,7 @@ def _pad(img, p, shape):
     return cv2.copyMakeBorder(img, p, H - h - p, p, W - w - p, cv2.BORDER_REPLICATE)
 
 
-def wiener(img: np.ndarray, psf: np.ndarray, *, nsr: float = 3e-3) -> np.ndarray:
+def wiener(img: np.ndarray, psf: np.ndarray, *, nsr: float = 1e-2) -> np.ndarray:
     """Wiener deconvolution with a constant noise-to-signal power ratio `nsr` (float64 out, same shape)."""
     img = np.asarray(img, np.float64)
     p = psf.shape[0]
@@ -165,7 +165,7 @@ def richardson_lucy(img: np.ndarray, psf: np.ndarray, *, iterations: int = 30, e
     return S[p:p + img.shape[0], p:p + img.shape[1]]
 
 
-def deconvolve(img: np.ndarray, psf: np.ndarray, *, method: str = "wiener", nsr: float = 3e-3,
+def deconvolve(img: np.ndarray, psf: np.ndarray, *, method: str = "wiener", nsr: float = 1e-2,
                iterations: int = 30) -> np.ndarray:
     """Non-blind deconvolution of `img` by `psf`: "wiener" (one FFT pair, `nsr`) or "richardson-lucy"
     (`iterations`). Returns float64 in the input's grey scale (not clipped)."""
@@ -340,15 +340,16 @@ class Deblurrer:
     `to_json()` / `from_json()` carry the fitted PSF parameters, so a fit made on deck can be applied on the
     box without refitting."""
 
-    def __init__(self, fit: PsfFit, *, method: str = "wiener", nsr: float = 3e-3, iterations: int = 30):
+    def __init__(self, fit: PsfFit, *, method: str = "wiener", nsr: float = 1e-2, iterations: int = 30):
         if method not in ("wiener", "richardson-lucy", "rl"):
             raise ValueError(f"deconvolution method {method!r}: use 'wiener' or 'richardson-lucy'")
         self.psf_fit, self.method, self.nsr, self.iterations = fit, method, nsr, iterations
         self._filters = {}
 
     @classmethod
-    def fit(cls, frames, *, size: int = 15, kind: str = "auto", method: str = "wiener", nsr: float = 3e-3,
+    def fit(cls, frames, *, size: int = 15, kind: str = "auto", method: str = "wiener", nsr: float = 1e-2,
             iterations: int = 30, mask=None, max_blobs: int = 8) -> "Deblurrer":
+        """Blind fit (`fit_psf`, its own nsr 3e-3) on `frames`; `nsr` is the Wiener ratio for `apply`."""
         return cls(fit_psf(frames, size=size, kind=kind, mask=mask, max_blobs=max_blobs), method=method, nsr=nsr,
                    iterations=iterations)
 
@@ -387,7 +388,7 @@ class Deblurrer:
                      angle_rad=None if p.get("angle_deg") is None else float(np.radians(p["angle_deg"])),
                      sigma_px=p.get("sigma_px"), residual=p.get("residual_rms", float("nan")),
                      residuals=dict(p.get("family_residuals_rms", {})), blobs=p.get("bubbles_used", 0))
-        return cls(fit, method=doc.get("method", "wiener"), nsr=doc.get("nsr", 3e-3),
+        return cls(fit, method=doc.get("method", "wiener"), nsr=doc.get("nsr", 1e-2),
                    iterations=doc.get("iterations", 30))
 
     @property

@@ -34,7 +34,7 @@ class Preprocessor:
     @classmethod
     def fit(cls, frames_by_camera: dict, *, roi="auto", deblur=False, roi_method: str = "background",
             margin_px: int = 16, min_fraction: float = 0.02, psf_size: int = 15, psf_kind: str = "auto",
-            deconvolution: str = "wiener", nsr: float = 3e-3, psf_frames: int = 3) -> "Preprocessor":
+            deconvolution: str = "wiener", nsr: float = 1e-2, psf_frames: int = 3) -> "Preprocessor":
         """Fit on `frames_by_camera` {cam: [2D uint8 frames]} (the first ~20-40 frames, or every k-th).
 
         roi: "auto" (motion heat map -> rectangle; whole image, noted, when nothing moves), None (whole
@@ -165,18 +165,24 @@ class Preprocessor:
         return cls(rois, debl, sizes=sizes, notes=notes, settings=doc.get("settings", {}))
 
     def save_pngs(self, out_dir) -> list[Path]:
-        """out_dir/roi_heat_<cam>.png (heat map + ROI) and, for deblurred cameras, psf_<cam>.png (the kernel,
-        scaled to its maximum, 8x); atomic writes."""
+        """out_dir/roi_heat_<cam>.png (heat map + ROI), roi_heat.png (all cameras side by side, half size) and,
+        for cameras with a PSF, psf_<cam>.png (the kernel, scaled to its maximum, 8x); atomic writes."""
         import cv2
         from bubblebox_ctrl.atomic import atomic_write_bytes
 
         out_dir = Path(out_dir)
-        paths = []
+        paths, pics = [], []
         for cam in self.sizes:
             h = self.heat.get(cam)
             if h is not None:
                 paths.append(_roi.save_heat_map_png(h, self.rois.get(cam), out_dir / f"roi_heat_{cam}.png",
                                                     background=self.previews.get(cam), label=cam))
+                pics.append(cv2.imread(str(paths[-1])))
+        if len(pics) >= 2 and len({p.shape for p in pics}) == 1:   # the paper's Fig. 7: all views side by side
+            ok, buf = cv2.imencode(".png", cv2.resize(cv2.hconcat(pics), None, fx=0.5, fy=0.5,
+                                                      interpolation=cv2.INTER_AREA))
+            paths.append(atomic_write_bytes(out_dir / "roi_heat.png", buf.tobytes()))
+        for cam in self.sizes:
             d = self.deblurrers.get(cam)
             if d is not None:
                 k = d.psf / max(float(d.psf.max()), 1e-12)
