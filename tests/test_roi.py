@@ -240,6 +240,12 @@ def test_preprocessor_given_and_no_roi(seq):
     pre = Preprocessor.fit({"cam0": still}, roi="auto")
     assert pre.roi("cam0") == (0, 0, 1024, 1024)
     assert "no motion" in pre.to_json()["cameras"]["cam0"]["notes"][0]
+    empty = [np.full((1024, 1024), 230, np.uint8)] * 3
+    pre = Preprocessor.fit({"cam0": empty}, roi=None, deblur="auto")
+    assert not pre.deblurs("cam0") and "no deblurring" in pre.to_json()["cameras"]["cam0"]["notes"][0]
+    from bubblebox_cal.reconstruction.deblur import DeblurError
+    with pytest.raises(DeblurError, match="camera cam0: deblur=True"):
+        Preprocessor.fit({"cam0": empty}, roi=None, deblur=True)
 
 
 def test_preprocessing_imports_only_numpy_scipy_opencv():

@@ -40,7 +40,8 @@ class Preprocessor:
         roi: "auto" (motion heat map -> rectangle; whole image, noted, when nothing moves), None (whole
         image) or {cam: (x, y, w, h)} (given). deblur: False, True (always deconvolve with the blind PSF) or
         "auto" (only where the blind PSF shows significant blur). The PSF is estimated on the bubbles inside
-        the ROI of the first `psf_frames` frames (static structure is not motion blurred)."""
+        the ROI of the first `psf_frames` frames (static structure is not motion blurred), or of all frames
+        when those hold no bubble. No bubble at all: DeblurError for deblur=True, a note for "auto"."""
         if deblur not in (False, True, "auto"):
             raise ValueError(f"deblur={deblur!r}: use False, True or 'auto'")
         if not (roi in ("auto", None) or isinstance(roi, dict)):
@@ -73,10 +74,15 @@ class Preprocessor:
             rois[cam] = r
             if deblur:
                 mask = None if r is None else _roi.roi_mask((H, W), r)
+                kw = dict(size=psf_size, kind=psf_kind, method=deconvolution, nsr=nsr, mask=mask)
                 try:
-                    d = _deblur.Deblurrer.fit(frames[:psf_frames], size=psf_size, kind=psf_kind,
-                                              method=deconvolution, nsr=nsr, mask=mask)
+                    try:
+                        d = _deblur.Deblurrer.fit(frames[:psf_frames], **kw)
+                    except _deblur.DeblurError:   # the plume may start later: the first frames with bubbles
+                        d = _deblur.Deblurrer.fit(frames, **kw)
                 except _deblur.DeblurError as e:
+                    if deblur is True:
+                        raise _deblur.DeblurError(f"camera {cam}: deblur=True but {e}") from None
                     notes[cam].append(f"no deblurring: {e}")
                     continue
                 if deblur == "auto" and not d.active:
