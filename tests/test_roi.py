@@ -86,13 +86,15 @@ def test_isolated_noise_does_not_grow_the_roi():
     assert roi.roi_from_heat_map(heat2, margin_px=10) == (740, 0, 60, 110)
 
 
-def test_nothing_moving_gives_no_roi():
+def test_nothing_moving_gives_no_roi(tmp_path):
     rng = np.random.default_rng(2)
     still = np.full((256, 256), 200, np.uint8)
     cv2.circle(still, (128, 128), 30, 20, -1)
     frames = [np.clip(still + rng.normal(0, 1.5, still.shape), 0, 255).astype(np.uint8) for _ in range(8)]
     for m in ("background", "flow"):
         assert roi.roi_from_heat_map(roi.motion_heat_map(frames, method=m)) is None, m
+    p = roi.save_heat_map_png(roi.motion_heat_map(frames), None, tmp_path / "still.png", background=frames[0])
+    assert cv2.imread(str(p)).shape == (256, 256, 3)
 
 
 def test_mean_flow_predicts_a_known_shift():
