@@ -150,17 +150,117 @@ def pin_one_core():
         return None
 
 
+def reference_detect(img, *, min_area_px=12, threshold=None, dark_level=26.0):
+    """detection.detect as it was before this benchmark (git 9a5fca8): np.median, numpy threshold, a zeroed
+    full-size mask allocated per contour. Same output (tests/test_reconstruction_speed.py)."""
+    Detection = pipeline.detection.Detection
+    bg = float(np.median(img[::4, ::4]))
+    thr = threshold if threshold is not None else 0.5 * (bg + dark_level)
+    mask = (img < thr).astype(np.uint8)
+    H, W = img.shape
+    out = []
+    for c in cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)[0]:
+        if len(c) < 5:
+            continue
+        filled = np.zeros_like(mask)
+        x, y, w, h = cv2.boundingRect(c)
+        cv2.drawContours(filled[y:y + h, x:x + w], [c - [x, y]], -1, 1, thickness=cv2.FILLED)
+        vv, uu = np.nonzero(filled[y:y + h, x:x + w])
+        if vv.size < min_area_px:
+            continue
+        px = np.c_[uu + x, vv + y].astype(float)
+        out.append(Detection(px.mean(0), float(vv.size), cv2.fitEllipse(c), c.reshape(-1, 2), px,
+                             bool(x <= 0 or y <= 0 or x + w >= W or y + h >= H)))
+    return out
+
+
+class Variant:
+    """A pipeline configuration: which rig object and which detect function."""
+
+    def __init__(self, label, rig, detect):
+        self.label, self.rig, self.detect = label, rig, detect
+
+    def __enter__(self):
+        self._old = pipeline.detection.detect
+        pipeline.detection.detect = self.detect
+        return self
+
+    def __exit__(self, *exc):
+        pipeline.detection.detect = self._old
+
+
+def measure(variants, session, images, cams, repeat):
+    """Interleaved timing (variants alternate frame by frame, so load changes on a shared machine hit them
+    alike); per frame the fastest of `repeat` passes. Returns {label: dict}."""
+    n = len(images)
+    per = {v.label: np.full((repeat, n), np.inf) for v in variants}
+    full = {v.label: np.inf for v in variants}
+    cold = {}
+    for v in variants:   # first pass: CachedRig fills its tiles here
+        with v:
+            t0 = time.perf_counter()
+            for im in images:
+                pipeline.reconstruct_frame(v.rig, im, cams)
+            cold[v.label] = n / (time.perf_counter() - t0)
+    for r in range(repeat):
+        for k, im in enumerate(images):
+            for v in variants:
+                with v:
+                    t0 = time.perf_counter()
+                    pipeline.reconstruct_frame(v.rig, im, cams)
+                    per[v.label][r, k] = time.perf_counter() - t0
+        for v in variants:
+            with v:
+                t0 = time.perf_counter()
+                res = pipeline.reconstruct(v.rig, session, cams=cams)
+                full[v.label] = min(full[v.label], time.perf_counter() - t0)
+    out = {}
+    for v in variants:
+        with v:
+            timer = instrument(v.rig)
+            try:
+                t0 = time.perf_counter()
+                pipeline.reconstruct(v.rig, session, cams=cams)
+                total = time.perf_counter() - t0
+            finally:
+                timer.restore()
+        out[v.label] = {"frame": n / per[v.label].min(0).sum(), "full": n / full[v.label], "cold": cold[v.label],
+                        "timer": timer, "total": total, "tracks": len(res["rows"])}
+    return out
+
+
+def report(label, n, m):
+    fr, full, cold, timer, total = m["frame"], m["full"], m["cold"], m["timer"], m["total"]
+    print(f"{label}:")
+    print(f"  reconstruct_frame {fr:6.1f} pairs/s ({1e3 / fr:5.1f} ms/pair); whole reconstruct {full:6.1f} "
+          f"pairs/s ({1e3 / full:5.1f} ms/pair); first pass {cold:5.1f} pairs/s")
+    print(f"  120 Hz = 8.3 ms/pair: {120 / fr:.1f}x short" if fr < 120 else "  keeps up with 120 Hz")
+    staged = 0.0
+    parts = []
+    for stage in ("detection", "matching", "triangulation", "size", "monocular", "tracking"):
+        v = timer.excl.get(stage, 0.0)
+        staged += v
+        parts.append(f"{stage} {v / total:.1%}")
+    parts.append(f"other {(total - staged) / total:.1%}")
+    print(f"  stages (instrumented run, {1e3 * total / n:.1f} ms/pair): " + ", ".join(parts))
+    print(f"  across stages, {CAMERA_MODEL}: {timer.model / total:.1%} ({timer.model_calls / n:.0f} calls/pair)")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--bubbles", type=int, default=5)
     ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--seed", type=int, default=4)
-    ap.add_argument("--repeat", type=int, default=3, help="timed passes over the frames (best is reported)")
+    ap.add_argument("--repeat", type=int, default=3, help="timed passes over the frames (fastest per frame)")
+    ap.add_argument("--pin", action="store_true",
+                    help="pin the process to one CPU (on a shared machine this can make it slower, not fairer)")
     a = ap.parse_args()
     cv2.setNumThreads(1)
-    cpu = pin_one_core()
+    cpu = pin_one_core() if a.pin else "not pinned"
     rig = load_rig("bubblebox-flatport").rig("water")
     cams = ("cam0", "cam1")
+    from bubblebox_cal.reconstruction.ray_cache import CachedRig
+
     with tempfile.TemporaryDirectory() as d:
         seq = Path(d) / "seq"
         simulate_sequence(rig, seq, random_bubbles(a.bubbles, seed=a.seed, frames=a.frames), frames=a.frames)
@@ -171,43 +271,33 @@ def main():
         t_decode = (time.perf_counter() - t0) / len(frames)
         session.read_image = lambda c, f, i=0: cache[(c, f)]   # pre-decoded: time the pipeline only
         images = [{c: cache[(c, f)] for c in cams} for f in frames]
-        n_det = np.mean([sum(len(v) for v in [pipeline.detection.detect(im[c]) for c in cams]) / 2
-                         for im in images])
-        pipeline.reconstruct_frame(rig, images[0], cams)   # warm-up (imports, caches)
-        best_frame = best_full = np.inf
+        n_det = np.mean([sum(len(pipeline.detection.detect(im[c])) for c in cams) / 2 for im in images])
+        pipeline.reconstruct_frame(rig, images[0], cams)   # warm-up (imports)
+        new_detect = pipeline.detection.detect
+        variants = [Variant("before: detection as in 9a5fca8, Rig", rig, reference_detect),
+                    Variant("detection (this branch), Rig", rig, new_detect),
+                    Variant("detection (this branch), CachedRig (whole-pixel rays cached per 32 px tile)",
+                            CachedRig(rig), new_detect)]
+        m = measure(variants, session, images, cams, a.repeat)
+        imgs = [im[c] for im in images for c in cams]
+        t_det = {f.__name__: np.inf for f in (reference_detect, new_detect)}
         for _ in range(a.repeat):
-            t0 = time.perf_counter()
-            for im in images:
-                pipeline.reconstruct_frame(rig, im, cams)
-            best_frame = min(best_frame, time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            res = pipeline.reconstruct(rig, session, cams=cams)
-            best_full = min(best_full, time.perf_counter() - t0)
-        timer = instrument(rig)
-        try:
-            t0 = time.perf_counter()
-            pipeline.reconstruct(rig, session, cams=cams)
-            total = time.perf_counter() - t0
-        finally:
-            timer.restore()
+            for im in imgs:
+                for f in (reference_detect, new_detect):
+                    t0 = time.perf_counter()
+                    f(im)
+                    t_det[f.__name__] = min(t_det[f.__name__], time.perf_counter() - t0)
     n = len(frames)
-    print(f"{n} stereo pairs 1024x1024, {a.bubbles} bubbles ({n_det:.1f} detections per image), one core "
-          f"(CPU {cpu}), {len(res['rows'])} tracks")
-    print(f"  reconstruct_frame: {n / best_frame:6.1f} pairs/s  ({1e3 * best_frame / n:.1f} ms per pair)")
-    print(f"  reconstruct (all): {n / best_full:6.1f} pairs/s  ({1e3 * best_full / n:.1f} ms per pair)")
-    print(f"  PNG decode (not included): {1e3 * t_decode:.1f} ms per pair")
-    print(f"  120 Hz needs 8.3 ms per pair: {best_full / n * 120:.1f}x short" if best_full / n > 1 / 120
-          else "  keeps up with 120 Hz")
-    print(f"stage shares (instrumented run, {1e3 * total / n:.1f} ms per pair):")
-    staged = 0.0
-    for label in ("detection", "matching", "triangulation", "size", "monocular", "tracking"):
-        v = timer.excl.get(label, 0.0)
-        staged += v
-        print(f"  {label:14s} {v / total:6.1%}   {1e3 * v / n:6.2f} ms/pair")
-    other = total - staged
-    print(f"  {'other':14s} {other / total:6.1%}   {1e3 * other / n:6.2f} ms/pair")
-    print(f"  across stages, {CAMERA_MODEL}: {timer.model / total:.1%} "
-          f"({timer.model_calls / n:.0f} calls per pair)")
+    print(f"{n} stereo pairs 1024x1024, {a.bubbles} bubbles ({n_det:.1f} detections per image), one thread "
+          f"(CPU {cpu}); PNG decode {1e3 * t_decode:.1f} ms/pair (excluded: images pre-decoded); "
+          f"load average {os.getloadavg()[0]:.1f}")
+    print(f"detection, fastest image: {1e3 * t_det['detect']:.2f} ms now, {1e3 * t_det['reference_detect']:.2f} ms "
+          f"before ({t_det['reference_detect'] / t_det['detect']:.1f}x)")
+    for v in variants:
+        report(v.label, n, m[v.label])
+    b, c = m[variants[0].label], m[variants[2].label]
+    print(f"after / before (reconstruct_frame): {c['frame'] / b['frame']:.2f}x; "
+          f"whole reconstruct: {c['full'] / b['full']:.2f}x")
 
 
 if __name__ == "__main__":
