@@ -175,10 +175,12 @@ def reference_detect(img, *, min_area_px=12, threshold=None, dark_level=26.0):
 
 
 class Variant:
-    """A pipeline configuration: which rig object and which detect function."""
+    """A pipeline configuration: which rig object and which detect function. Where reconstruct_frame takes
+    a `pixel_rays` map (kept across frames by reconstruct), the variant keeps one across frames too."""
 
     def __init__(self, label, rig, detect):
         self.label, self.rig, self.detect = label, rig, detect
+        self.kw = {"pixel_rays": {}} if "pixel_rays" in inspect.signature(pipeline.reconstruct_frame).parameters else {}
 
     def __enter__(self):
         self._old = pipeline.detection.detect
@@ -200,14 +202,14 @@ def measure(variants, session, images, cams, repeat):
         with v:
             t0 = time.perf_counter()
             for im in images:
-                pipeline.reconstruct_frame(v.rig, im, cams)
+                pipeline.reconstruct_frame(v.rig, im, cams, **v.kw)
             cold[v.label] = n / (time.perf_counter() - t0)
     for r in range(repeat):
         for k, im in enumerate(images):
             for v in variants:
                 with v:
                     t0 = time.perf_counter()
-                    pipeline.reconstruct_frame(v.rig, im, cams)
+                    pipeline.reconstruct_frame(v.rig, im, cams, **v.kw)
                     per[v.label][r, k] = time.perf_counter() - t0
         for v in variants:
             with v:

@@ -100,7 +100,8 @@ def test_write_outputs_files_and_fields(tmp_path):
         got = list(csv.DictReader(f))
     cols = list(got[0])
     assert cols[:8] == list(outputs.CSV_FIELDS)
-    assert {"semi_axis_0_m", "semi_axis_2_m", "mean_z_m", "rotvec_y_rad", "axis_2_tilt_deg", "plume", "note"} <= set(cols)
+    assert {"semi_axis_0_m", "semi_axis_2_m", "mean_z_m", "rotvec_y_rad", "axis_2_tilt_deg", "plume",
+            "note"} <= set(cols)
     assert [r["monocular"] for r in got] == ["false", "false", "true"]
     assert float(got[1]["equivalent_diameter_m"]) == pytest.approx(1.2e-3, rel=1e-12)
     assert float(got[2]["rotvec_y_rad"]) == pytest.approx(math.pi / 2)
@@ -133,7 +134,8 @@ def test_bad_result_fails_before_anything_is_written(tmp_path):
 
 def test_superset_of_the_pipeline_writer(tmp_path):
     """Same files and the same fields with the same values as pipeline.write_outputs (NaN -> null)."""
-    res = _result()
+    rows = [dict({k: 0 for k in pipeline.CSV_FIELDS}, **r) for r in ROWS]   # every field the old writer needs
+    res = _result(rows)
     pipeline.write_outputs(res, tmp_path / "old")
     outputs.write_outputs(res, tmp_path / "new", plots=False)
     for name in ("bubbles.csv", "bubbles.json", "summary.json"):
@@ -294,3 +296,20 @@ def test_pipeline_result_to_outputs_and_overlay_on_simulated_frames(tmp_path):
             assert len(around) == 1
     p = outputs.write_frame_overlay(tmp_path / "overlay.png", rig, images, fr)
     assert _png_size(p) == (2 * W, images["cam0"].shape[0])
+
+
+def test_path_times_come_from_the_rows_own_track_not_its_position():
+    from bubblebox_cal.reconstruction.tracking import Track
+
+    def tr(i, f0, z0):
+        return Track(i, [f0, f0 + 1, f0 + 2], [f0 / 50, (f0 + 1) / 50, (f0 + 2) / 50],
+                     [{"centre_m": np.array([0.0, 0.0, z0 + 0.004 * k])} for k in range(3)])
+
+    tracks = [tr(0, 7, 0.03), tr(1, 2, 0.01)]          # same length, other order than the rows
+    rows = [dict(ROWS[0], path_m=[[0.0, 0.0, 0.01 + 0.004 * k] for k in range(3)]),
+            dict(ROWS[1], path_m=[[0.0, 0.0, 0.03 + 0.004 * k] for k in range(3)]),
+            dict(ROWS[2], path_m=[[9.0, 9.0, 9.0]] * 3)]   # no track has this path
+    doc = outputs.bubbles_document({"rows": rows, "tracks": tracks})["bubbles"]
+    assert doc[0]["path_frames"] == [2, 3, 4] and doc[0]["path_t_s"] == pytest.approx([0.04, 0.06, 0.08])
+    assert doc[1]["path_frames"] == [7, 8, 9]
+    assert "path_frames" not in doc[2] and "path_t_s" not in doc[2]

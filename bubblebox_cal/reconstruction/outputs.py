@@ -72,12 +72,15 @@ def orientation_columns(R) -> dict:
 def csv_rows(rows) -> tuple[list[str], list[dict]]:
     """(column names, rows) for bubbles.csv: CSV_FIELDS, semi-axes / mean centre / orientation columns
     where the rows have them, then any other scalar fields in order of first appearance."""
-    cols: list[str] = list(CSV_FIELDS)
+    from . import pipeline
+
+    first = list(dict.fromkeys(CSV_FIELDS + tuple(getattr(pipeline, "CSV_FIELDS", ()))))
+    cols: list[str] = list(first)
     out = []
     for r in rows:
-        flat = {k: r.get(k) for k in CSV_FIELDS}
+        flat = {k: r.get(k) for k in first}
         for k, v in r.items():
-            if k in CSV_FIELDS:
+            if k in flat:
                 continue
             if k in _VECTOR_COLUMNS and np.size(v) == len(_VECTOR_COLUMNS[k]):
                 flat.update(zip(_VECTOR_COLUMNS[k], np.asarray(v, float).ravel().tolist()))
@@ -103,15 +106,23 @@ def bubbles_csv(rows) -> str:
 
 
 def _with_track_times(rows, tracks) -> list[dict]:
-    """Rows with `path_frames` and `path_t_s` (frame index and time of each path point) taken from the
-    matching track (same position in `tracks`, same number of observations) where the row lacks them."""
+    """Rows with `path_frames` and `path_t_s` (frame index and time of every path point) where the row
+    lacks them, from the track whose observations are exactly the row's path (rows need not be in track
+    order); rows without such a track get none (never a neighbour's times)."""
+    by_path = {}
+    for tr in tracks or []:
+        try:
+            key = np.asarray([o["centre_m"] for o in tr.obs], float).tobytes()
+        except (AttributeError, KeyError, TypeError, ValueError):
+            continue
+        by_path.setdefault(key, []).append(tr)
     out = []
-    tracks = list(tracks or [])
-    for k, r in enumerate(rows):
+    for r in rows:
         r = dict(r)
-        tr = tracks[k] if k < len(tracks) and len(rows) == len(tracks) else None
-        n = len(r.get("path_m") or [])
-        if tr is not None and len(getattr(tr, "frames", [])) == n == r.get("n_frames", n):
+        path = r.get("path_m")
+        cands = by_path.get(np.asarray(path, float).tobytes(), []) if path is not None and len(path) else []
+        if len(cands) == 1 and len(cands[0].frames) == len(path):
+            tr = cands[0]
             r.setdefault("path_frames", [int(f) for f in tr.frames])
             r.setdefault("path_t_s", [float(t) for t in tr.times])
         out.append(r)
