@@ -313,3 +313,15 @@ def test_path_times_come_from_the_rows_own_track_not_its_position():
     assert doc[0]["path_frames"] == [2, 3, 4] and doc[0]["path_t_s"] == pytest.approx([0.04, 0.06, 0.08])
     assert doc[1]["path_frames"] == [7, 8, 9]
     assert "path_frames" not in doc[2] and "path_t_s" not in doc[2]
+
+
+def test_empty_result_still_writes_every_file(tmp_path):
+    res = {"rows": [], "summary": {"count": 0, "flux_m3_s": 0.0, "duration_s": 0.05, "flags": ["empty"]},
+           "tracks": []}
+    written = outputs.write_outputs(res, tmp_path / "o")
+    assert (tmp_path / "o" / "bubbles.csv").read_text().splitlines() == [",".join(outputs.CSV_FIELDS)]
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["count"] == 0 and s["mean_volume_m3"] is None and s["flux_ml_min"] == 0.0
+    assert sum(s["diameter_histogram"]["counts"]) == 0 and s["flags"] == ["empty"]
+    for name in outputs.PLOT_FILES:
+        assert _png_size(written[name]) == (800, 600)
