@@ -91,7 +91,8 @@ def _result(rows=ROWS, **summary):
 
 def test_write_outputs_files_and_fields(tmp_path):
     R = np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]], float)  # 90 degrees about y: axis 2 horizontal
-    rows = ROWS[:2] + [dict(ROWS[2], rig_from_bubble=R.tolist(), plume=2, note="x")]
+    rows = [ROWS[0], dict(ROWS[1], rig_from_ellipsoid=np.eye(3)),
+            dict(ROWS[2], rig_from_bubble=R.tolist(), plume=2, note="x")]
     written = outputs.write_outputs(_result(rows), tmp_path / "o", plots=True)
     o = tmp_path / "o"
     assert set(written) == {"bubbles.csv", "bubbles.json", "summary.json", *outputs.PLOT_FILES}
@@ -106,6 +107,8 @@ def test_write_outputs_files_and_fields(tmp_path):
     assert float(got[1]["equivalent_diameter_m"]) == pytest.approx(1.2e-3, rel=1e-12)
     assert float(got[2]["rotvec_y_rad"]) == pytest.approx(math.pi / 2)
     assert float(got[2]["axis_2_tilt_deg"]) == pytest.approx(90.0)
+    assert float(got[1]["axis_2_tilt_deg"]) == 0.0 and float(got[1]["rotvec_x_rad"]) == 0.0
+    assert got[0]["axis_2_tilt_deg"] == ""
     assert got[0]["plume"] == "" and got[2]["plume"] == "2"
     doc = json.loads((o / "bubbles.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
     assert doc["format"] == "bubblebox-bubbles" and doc["frame"] == "rig"

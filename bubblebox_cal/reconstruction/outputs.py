@@ -25,6 +25,8 @@ CSV_FIELDS = ("id", "n_frames", "first_frame", "last_frame", "volume_m3", "equiv
 # row fields expanded into their own columns (vectors) or kept out of the CSV (paths, per-frame lists)
 _VECTOR_COLUMNS = {"semi_axes_m": ("semi_axis_0_m", "semi_axis_1_m", "semi_axis_2_m"),
                    "mean_centre_m": ("mean_x_m", "mean_y_m", "mean_z_m")}
+# a bubble's rotation (3x3, columns = its axes in the rig frame) under the names the pipeline/shape code use
+ORIENTATION_FIELDS = ("rig_from_bubble", "rig_from_ellipsoid")
 PLOT_FILES = ("size_distribution.png", "rise_speed.png", "tracks_3d.png")
 
 
@@ -58,7 +60,7 @@ def _csv_value(v):
 
 
 def orientation_columns(R) -> dict:
-    """A bubble's `rig_from_bubble` rotation (3x3; columns = its axes in the rig frame, the third the
+    """A bubble's `rig_from_bubble` / `rig_from_ellipsoid` rotation (3x3; columns = its axes in the rig frame, the third the
     symmetry axis) -> rotation vector (rad) and the tilt of the third axis from vertical (deg, 0..90)."""
     import cv2
 
@@ -84,7 +86,7 @@ def csv_rows(rows) -> tuple[list[str], list[dict]]:
                 continue
             if k in _VECTOR_COLUMNS and np.size(v) == len(_VECTOR_COLUMNS[k]):
                 flat.update(zip(_VECTOR_COLUMNS[k], np.asarray(v, float).ravel().tolist()))
-            elif k == "rig_from_bubble" and np.size(v) == 9:
+            elif k in ORIENTATION_FIELDS and np.size(v) == 9:
                 flat.update(orientation_columns(v))
             elif isinstance(v, (str, bool, int, float, np.bool_, np.integer, np.floating)) or v is None:
                 flat[k] = v
