@@ -157,3 +157,22 @@ def test_pipeline_frame_is_the_same_with_the_cached_rig():
     for b in got["bubbles"]:
         if not b["monocular"]:
             assert np.min(np.linalg.norm(C - b["centre_m"], axis=1)) < 1e-3
+
+
+def test_cached_rig_memo_of_sub_pixel_positions():
+    from bubblebox_cal.reconstruction.ray_cache import CachedRig
+
+    rig = _rig()
+    cached = CachedRig(rig)
+    centres = np.array([[300.25, 400.5], [512.125, 509.75], [300.25, 400.5], [-5.5, 3.25]])
+    o_ref, d_ref = rig.backproject("cam1", centres)
+    o, d = cached.backproject("cam1", centres)
+    assert cached.memo_misses == 3                      # the repeated centre once
+    np.testing.assert_allclose(d, d_ref, rtol=0, atol=1e-13)
+    assert np.array_equal(np.isnan(o), np.isnan(o_ref))  # outside the image: NaN, as the rig says
+    o2, d2 = cached.backproject("cam1", centres[[1, 0]])  # asked again (triangulation after matching)
+    assert cached.memo_misses == 3
+    assert np.array_equal(d2, d[[1, 0]]) and np.array_equal(o2, o[[1, 0]])
+    big = np.random.default_rng(0).uniform(0, 1000, (300, 2))   # large sub-pixel batches bypass the memo
+    np.testing.assert_allclose(cached.backproject("cam1", big)[1], rig.backproject("cam1", big)[1], atol=1e-13)
+    assert cached.memo_misses == 3

@@ -6,12 +6,17 @@ fixed overhead plus ~2 us per pixel, for the same pixels frame after frame.
 rig's) but answers `backproject` for whole-pixel positions inside the image from per-camera tables filled
 tile by tile on first use (the rays of a tile come from one `rig.backproject` call, so cached and direct
 rays agree to rounding, ~1e-16 relative). Other pixels (sub-pixel centres, outside the image) go to the rig
-itself, unchanged. Memory: up to 48 bytes per pixel per camera, only for the tiles touched (the bubbles'
+itself — a few at a time (<= MEMO_MAX_BATCH) through a memo of exact positions, so the same sub-pixel centre
+asked twice in a frame (epipolar curve, then triangulation) is back-projected once. Memory: up to 48 bytes per pixel per camera, only for the tiles touched (the bubbles'
 region of interest).
 """
 from __future__ import annotations
 
 import numpy as np
+
+
+MEMO_MAX_BATCH = 256      # sub-pixel batches up to this size go through the memo
+MEMO_MAX_ENTRIES = 65536  # the memo is cleared when it grows past this
 
 
 class _CameraRays:
@@ -22,6 +27,7 @@ class _CameraRays:
         # np.empty: pages are only committed where tiles are written
         self.o = np.empty((self.h, self.w, 3))
         self.d = np.empty((self.h, self.w, 3))
+        self.memo: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
 
 
 class CachedRig:
@@ -34,6 +40,7 @@ class CachedRig:
         self.tile = int(tile)
         self._cams: dict[str, _CameraRays] = {}
         self.tiles_computed = 0
+        self.memo_misses = 0
 
     def __getattr__(self, name):  # everything else is the rig's
         return getattr(self.__dict__["rig"], name)
@@ -93,5 +100,23 @@ class CachedRig:
             o[whole] = t.o[iv, iu]
             d[whole] = t.d[iv, iu]
         if not whole.all():
-            o[~whole], d[~whole] = self.rig.backproject(name, px[~whole])
+            rest = np.flatnonzero(~whole)
+            if len(rest) > MEMO_MAX_BATCH:
+                o[rest], d[rest] = self.rig.backproject(name, px[rest])
+            else:
+                self._memo_rays(name, t, px, rest, o, d)
         return o, d
+
+    def _memo_rays(self, name, t, px, rest, o, d):
+        keys = [px[k].tobytes() for k in rest]
+        miss = [i for i, key in enumerate(keys) if key not in t.memo]
+        if miss:
+            uniq = list(dict.fromkeys(keys[i] for i in miss))
+            mo, md = self.rig.backproject(name, np.frombuffer(b"".join(uniq), float).reshape(-1, 2))
+            if len(t.memo) + len(uniq) > MEMO_MAX_ENTRIES:
+                t.memo.clear()
+            for key, a, b in zip(uniq, mo, md):
+                t.memo[key] = (a, b)
+            self.memo_misses += len(uniq)
+        for k, key in zip(rest, keys):
+            o[k], d[k] = t.memo[key]
