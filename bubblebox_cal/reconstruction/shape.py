@@ -1,11 +1,23 @@
-"""3D size from silhouettes. Prior (stated): one ellipsoid axis is vertical (rig +z) and the two horizontal
-axes lie across the two viewing directions; each view's silhouette, back-projected onto the plane through the
-triangulated centre normal to its viewing ray, gives one horizontal semi-axis and the vertical one."""
+"""3D bubble size from silhouettes (rig frame, metres).
+
+Two methods:
+- `ellipsoid_from_silhouettes` (paper §3.4, Fig. 10/15): each view's outer contour is sampled evenly, every
+  sample is back-projected through the full refractive camera (`Rig.backproject`: rays in water) and an
+  ellipsoid is fitted TANGENT to every ray -- the ellipsoid inscribed in the intersection of the viewing cones.
+  See docs/bubble-shape.md for the residual, the priors and the two-view ambiguity.
+- `silhouette_axes` (the first slice's moment method, kept for the pipeline): one axis vertical, the two
+  horizontal axes across the two viewing directions, sizes from second moments of the filled silhouettes.
+"""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
+from scipy.optimize import least_squares
 
 UP = np.array([0.0, 0.0, 1.0])
+PRIORS = ("vertical-axis", "none")
+VOLUME_PUSH = 0.1   # "none": weight of the push towards the largest tangent ellipsoid (normalised units)
 
 
 def silhouette_axes(rig, cam: str, pixels: np.ndarray, centre_m: np.ndarray, rays=None):
@@ -37,3 +49,385 @@ def ellipsoid_volume(a, b, c) -> float:
 
 def equivalent_diameter(volume_m3) -> float:
     return float((6.0 * volume_m3 / np.pi) ** (1.0 / 3.0))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# contour sampling (pixels)
+
+def _closed_interp(P: np.ndarray, s_cum: np.ndarray, L: float, s: np.ndarray) -> np.ndarray:
+    s = np.mod(s, L)
+    return np.c_[np.interp(s, s_cum, P[:, 0]), np.interp(s, s_cum, P[:, 1])]
+
+
+def contour_samples(contour_px, samples: int = 48, *, image=None, threshold=None,
+                    edge_offset_px: float | str = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """A closed outer contour (K,2) (cv2.findContours pixel centres, x right / y down) -> (`samples` edge
+    points (n,2) evenly spaced in arc length, their outward unit normals (n,2)).
+
+    The contour pixels of a thresholded mask are the centres of its boundary pixels: they lie inside the
+    silhouette's edge by 0.5 max(|n_x|, |n_y|) px on average (a boundary pixel's centre is uniformly within one
+    pixel step along the normal of the edge). The edge is recovered by
+    - `image` (grey, the one that was thresholded) and `threshold` given: the threshold crossing of the grey
+      profile along the outward normal (bilinear, sub-pixel); points whose profile has no crossing fall back to
+    - `edge_offset_px`: "pixel-centre" (the offset above), a number (a fixed offset along the normal, px) or 0.
+    """
+    P = np.asarray(contour_px, float).reshape(-1, 2)
+    seg = np.linalg.norm(np.diff(np.vstack([P, P[:1]]), axis=0), axis=1)
+    L = float(seg.sum())
+    if len(P) < 3 or not np.isfinite(L) or L <= 0:
+        return np.empty((0, 2)), np.empty((0, 2))
+    s_cum = np.r_[0.0, np.cumsum(seg)]
+    Pc = np.vstack([P, P[:1]])
+    s = (np.arange(samples) + 0.5) * (L / samples)
+    X = _closed_interp(Pc, s_cum, L, s)
+    # tangent over +-h of arc length: smooths the 8-connected staircase of small contours
+    h = max(2.0, 0.5 * L / samples)
+    T = _closed_interp(Pc, s_cum, L, s + h) - _closed_interp(Pc, s_cum, L, s - h)
+    T /= np.linalg.norm(T, axis=1, keepdims=True) + 1e-300
+    N = np.c_[T[:, 1], -T[:, 0]]
+    if np.sum(np.einsum("ij,ij->i", N, X - P.mean(0))) < 0:
+        N = -N
+    if edge_offset_px == "pixel-centre":
+        off = 0.5 * np.max(np.abs(N), axis=1)
+    else:
+        off = np.full(len(X), float(edge_offset_px))
+    E = X + off[:, None] * N
+    if image is not None:
+        if threshold is None:
+            raise ValueError("contour_samples: a sub-pixel edge from `image` needs the `threshold` that made "
+                             "the contour")
+        E = _subpixel_edge(np.asarray(image, float), float(threshold), X, N, E)
+    return E, N
+
+
+def _subpixel_edge(img, thr, X, N, fallback):
+    """Threshold crossing of the bilinear grey profile along each normal, from outside inwards."""
+    st = np.arange(-1.5, 2.75, 0.25)                      # profile positions (px) along the outward normal
+    Q = X[:, None, :] + st[None, :, None] * N[:, None, :]  # (n, S, 2)
+    H, W = img.shape
+    x = np.clip(Q[..., 0], 0, W - 1.001)
+    y = np.clip(Q[..., 1], 0, H - 1.001)
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = x - x0, y - y0
+    v = (img[y0, x0] * (1 - fx) * (1 - fy) + img[y0, x0 + 1] * fx * (1 - fy)
+         + img[y0 + 1, x0] * (1 - fx) * fy + img[y0 + 1, x0 + 1] * fx * fy)
+    dark = v < thr
+    # last dark sample counted from inside = first dark sample counted from outside
+    rev = dark[:, ::-1]
+    has = rev.any(1) & ~dark[:, -1]
+    j = len(st) - 1 - np.argmax(rev, axis=1)              # index of the outermost dark sample
+    j = np.minimum(j, len(st) - 2)
+    i = np.arange(len(X))
+    v0, v1 = v[i, j], v[i, j + 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.clip((thr - v0) / (v1 - v0), 0.0, 1.0)
+    s_edge = st[j] + f * (st[1] - st[0])
+    E = X + s_edge[:, None] * N
+    return np.where((has & np.isfinite(s_edge))[:, None], E, fallback)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# tangency residual
+
+def tangency_residuals(origins, dirs, centre, semi_axes, rig_from_ellipsoid, *, metric=True, jacobian=False):
+    """Signed distance of rays (o + t d, (N,3), unit d, rig frame) from the ellipsoid
+    {X : |diag(1/a) R^T (X - c)| <= 1}.
+
+    delta = distance of the line from the origin in the ellipsoid's unit-sphere coordinates (minimum over t of
+    the quadratic form); residual = delta - 1 (0: tangent, < 0: the ray cuts the ellipsoid). `metric`: divided
+    by |grad delta| for a perpendicular shift of the ray, i.e. metres to first order (exact for a sphere:
+    (delta - 1) a). `jacobian`: also d delta / d(centre (3), log semi-axes (3), right rotation increment (3))
+    (N,9), exact (the closest point's own motion drops out: envelope theorem), and the metric scale (N,).
+    Returns (residual (N,), t of the closest point (N,), [J (N,9), scale (N,)])."""
+    R = np.asarray(rig_from_ellipsoid, float)
+    D = 1.0 / np.asarray(semi_axes, float) ** 2
+    vb = (origins - centre) @ R
+    db = dirs @ R
+    dD = db * D
+    k = (dD * vb).sum(1) / (dD * db).sum(1)
+    wb = vb - k[:, None] * db                        # closest point - centre, ellipsoid frame
+    Dw = wb * D
+    delta = np.sqrt(np.maximum((Dw * wb).sum(1), 0.0))
+    scale = delta / np.sqrt((Dw * Dw).sum(1)) if metric else np.ones_like(delta)
+    res = (delta - 1.0) * scale
+    if not jacobian:
+        return res, -k
+    inv = (1.0 / delta)[:, None]
+    J = np.empty((len(res), 9))
+    J[:, 0:3] = -(Dw @ R.T) * inv
+    J[:, 3:6] = -(Dw * wb) * inv
+    J[:, 6] = (Dw[:, 1] * wb[:, 2] - Dw[:, 2] * wb[:, 1]) * inv[:, 0]
+    J[:, 7] = (Dw[:, 2] * wb[:, 0] - Dw[:, 0] * wb[:, 2]) * inv[:, 0]
+    J[:, 8] = (Dw[:, 0] * wb[:, 1] - Dw[:, 1] * wb[:, 0]) * inv[:, 0]
+    return res, -k, J, scale
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the fit
+
+@dataclasses.dataclass
+class EllipsoidFit:
+    """An ellipsoid fitted tangent to the silhouette rays (rig frame, metres). NaN everywhere and
+    `success=False` with a `message` when the fit failed: never a plausible wrong number.
+
+    `semi_axes_m` (3,) belong to the columns of `rig_from_ellipsoid` (3x3); with the vertical-axis prior the
+    third column is rig +z and the first two semi-axes are equal. `rms_m`: rms tangency residual (m).
+    `ambiguity`: relative volume half-range (V_max - V_min) / 2V of the general ellipsoids (no prior) that fit
+    the rays as well as the vertical spheroid does (rms within sqrt(rms^2 + edge_sigma_m^2)), along the weakest
+    direction of the 9-parameter problem at the spheroid (for both priors: a property of the silhouettes and
+    the geometry): large where the two silhouettes leave a near one-parameter family of tangent ellipsoids
+    (small baselines), small at 90 deg. `cond`: weakest / strongest stiffness of that problem. `volume_spheroid_m3`: the
+    vertical-spheroid volume (= `volume_m3` with that prior; with prior "none" the ratio of the two shows how
+    much the choice inside the family matters)."""
+    centre_m: np.ndarray
+    semi_axes_m: np.ndarray
+    rig_from_ellipsoid: np.ndarray
+    volume_m3: float
+    equivalent_diameter_m: float
+    rms_m: float
+    n_rays: int
+    success: bool
+    ambiguity: float
+    prior: str
+    message: str = ""
+    edge_sigma_m: float = float("nan")
+    cond: float = float("nan")
+    n_views: int = 0
+    volume_spheroid_m3: float = float("nan")
+
+    @classmethod
+    def failed(cls, prior, message, n_rays=0, n_views=0) -> "EllipsoidFit":
+        nan3 = np.full(3, np.nan)
+        return cls(nan3, nan3.copy(), np.full((3, 3), np.nan), np.nan, np.nan, np.nan, int(n_rays), False,
+                   np.nan, prior, message, n_views=n_views)
+
+
+_TRIL = (np.array([0, 1, 2, 1, 2, 2]), np.array([0, 1, 2, 0, 0, 1]))   # L entries: 3 log-diagonal, 3 below
+
+
+def _chol(x6):
+    L = np.zeros((3, 3))
+    L[_TRIL] = np.r_[np.exp(x6[0:3]), x6[3:6]]
+    return L
+
+
+def _unpack(x, prior, c0, r0):
+    """Normalised parameters -> (centre (3,), semi-axes (3,), rig_from_ellipsoid 3x3). "none": the shape
+    matrix S = R diag(a^2) R^T = r0^2 L L^T (L lower triangular, log-diagonal): no gauge freedom at equal axes
+    (the two-view family of a sphere starts in the off-diagonal S_xy, unreachable from axes + rotation)."""
+    c = c0 + r0 * x[0:3]
+    if prior == "vertical-axis":
+        return c, r0 * np.exp(np.array([x[3], x[3], x[4]])), np.eye(3)
+    L = _chol(x[3:9])
+    ev, R = np.linalg.eigh(L @ L.T)
+    # order: the most vertical axis third, the other two by decreasing size; right-handed
+    k = int(np.argmax(np.abs(R[2])))
+    rest = [i for i in (2, 1, 0) if i != k]
+    rest.sort(key=lambda i: -ev[i])
+    idx = rest + [k]
+    ev, R = ev[idx], R[:, idx]
+    R = R * np.where(R[2, 2] < 0, -1.0, 1.0)
+    if np.linalg.det(R) < 0:
+        R[:, 0] = -R[:, 0]
+    return c, r0 * np.sqrt(np.maximum(ev, 0.0)), R
+
+
+def _residuals_jacobian(o, d, x, prior, c0, r0, wt, vol_weight=0.0):
+    """Fit residuals (delta - 1) wt (wt (N,): the per-ray metric scale / r0, frozen for a solve so that the
+    Jacobian is exact and the weighting cannot favour small ellipsoids) and their Jacobian in the normalised
+    parameters x. "vertical-axis": centre offset / r0 (3), log(a_h / r0), log(a_v / r0). "none": centre
+    offset / r0 (3), L (6: log L00, log L11, log L22, L10, L20, L21) with S = r0^2 L L^T."""
+    if prior == "vertical-axis":
+        c, a, R = _unpack(x, prior, c0, r0)
+        dl, _, J, _ = tangency_residuals(o, d, c, a, R, metric=False, jacobian=True)
+        Jx = np.empty((len(dl), 5))
+        Jx[:, 0:3] = J[:, 0:3] * (r0 * wt)[:, None]
+        Jx[:, 3] = (J[:, 3] + J[:, 4]) * wt
+        Jx[:, 4] = J[:, 5] * wt
+        res = dl * wt
+    else:
+        c = c0 + r0 * x[0:3]
+        L = _chol(x[3:9])
+        Li = np.linalg.inv(L)
+        p = ((o - c) / r0) @ Li.T
+        q = d @ Li.T
+        k = (p * q).sum(1) / (q * q).sum(1)
+        u = p - k[:, None] * q                        # closest point in unit-sphere coordinates
+        delta = np.sqrt((u * u).sum(1))
+        z = u @ Li                                    # S~^-1 w~ (normalised), w~ = closest point - centre
+        g = (wt / delta)[:, None]
+        Jx = np.empty((len(delta), 9))
+        Jx[:, 0:3] = -z * g                           # d delta / d c~ = -S~^-1 w~ / delta
+        i, j = _TRIL
+        Jx[:, 3:9] = -z[:, i] * u[:, j] * g           # d delta / d L_ij = -z_i u_j / delta
+        Jx[:, 3:6] *= np.diag(L)
+        res = (delta - 1.0) * wt
+    if vol_weight:
+        # "none": the tangent ellipsoids form a (near) one-parameter family; take its largest member (the
+        # ellipsoid inscribed in the cone intersection) by a weak push towards a larger volume
+        rv = vol_weight * np.exp(-np.sum(x[3:6]) / 3.0)
+        row = np.zeros((1, Jx.shape[1]))
+        row[0, 3:6] = -rv / 3.0
+        if prior == "vertical-axis":
+            raise ValueError("the volume push is for the general ellipsoid")
+        return np.r_[res, rv], np.vstack([Jx, row])
+    return res, Jx
+
+
+def _metric_weights(o, d, x, prior, c0, r0):
+    c, a, R = _unpack(x, prior, c0, r0)
+    _, _, _, sc = tangency_residuals(o, d, c, a, R, jacobian=True)
+    return sc / r0
+
+
+def _solve(o, d, prior, c0, r0, x0, vol_weight, tol=1e-7):
+    """scipy least_squares (MINPACK LM) with the analytic Jacobian (residuals and Jacobian evaluated
+    together, once per point); the per-ray metric weights are taken at x0."""
+    cache = {}
+    wt = _metric_weights(o, d, x0, prior, c0, r0)
+
+    def rj(x):
+        if "x" not in cache or not np.array_equal(cache["x"], x):
+            cache["x"] = x.copy()
+            cache["rj"] = _residuals_jacobian(o, d, x, prior, c0, r0, wt, vol_weight)
+        return cache["rj"]
+
+    return least_squares(lambda x: rj(x)[0], x0, jac=lambda x: rj(x)[1], method="lm", xtol=tol, ftol=tol,
+                         gtol=1e-10, max_nfev=100 * (len(x0) + 1))
+
+
+def ellipsoid_from_rays(origins, dirs, view_index, centre_guess_m, *, prior: str = "vertical-axis",
+                        pixel_m: float | None = None, edge_sigma_m: float | None = None,
+                        min_rays_per_view: int = 6, ambiguity: bool = True) -> EllipsoidFit:
+    """The ellipsoid tangent to silhouette rays in water (rig frame, m): `origins`, `dirs` (N,3, unit), the
+    view each ray came from `view_index` (N,), a centre guess (3,) (e.g. the triangulated silhouette centres).
+
+    prior "vertical-axis": a spheroid with its symmetry axis along rig +z (5 parameters: centre, equatorial and
+    polar semi-axis; an ellipsoid with one vertical axis and free yaw (7) is not determined by two views: its
+    horizontal section, an ellipse, shows only two widths). "none": a general ellipsoid (9: centre, 3
+    semi-axes, 3 rotation), the largest member of the near one-parameter family of tangent ellipsoids, started
+    from the spheroid. `pixel_m`: metres per pixel at the bubble (failure test and noise floor 0.1 px);
+    `edge_sigma_m`: edge noise for `ambiguity` (default: the spheroid's rms residual, at least 0.1 px).
+    `ambiguity=False` skips the ambiguity measure (NaN), for speed."""
+    if prior not in PRIORS:
+        raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
+    o = np.asarray(origins, float).reshape(-1, 3)
+    d = np.asarray(dirs, float).reshape(-1, 3)
+    vi = np.asarray(view_index).reshape(-1)
+    c0 = np.asarray(centre_guess_m, float).reshape(3)
+    ok = np.all(np.isfinite(o), 1) & np.all(np.isfinite(d), 1)
+    o, d, vi = o[ok], d[ok], vi[ok]
+    views, counts = np.unique(vi, return_counts=True)
+    good = views[counts >= min_rays_per_view]
+    nv = len(good)
+    if nv < 2 or not np.all(np.isfinite(c0)):
+        return EllipsoidFit.failed(prior, f"need >= {min_rays_per_view} valid rays in >= 2 views (got "
+                                          f"{dict(zip(views.tolist(), counts.tolist()))}) and a finite centre "
+                                          "guess", len(o), nv)
+    keep = np.isin(vi, good)
+    o, d = o[keep], d[keep]
+    n = len(o)
+    if n < 12:
+        return EllipsoidFit.failed(prior, f"too few rays ({n})", n, nv)
+    w = c0 - o
+    perp = w - (w * d).sum(1)[:, None] * d
+    r0 = float(np.median(np.linalg.norm(perp, axis=1)))   # size guess: the rays' distances from the guess
+    if not np.isfinite(r0) or r0 <= 0:
+        return EllipsoidFit.failed(prior, "the rays pass through the centre guess", n, nv)
+    sol = _solve(o, d, "vertical-axis", c0, r0, np.zeros(5), 0.0)
+    if sol.status <= 0 or not np.all(np.isfinite(sol.x)):
+        return EllipsoidFit.failed(prior, f"the spheroid fit did not converge ({sol.message})", n, nv)
+    c, a, R = _unpack(sol.x, "vertical-axis", c0, r0)
+    v_spheroid = ellipsoid_volume(*a)
+    res_s, _ = tangency_residuals(o, d, c, a, R)
+    rms_s = float(np.sqrt(np.mean(res_s ** 2)))
+    px = float(pixel_m) if pixel_m is not None and np.isfinite(pixel_m) else 0.0
+    size_s = float(np.cbrt(np.prod(a)))
+    sig = float(edge_sigma_m) if edge_sigma_m is not None else max(rms_s, 0.1 * px, 1e-4 * size_s)
+    amb, cond = _ambiguity(o, d, c, a, R, sig, rms_s) if ambiguity and np.isfinite(rms_s) else (np.nan, np.nan)
+    if prior == "none":
+        c0, r0 = c, float(np.cbrt(np.prod(a)))
+        sol = _solve(o, d, "none", c0, r0, np.r_[np.zeros(3), np.log(a / r0), np.zeros(3)], VOLUME_PUSH)
+        if sol.status <= 0 or not np.all(np.isfinite(sol.x)):
+            return EllipsoidFit.failed(prior, f"the ellipsoid fit did not converge ({sol.message})", n, nv)
+        c, a, R = _unpack(sol.x, "none", c0, r0)
+    if not (np.all(np.isfinite(a)) and np.all(a > 0) and np.all(np.isfinite(c))):
+        return EllipsoidFit.failed(prior, "non-finite ellipsoid", n, nv)
+    res, t = tangency_residuals(o, d, c, a, R)
+    rms = float(np.sqrt(np.mean(res ** 2)))
+    size = float(np.cbrt(np.prod(a)))
+    tol = max(0.1 * size, 1.0 * px)
+    if not np.isfinite(rms) or rms > tol or np.max(a) > 20 * np.min(a):
+        return EllipsoidFit.failed(prior, f"the rays do not bound a common ellipsoid (rms {rms:.3g} m for a "
+                                          f"size {size:.3g} m): a wrong match or a merged silhouette", n, nv)
+    if np.mean(t <= 0) > 0.1:
+        return EllipsoidFit.failed(prior, "the ellipsoid lies behind the ray origins", n, nv)
+    vol = ellipsoid_volume(*a)
+    return EllipsoidFit(c, a, R, vol, equivalent_diameter(vol), rms, n, True, amb, prior, "ok", sig, cond, nv,
+                        v_spheroid)
+
+
+_STEPS = np.r_[-np.geomspace(4.0, 0.01, 10), np.geomspace(0.01, 4.0, 10)]
+
+
+def _ambiguity(o, d, c, a, R, sigma_m, rms_m):
+    """The volume range of the near one-parameter family of tangent ellipsoids.
+
+    At (c, a, R) the general ellipsoid's problem (9 normalised parameters, no prior) is linearised; along its
+    weakest direction v, ellipsoids x + s v are evaluated exactly (vectorised over s); those whose rms tangency
+    residual stays within sqrt(rms^2 + sigma^2) are "as good" as the fit. Returns ((V_max - V_min) / (2 V) over
+    them, weakest / strongest stiffness). The family is long and straight at small baselines (large range) and
+    short and curved at 90 deg (the volume is stationary at its largest member)."""
+    r0 = float(np.cbrt(np.prod(a)))
+    L = np.linalg.cholesky(R @ np.diag((a / r0) ** 2) @ R.T)
+    x = np.r_[np.zeros(3), np.log(np.diag(L)), L[1, 0], L[2, 0], L[2, 1]]
+    wt = _metric_weights(o, d, x, "none", c, r0)
+    _, J = _residuals_jacobian(o, d, x, "none", c, r0, wt)
+    ev, V = np.linalg.eigh(J.T @ J)
+    v = V[:, 0]
+    X = x[None, :] + _STEPS[:, None] * v[None, :]                       # (S, 9)
+    Ls = np.zeros((len(X), 3, 3))
+    Ls[:, _TRIL[0], _TRIL[1]] = np.c_[np.exp(X[:, 3:6]), X[:, 6:9]]
+    Li = np.linalg.inv(Ls)
+    C = c[None, :] + r0 * X[:, 0:3]
+    p = np.einsum("sij,snj->sni", Li, (o[None, :, :] - C[:, None, :]) / r0)
+    q = np.einsum("sij,nj->sni", Li, d)
+    k = (p * q).sum(2) / (q * q).sum(2)
+    u = p - k[..., None] * q
+    res = (np.sqrt((u * u).sum(2)) - 1.0) * (wt * r0)[None, :]
+    rms_s = np.sqrt(np.mean(res ** 2, axis=1))
+    ok = rms_s <= np.sqrt(rms_m ** 2 + sigma_m ** 2)
+    logv = np.r_[0.0, X[ok, 3:6].sum(1) - x[3:6].sum()]
+    return 0.5 * float(np.exp(logv.max()) - np.exp(logv.min())), float(ev[0] / ev[-1])
+
+
+def ellipsoid_from_silhouettes(rig, views, centre_guess_m, *, prior: str = "vertical-axis", samples: int = 48,
+                               edge_offset_px: float = 0.5, edge_sigma_m: float | None = None,
+                               ambiguity: bool = True) -> EllipsoidFit:
+    """Ellipsoid of one bubble from its silhouettes in two (or more) views (rig frame, metres).
+
+    `views`: [(camera name, outer contour (K,2) px as cv2.findContours gives it) or
+    (camera name, contour, grey image, threshold) for a sub-pixel edge], `centre_guess_m` (3,): e.g. the
+    triangulated silhouette centres. Each contour is sampled at `samples` points evenly in arc length, moved
+    from the boundary pixels' centres onto the edge (`contour_samples`), back-projected through the full
+    refractive camera (`rig.backproject`: rays in water) and the ellipsoid tangent to every ray is fitted
+    (`ellipsoid_from_rays` documents `prior`). Returns an `EllipsoidFit` (NaN + success False on failure)."""
+    O, D, VI, scale = [], [], [], []
+    c0 = np.asarray(centre_guess_m, float).reshape(3)
+    for k, v in enumerate(views):
+        cam, contour = v[0], v[1]
+        img, thr = (v[2], v[3]) if len(v) >= 4 else (None, None)
+        E, _ = contour_samples(contour, samples, image=img, threshold=thr, edge_offset_px=edge_offset_px)
+        if len(E) == 0:
+            continue
+        o, d = rig.backproject(cam, E)
+        O.append(o)
+        D.append(d)
+        VI.append(np.full(len(o), k))
+        w = c0 - o
+        perp = np.linalg.norm(w - (w * d).sum(1)[:, None] * d, axis=1)
+        scale.append(np.nanmean(perp) / max(np.mean(np.linalg.norm(E - E.mean(0), axis=1)), 1e-9))
+    if len(O) < 2:
+        return EllipsoidFit.failed(prior, "need contours in >= 2 views", sum(len(x) for x in O), len(O))
+    return ellipsoid_from_rays(np.vstack(O), np.vstack(D), np.concatenate(VI), c0, prior=prior,
+                               pixel_m=float(np.nanmedian(scale)), edge_sigma_m=edge_sigma_m, ambiguity=ambiguity)
