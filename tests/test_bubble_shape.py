@@ -301,3 +301,16 @@ def test_noise_keeps_the_fit_close(rigs):
 def test_volume_helpers_kept():
     assert shape.ellipsoid_volume(1.0, 2.0, 3.0) == pytest.approx(8.0 * np.pi)
     assert shape.equivalent_diameter(np.pi / 6 * 0.004 ** 3) == pytest.approx(0.004)
+
+
+def test_batch_of_one_frame_equals_single_fits(rigs):
+    """Several bubbles of one frame: one back-projection per camera gives the same ellipsoids."""
+    rig = rigs[90]
+    sts = [_truth(0.003, [0.0, 0.0, 0.0], 1.2), _truth(0.005, [0.03, -0.02, 0.04], 1.4)]
+    items = [_views(rig, st) for st in sts]
+    batch = shape.ellipsoids_from_silhouettes(rig, items)
+    for (v, X), f, st in zip(items, batch, sts):
+        g = shape.ellipsoid_from_silhouettes(rig, v, X)
+        assert f.success and g.success
+        np.testing.assert_allclose(f.semi_axes_m, g.semi_axes_m, rtol=1e-9)
+        assert abs(_vol_err(f, st)) < 0.02

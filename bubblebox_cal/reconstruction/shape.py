@@ -96,7 +96,7 @@ def contour_samples(contour_px, samples: int = 48, *, image=None, threshold=None
         if threshold is None:
             raise ValueError("contour_samples: a sub-pixel edge from `image` needs the `threshold` that made "
                              "the contour")
-        E = _subpixel_edge(np.asarray(image, float), float(threshold), X, N, E)
+        E = _subpixel_edge(np.asarray(image), float(threshold), X, N, E)
     return E, N
 
 
@@ -109,8 +109,9 @@ def _subpixel_edge(img, thr, X, N, fallback):
     y = np.clip(Q[..., 1], 0, H - 1.001)
     x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
     fx, fy = x - x0, y - y0
-    v = (img[y0, x0] * (1 - fx) * (1 - fy) + img[y0, x0 + 1] * fx * (1 - fy)
-         + img[y0 + 1, x0] * (1 - fx) * fy + img[y0 + 1, x0 + 1] * fx * fy)
+    g = lambda yy, xx: img[yy, xx].astype(float)  # noqa: E731  (only the profile pixels are converted)
+    v = (g(y0, x0) * (1 - fx) * (1 - fy) + g(y0, x0 + 1) * fx * (1 - fy)
+         + g(y0 + 1, x0) * (1 - fx) * fy + g(y0 + 1, x0 + 1) * fx * fy)
     dark = v < thr
     # last dark sample counted from inside = first dark sample counted from outside
     rev = dark[:, ::-1]
@@ -412,22 +413,55 @@ def ellipsoid_from_silhouettes(rig, views, centre_guess_m, *, prior: str = "vert
     from the boundary pixels' centres onto the edge (`contour_samples`), back-projected through the full
     refractive camera (`rig.backproject`: rays in water) and the ellipsoid tangent to every ray is fitted
     (`ellipsoid_from_rays` documents `prior`). Returns an `EllipsoidFit` (NaN + success False on failure)."""
-    O, D, VI, scale = [], [], [], []
-    c0 = np.asarray(centre_guess_m, float).reshape(3)
-    for k, v in enumerate(views):
-        cam, contour = v[0], v[1]
-        img, thr = (v[2], v[3]) if len(v) >= 4 else (None, None)
-        E, _ = contour_samples(contour, samples, image=img, threshold=thr, edge_offset_px=edge_offset_px)
-        if len(E) == 0:
+    if prior not in PRIORS:
+        raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
+    return ellipsoids_from_silhouettes(rig, [(views, centre_guess_m)], prior=prior, samples=samples,
+                                       edge_offset_px=edge_offset_px, edge_sigma_m=edge_sigma_m,
+                                       ambiguity=ambiguity)[0]
+
+
+def ellipsoids_from_silhouettes(rig, bubbles, *, prior: str = "vertical-axis", samples: int = 48,
+                                edge_offset_px: float = 0.5, edge_sigma_m: float | None = None,
+                                ambiguity: bool = True) -> list[EllipsoidFit]:
+    """`ellipsoid_from_silhouettes` for the bubbles of one frame: `bubbles` = [(views, centre_guess_m)], with
+    ONE `rig.backproject` call per camera for all of them (back-projection cost is mostly per call)."""
+    if prior not in PRIORS:
+        raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
+    per = []                                  # per bubble: [(cam, samples (n,2))]
+    by_cam: dict[str, list] = {}
+    for views, _ in bubbles:
+        items = []
+        for v in views:
+            img, thr = (v[2], v[3]) if len(v) >= 4 else (None, None)
+            E, _ = contour_samples(v[1], samples, image=img, threshold=thr, edge_offset_px=edge_offset_px)
+            items.append((v[0], E))
+            by_cam.setdefault(v[0], []).append(E)
+        per.append(items)
+    rays = {}
+    for cam, Es in by_cam.items():
+        o, d = rig.backproject(cam, np.vstack(Es)) if Es else (np.empty((0, 3)), np.empty((0, 3)))
+        rays[cam] = [o, d, 0]
+    out = []
+    for items, (_, c0) in zip(per, bubbles):
+        c0 = np.asarray(c0, float).reshape(3)
+        O, D, VI, scale = [], [], [], []
+        for k, (cam, E) in enumerate(items):
+            o_all, d_all, i0 = rays[cam]
+            o, d = o_all[i0:i0 + len(E)], d_all[i0:i0 + len(E)]
+            rays[cam][2] = i0 + len(E)
+            if len(E) == 0:
+                continue
+            O.append(o)
+            D.append(d)
+            VI.append(np.full(len(o), k))
+            w = c0 - o
+            perp = np.linalg.norm(w - (w * d).sum(1)[:, None] * d, axis=1)
+            if np.any(np.isfinite(perp)):
+                scale.append(np.nanmean(perp) / max(np.mean(np.linalg.norm(E - E.mean(0), axis=1)), 1e-9))
+        if len(O) < 2:
+            out.append(EllipsoidFit.failed(prior, "need contours in >= 2 views", sum(len(x) for x in O), len(O)))
             continue
-        o, d = rig.backproject(cam, E)
-        O.append(o)
-        D.append(d)
-        VI.append(np.full(len(o), k))
-        w = c0 - o
-        perp = np.linalg.norm(w - (w * d).sum(1)[:, None] * d, axis=1)
-        scale.append(np.nanmean(perp) / max(np.mean(np.linalg.norm(E - E.mean(0), axis=1)), 1e-9))
-    if len(O) < 2:
-        return EllipsoidFit.failed(prior, "need contours in >= 2 views", sum(len(x) for x in O), len(O))
-    return ellipsoid_from_rays(np.vstack(O), np.vstack(D), np.concatenate(VI), c0, prior=prior,
-                               pixel_m=float(np.nanmedian(scale)), edge_sigma_m=edge_sigma_m, ambiguity=ambiguity)
+        out.append(ellipsoid_from_rays(np.vstack(O), np.vstack(D), np.concatenate(VI), c0, prior=prior,
+                                       pixel_m=float(np.median(scale)) if scale else None,
+                                       edge_sigma_m=edge_sigma_m, ambiguity=ambiguity))
+    return out
