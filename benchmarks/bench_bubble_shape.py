@@ -78,17 +78,21 @@ def main():
             rig, [(x[1], x[3]) for x in data], ambiguity=False) if i == 0 else None,
     }
     t = {k: [] for k in jobs}
+    cpu = {k: [] for k in jobs}
     for _ in range(a.repeat):
         for k, fn in jobs.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for i in range(len(data)):
                 fn(i)
             t[k].append((time.perf_counter() - t0) / len(data))
+            cpu[k].append((time.process_time() - c0) / len(data))
     ref = np.median(t[next(iter(jobs))])
-    print(f"{a.bubbles} bubbles (2-6 mm), {a.repeat} interleaved repeats, median per bubble:")
+    print(f"{a.bubbles} bubbles (2-6 mm), {a.repeat} interleaved repeats, median per bubble "
+          "(wall ms, CPU ms of this process, wall ratio):")
     for k, v in t.items():
         m = float(np.median(v))
-        print(f"  {k:70s} {m * 1e3:7.3f} ms  ({m / ref:.2f} x silhouette_axes)")
+        print(f"  {k:68s} {m * 1e3:7.3f} ms  cpu {np.median(cpu[k]) * 1e3:7.3f} ms  "
+              f"({m / ref:.2f} x silhouette_axes)")
     errs = [shape.ellipsoid_from_silhouettes(rig, v, X).volume_m3 / st["volume_m3"] - 1 for st, v, _, X in data]
     mom = []
     for st, v, pix, X in data:

@@ -239,13 +239,20 @@ def _residuals_jacobian(o, d, x, prior, c0, r0, wt, vol_weight=0.0):
     parameters x. "vertical-axis": centre offset / r0 (3), log(a_h / r0), log(a_v / r0). "none": centre
     offset / r0 (3), L (6: log L00, log L11, log L22, L10, L20, L21) with S = r0^2 L L^T."""
     if prior == "vertical-axis":
-        c, a, R = _unpack(x, prior, c0, r0)
-        dl, _, J, _ = tangency_residuals(o, d, c, a, R, metric=False, jacobian=True)
-        Jx = np.empty((len(dl), 5))
-        Jx[:, 0:3] = J[:, 0:3] * (r0 * wt)[:, None]
-        Jx[:, 3] = (J[:, 3] + J[:, 4]) * wt
-        Jx[:, 4] = J[:, 5] * wt
-        res = dl * wt
+        # tangency_residuals with R = I, written out (the hot path of the pipeline's prior)
+        v = (o - (c0 + r0 * x[0:3])) / r0
+        Dg = np.exp(-2.0 * np.array([x[3], x[3], x[4]]))
+        dD = d * Dg
+        k = (dD * v).sum(1) / (dD * d).sum(1)
+        w = v - k[:, None] * d
+        Dw = w * Dg
+        delta = np.sqrt((Dw * w).sum(1))
+        g = wt / delta
+        Jx = np.empty((len(delta), 5))
+        Jx[:, 0:3] = -Dw * g[:, None]
+        Jx[:, 3] = -(Dw[:, 0] * w[:, 0] + Dw[:, 1] * w[:, 1]) * g
+        Jx[:, 4] = -Dw[:, 2] * w[:, 2] * g
+        res = (delta - 1.0) * wt
     else:
         c = c0 + r0 * x[0:3]
         L = _chol(x[3:9])
@@ -276,6 +283,8 @@ def _residuals_jacobian(o, d, x, prior, c0, r0, wt, vol_weight=0.0):
 
 
 def _metric_weights(o, d, x, prior, c0, r0):
+    if prior == "vertical-axis" and not np.any(x[3:5]):
+        return np.ones(len(o))            # a sphere of radius r0: the metric scale is r0 on every ray
     c, a, R = _unpack(x, prior, c0, r0)
     _, _, _, sc = tangency_residuals(o, d, c, a, R, jacobian=True)
     return sc / r0
