@@ -1,7 +1,7 @@
 """Accuracy table of the cone-intersection ellipsoid (docs/bubble-shape.md): simulator bubbles (1-10 mm,
 spheres / oblate vertical spheroids / 20 deg tilted spheroids, three corridor positions) seen by the
-bubblebox-flatport cameras at 90 deg and by a 20 deg pair (cam1 = cam0 turned 20 deg about the vertical axis),
-sub-pixel edges, both priors. Prints a markdown table.
+bubblebox-flatport-3cam cameras: cam0/cam1 at 90 deg and cam0/cam2 at 20 deg (the same bubbles), sub-pixel
+edges, both priors. Prints a markdown table.
 
     .venv/bin/python benchmarks/bubble_shape_accuracy.py
 """
@@ -9,30 +9,29 @@ import cv2
 import numpy as np
 
 from bubblebox_cal.reconstruction import shape, simulator
-from bubblebox_cal.rig import Rig
 from bubblebox_cal.triangulation import triangulate_pixels
 from bubblebox_cal.virtual_tank.rig_file import load_rig
 
 
+PAIRS = {90: ("cam0", "cam1"), 20: ("cam0", "cam2")}
+
+
 def rigs():
-    r90 = load_rig("bubblebox-flatport").rig("water")
-    t = np.radians(-20.0)
-    T = np.eye(4)
-    T[:2, :2] = [[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]]
-    cam, T0 = r90.cameras["cam0"], r90.rig_from_camera["cam0"]
-    return {90: r90, 20: Rig({"cam0": cam, "cam1": cam}, {"cam0": T0, "cam1": T @ T0})}
+    rig = load_rig("bubblebox-flatport-3cam").rig("water")
+    return {deg: (rig, cams) for deg, cams in PAIRS.items()}
 
 
-def views(rig, st):
+def views(pair, st):
+    rig, cams = pair
     out, cen = [], []
-    for cam in ("cam0", "cam1"):
+    for cam in cams:
         img = simulator.render(rig, cam, [st])
         thr = 0.5 * (float(np.median(img[::4, ::4])) + 26.0)
         cs, _ = cv2.findContours((img < thr).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         c = max(cs, key=cv2.contourArea).reshape(-1, 2)
         out.append((cam, c, img, thr))
         cen.append(c.mean(0))
-    X, _, _ = triangulate_pixels(rig, "cam0", cen[0][None], "cam1", cen[1][None])
+    X, _, _ = triangulate_pixels(rig, cams[0], cen[0][None], cams[1], cen[1][None])
     return out, X[0]
 
 
@@ -53,7 +52,7 @@ def main():
                         st = simulator.bubble_state(b, 0.0)
                         v, X = views(R[deg], st)
                         for p in shape.PRIORS:
-                            f = shape.ellipsoid_from_silhouettes(R[deg], v, X, prior=p)
+                            f = shape.ellipsoid_from_silhouettes(R[deg][0], v, X, prior=p)
                             ax = np.degrees(np.arccos(min(1, abs(st["rig_from_bubble"][:, 2]
                                                                  @ f.rig_from_ellipsoid[:, 2])))) \
                                 if f.success else np.nan

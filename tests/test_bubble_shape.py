@@ -1,32 +1,31 @@
 """Ellipsoid from the two viewing cones (bubblebox_cal.reconstruction.shape) against independent truth:
 analytic tangent rays (air geometry), and single bubbles rendered by the bubble simulator through the real
-refractive cameras of the bubblebox-flatport rig (cam0/cam1 at 90 deg) and of a 20 deg rig (cam1 = cam0
-turned 20 deg about the corridor's vertical axis), with the simulator's ground truth (`bubble_state`)."""
+refractive cameras of the bubblebox-flatport-3cam rig (cam0/cam1 at 90 deg, cam0/cam2 at 20 deg: the same
+bubbles seen by a wide and a small baseline), with the simulator's ground truth (`bubble_state`)."""
 import cv2
 import numpy as np
 import pytest
 
 from bubblebox_cal.reconstruction import shape, simulator
-from bubblebox_cal.rig import Rig
 from bubblebox_cal.triangulation import triangulate_pixels
 from bubblebox_cal.virtual_tank.rig_file import load_rig
 
 RIM_LEVEL = 26.0  # the simulator's rim (0.10 of full scale): the threshold is halfway to the back-light
 
 
-def _rz(deg):
-    t = np.radians(deg)
-    T = np.eye(4)
-    T[:2, :2] = [[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]]
-    return T
+PAIRS = {90: ("cam0", "cam1"), 20: ("cam0", "cam2")}
+
+
+class _Pair:
+    """One camera pair of the 3-camera rig."""
+    def __init__(self, rig, deg):
+        self.rig, self.cams = rig, PAIRS[deg]
 
 
 @pytest.fixture(scope="module")
 def rigs():
-    r90 = load_rig("bubblebox-flatport").rig("water")
-    cam, T0 = r90.cameras["cam0"], r90.rig_from_camera["cam0"]
-    r20 = Rig({"cam0": cam, "cam1": cam}, {"cam0": T0, "cam1": _rz(-20.0) @ T0})
-    return {90: r90, 20: r20}
+    rig = load_rig("bubblebox-flatport-3cam").rig("water")
+    return {deg: _Pair(rig, deg) for deg in PAIRS}
 
 
 def _truth(d_m, centre, aspect=1.0, tilt_deg=0.0, heading=0.0):
@@ -36,12 +35,13 @@ def _truth(d_m, centre, aspect=1.0, tilt_deg=0.0, heading=0.0):
     return simulator.bubble_state(b, 0.0)
 
 
-def _views(rig, st, subpixel=True, noise=0.0, seed=0):
+def _views(pair, st, subpixel=True, noise=0.0, seed=0):
     """Render both views, detect the outer contour like the pipeline's detection (threshold halfway between
     the back-light median and the rim level, RETR_EXTERNAL), triangulate the contour centroids."""
     out, cen = [], []
     rng = np.random.default_rng(seed)
-    for cam in ("cam0", "cam1"):
+    rig = pair.rig
+    for cam in pair.cams:
         img = simulator.render(rig, cam, [st], noise=noise, rng=rng)
         bg = float(np.median(img[::4, ::4]))
         thr = 0.5 * (bg + RIM_LEVEL)
@@ -49,7 +49,7 @@ def _views(rig, st, subpixel=True, noise=0.0, seed=0):
         c = max(cs, key=cv2.contourArea).reshape(-1, 2)
         out.append((cam, c, img, thr) if subpixel else (cam, c))
         cen.append(c.mean(0))
-    X, _, ok = triangulate_pixels(rig, "cam0", cen[0][None], "cam1", cen[1][None])
+    X, _, ok = triangulate_pixels(rig, pair.cams[0], cen[0][None], pair.cams[1], cen[1][None])
     assert ok[0]
     return out, X[0]
 
@@ -172,9 +172,9 @@ def test_pixel_centre_contour_offset_is_handled(rigs):
     st = _truth(0.004, [0.0, 0.0, 0.0])
     v_sub, X = _views(rigs[90], st)
     v_px = [x[:2] for x in v_sub]
-    raw = _vol_err(shape.ellipsoid_from_silhouettes(rigs[90], v_px, X, edge_offset_px=0.0), st)
-    half = _vol_err(shape.ellipsoid_from_silhouettes(rigs[90], v_px, X), st)
-    sub = _vol_err(shape.ellipsoid_from_silhouettes(rigs[90], v_sub, X), st)
+    raw = _vol_err(shape.ellipsoid_from_silhouettes(rigs[90].rig, v_px, X, edge_offset_px=0.0), st)
+    half = _vol_err(shape.ellipsoid_from_silhouettes(rigs[90].rig, v_px, X), st)
+    sub = _vol_err(shape.ellipsoid_from_silhouettes(rigs[90].rig, v_sub, X), st)
     assert raw < -0.08
     assert abs(half) < 0.035
     assert abs(sub) < 0.01
@@ -185,33 +185,35 @@ CASES = [(d, pos, asp) for d in (0.002, 0.004, 0.007, 0.010)
          for pos in ((0.0, 0.0, 0.0), (0.03, -0.04, 0.05), (-0.04, 0.05, -0.06)) for asp in (1.0, 1.5)]
 
 
-@pytest.mark.parametrize("prior", ["vertical-axis", "none"])
-def test_wide_baseline_untilted_volume_axes_centre(rigs, prior):
-    """90 deg, spheres and oblate vertical spheroids 2-10 mm, three corridor positions, sub-pixel edges."""
-    errs, ax_errs, c_errs = [], [], []
+def test_wide_baseline_untilted_volume_axes_centre(rigs):
+    """90 deg, spheres and oblate vertical spheroids 2-10 mm, three corridor positions, sub-pixel edges, both
+    priors on the same renders. Prior: volume within 2 % from 4 mm up (3.5 % at 2 mm), axes within 2.5 %;
+    general ellipsoid: 4.5 % (5 % at 2 mm; off-centre the rays are not quite 90 deg apart)."""
+    errs = {p: [] for p in shape.PRIORS}
+    ax_errs = []
     for d, pos, asp in CASES:
         st = _truth(d, pos, asp)
         v, X = _views(rigs[90], st)
-        f = shape.ellipsoid_from_silhouettes(rigs[90], v, X, prior=prior)
-        assert f.success, f.message
-        errs.append(_vol_err(f, st))
-        if prior == "vertical-axis":
-            ax_errs.append(np.max(np.abs(f.semi_axes_m / st["semi_axes_m"] - 1)))
-        c_errs.append(np.linalg.norm(f.centre_m - st["centre_m"]))
-        big = d >= 0.004
-        tol = (0.02 if prior == "vertical-axis" else 0.045) if big else (0.035 if prior == "vertical-axis" else 0.05)
-        assert abs(errs[-1]) < tol, (d, pos, asp, errs[-1])
-        assert c_errs[-1] < 0.03 * d + 1e-5
-    if prior == "vertical-axis":
-        assert max(ax_errs) < 0.025
-        assert np.median(np.abs(errs)) < 0.006
+        for prior in shape.PRIORS:
+            f = shape.ellipsoid_from_silhouettes(rigs[90].rig, v, X, prior=prior)
+            assert f.success, f.message
+            e = _vol_err(f, st)
+            errs[prior].append(e)
+            if prior == "vertical-axis":
+                ax_errs.append(np.max(np.abs(f.semi_axes_m / st["semi_axes_m"] - 1)))
+            big = d >= 0.004
+            tol = (0.02 if big else 0.035) if prior == "vertical-axis" else (0.045 if big else 0.05)
+            assert abs(e) < tol, (prior, d, pos, asp, e)
+            assert np.linalg.norm(f.centre_m - st["centre_m"]) < 0.03 * d + 1e-5
+    assert max(ax_errs) < 0.025
+    assert np.median(np.abs(errs["vertical-axis"])) < 0.006
 
 
 def test_one_millimetre_bubbles_are_fitted_and_flagged_biased(rigs):
     """1 mm (~6 px): fitted, but the rim-dominated silhouette is small; volume within -25 %..+5 %."""
     st = _truth(0.001, [0.0, 0.0, 0.0])
     v, X = _views(rigs[90], st)
-    f = shape.ellipsoid_from_silhouettes(rigs[90], v, X)
+    f = shape.ellipsoid_from_silhouettes(rigs[90].rig, v, X)
     assert f.success and -0.25 < _vol_err(f, st) < 0.05
 
 
@@ -222,8 +224,8 @@ def test_general_fit_recovers_tilt_at_90_where_the_prior_cannot(rigs):
     for d in (0.004, 0.008):
         st = _truth(d, [0.0, 0.0, 0.0], 1.5, 20.0, heading=0.0)
         v, X = _views(rigs[90], st)
-        fn = shape.ellipsoid_from_silhouettes(rigs[90], v, X, prior="none")
-        fp = shape.ellipsoid_from_silhouettes(rigs[90], v, X, prior="vertical-axis")
+        fn = shape.ellipsoid_from_silhouettes(rigs[90].rig, v, X, prior="none")
+        fp = shape.ellipsoid_from_silhouettes(rigs[90].rig, v, X, prior="vertical-axis")
         assert fn.success and fp.success
         assert _axis_err_deg(fn, st) < 2.0
         assert abs(_axis_err_deg(fp, st) - 20.0) < 0.5
@@ -243,8 +245,8 @@ def test_ambiguity_grows_toward_the_small_baseline(rigs):
         st = _truth(d, pos, 1.4)
         for deg in (90, 20):
             v, X = _views(rigs[deg], st)
-            fp = shape.ellipsoid_from_silhouettes(rigs[deg], v, X)
-            fn = shape.ellipsoid_from_silhouettes(rigs[deg], v, X, prior="none")
+            fp = shape.ellipsoid_from_silhouettes(rigs[deg].rig, v, X)
+            fn = shape.ellipsoid_from_silhouettes(rigs[deg].rig, v, X, prior="none")
             assert fp.success and fn.success
             assert fn.ambiguity == pytest.approx(fp.ambiguity)   # a property of the data, not of the prior
             amb[deg].append(fp.ambiguity)
@@ -263,11 +265,11 @@ def test_ambiguity_grows_toward_the_small_baseline(rigs):
 # ------------------------------------------------------------------------------------------------ failures
 
 def test_failures_are_nan_and_flagged(rigs):
-    rig = rigs[90]
+    rig = rigs[90].rig
     st = _truth(0.004, [0.0, 0.0, 0.0])
     other = _truth(0.004, [0.03, 0.04, 0.06])                 # a different bubble
-    v, X = _views(rig, st)
-    vo, _ = _views(rig, other)
+    v, X = _views(rigs[90], st)
+    vo, _ = _views(rigs[90], other)
 
     def check(f):
         assert not f.success and f.message
@@ -292,7 +294,7 @@ def test_noise_keeps_the_fit_close(rigs):
     errs = []
     for seed in range(3):
         v, X = _views(rigs[90], st, noise=2.0, seed=seed)
-        f = shape.ellipsoid_from_silhouettes(rigs[90], v, X)
+        f = shape.ellipsoid_from_silhouettes(rigs[90].rig, v, X)
         assert f.success
         errs.append(_vol_err(f, st))
     assert np.max(np.abs(errs)) < 0.02
@@ -305,9 +307,9 @@ def test_volume_helpers_kept():
 
 def test_batch_of_one_frame_equals_single_fits(rigs):
     """Several bubbles of one frame: one back-projection per camera gives the same ellipsoids."""
-    rig = rigs[90]
+    rig = rigs[90].rig
     sts = [_truth(0.003, [0.0, 0.0, 0.0], 1.2), _truth(0.005, [0.03, -0.02, 0.04], 1.4)]
-    items = [_views(rig, st) for st in sts]
+    items = [_views(rigs[90], st) for st in sts]
     batch = shape.ellipsoids_from_silhouettes(rig, items)
     for (v, X), f, st in zip(items, batch, sts):
         g = shape.ellipsoid_from_silhouettes(rig, v, X)
