@@ -316,3 +316,21 @@ def test_batch_of_one_frame_equals_single_fits(rigs):
         assert f.success and g.success
         np.testing.assert_allclose(f.semi_axes_m, g.semi_axes_m, rtol=1e-9)
         assert abs(_vol_err(f, st)) < 0.02
+
+
+def test_a_third_view_removes_the_family(rigs):
+    """Off-centre the two 90 deg rays are not 90 deg apart and the largest tangent ellipsoid misses a 20 deg
+    tilt by several degrees; with the third (20 deg) camera the general ellipsoid is determined: axis within
+    1.5 deg, volume within 1.5 %."""
+    rig = rigs[90].rig
+    b = simulator.BubbleSpec(0, 0, 0.005, np.array([0.03, -0.04, 0.05]), 0.2, 0.0, 4.0, 0.0, 0.8, 1.5,
+                             np.radians(20.0))
+    st = simulator.bubble_state(b, 0.0)
+    v01, X = _views(rigs[90], st)
+    v02, _ = _views(rigs[20], st)
+    two = shape.ellipsoid_from_silhouettes(rig, v01, X, prior="none")
+    three = shape.ellipsoid_from_silhouettes(rig, v01 + [v02[1]], X, prior="none")
+    assert two.success and three.success and three.n_views == 3
+    assert _axis_err_deg(two, st) > 5.0
+    assert _axis_err_deg(three, st) < 1.5
+    assert abs(_vol_err(three, st)) < 0.015

@@ -153,7 +153,7 @@ def tangency_residuals(origins, dirs, centre, semi_axes, rig_from_ellipsoid, *, 
     res = (delta - 1.0) * scale
     if not jacobian:
         return res, -k
-    inv = (1.0 / delta)[:, None]
+    inv = (1.0 / np.maximum(delta, 1e-12))[:, None]
     J = np.empty((len(res), 9))
     J[:, 0:3] = -(Dw @ R.T) * inv
     J[:, 3:6] = -(Dw * wb) * inv
@@ -246,7 +246,7 @@ def _residuals_jacobian(o, d, x, prior, c0, r0, wt, vol_weight=0.0):
         k = (dD * v).sum(1) / (dD * d).sum(1)
         w = v - k[:, None] * d
         Dw = w * Dg
-        delta = np.sqrt((Dw * w).sum(1))
+        delta = np.maximum(np.sqrt((Dw * w).sum(1)), 1e-12)
         g = wt / delta
         Jx = np.empty((len(delta), 5))
         Jx[:, 0:3] = -Dw * g[:, None]
@@ -261,7 +261,7 @@ def _residuals_jacobian(o, d, x, prior, c0, r0, wt, vol_weight=0.0):
         q = d @ Li.T
         k = (p * q).sum(1) / (q * q).sum(1)
         u = p - k[:, None] * q                        # closest point in unit-sphere coordinates
-        delta = np.sqrt((u * u).sum(1))
+        delta = np.maximum(np.sqrt((u * u).sum(1)), 1e-12)
         z = u @ Li                                    # S~^-1 w~ (normalised), w~ = closest point - centre
         g = (wt / delta)[:, None]
         Jx = np.empty((len(delta), 9))
