@@ -377,7 +377,7 @@ def ellipsoid_from_rays(origins, dirs, view_index, centre_guess_m, *, prior: str
                         v_spheroid)
 
 
-_STEPS = np.r_[-np.geomspace(4.0, 0.01, 10), np.geomspace(0.01, 4.0, 10)]
+_STEPS = np.r_[-np.geomspace(4.0, 0.01, 8), np.geomspace(0.01, 4.0, 8)]
 
 
 def _ambiguity(o, d, c, a, R, sigma_m, rms_m):
@@ -400,8 +400,9 @@ def _ambiguity(o, d, c, a, R, sigma_m, rms_m):
     Ls[:, _TRIL[0], _TRIL[1]] = np.c_[np.exp(X[:, 3:6]), X[:, 6:9]]
     Li = np.linalg.inv(Ls)
     C = c[None, :] + r0 * X[:, 0:3]
-    p = np.einsum("sij,snj->sni", Li, (o[None, :, :] - C[:, None, :]) / r0)
-    q = np.einsum("sij,nj->sni", Li, d)
+    LiT = Li.transpose(0, 2, 1)
+    p = np.matmul((o[None, :, :] - C[:, None, :]) / r0, LiT)
+    q = np.matmul(d[None, :, :], LiT)
     k = (p * q).sum(2) / (q * q).sum(2)
     u = p - k[..., None] * q
     res = (np.sqrt((u * u).sum(2)) - 1.0) * (wt * r0)[None, :]
