@@ -334,3 +334,25 @@ def test_a_third_view_removes_the_family(rigs):
     assert _axis_err_deg(two, st) > 5.0
     assert _axis_err_deg(three, st) < 1.5
     assert abs(_vol_err(three, st)) < 0.015
+
+
+def test_a_silhouette_of_two_merged_bubbles_is_refused(rigs):
+    """Two 4 mm bubbles one behind the other for cam0 (one merged blob) and side by side for cam1: pairing the
+    merged blob with either cam1 silhouette is refused by both priors (NaN + flag), not measured as one
+    bubble of ~1.5-2x the volume."""
+    rig = rigs[90].rig
+    A = _truth(0.004, [0.0, 0.0, 0.0], 1.3)
+    b = simulator.BubbleSpec(1, 0, 0.004, np.array([0.01, 0.003, 0.0]), 0.2, 0.0, 4.0, 0.0, 0.0, 1.3, 0.0)
+    B = simulator.bubble_state(b, 0.0)
+    cont = {}
+    for cam in ("cam0", "cam1"):
+        img = simulator.render(rig, cam, [A, B])
+        thr = 0.5 * (float(np.median(img[::4, ::4])) + RIM_LEVEL)
+        cs, _ = cv2.findContours((img < thr).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        cont[cam] = [(cam, c.reshape(-1, 2), img, thr) for c in cs]
+    assert len(cont["cam0"]) == 1 and len(cont["cam1"]) == 2
+    for v1 in cont["cam1"]:
+        X, _, _ = triangulate_pixels(rig, "cam0", cont["cam0"][0][1].mean(0)[None], "cam1", v1[1].mean(0)[None])
+        for prior in shape.PRIORS:
+            f = shape.ellipsoid_from_silhouettes(rig, [cont["cam0"][0], v1], X[0], prior=prior)
+            assert not f.success and np.isnan(f.volume_m3), (prior, f.volume_m3 / A["volume_m3"])

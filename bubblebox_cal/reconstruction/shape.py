@@ -355,6 +355,7 @@ def ellipsoid_from_rays(origins, dirs, view_index, centre_guess_m, *, prior: str
     size_s = float(np.cbrt(np.prod(a)))
     sig = float(edge_sigma_m) if edge_sigma_m is not None else max(rms_s, 0.1 * px, 1e-4 * size_s)
     amb, cond = _ambiguity(o, d, c, a, R, sig, rms_s) if ambiguity and np.isfinite(rms_s) else (np.nan, np.nan)
+    spheroid_fits = rms_s <= max(0.1 * size_s, 1.0 * px)
     if prior == "none":
         c0, r0 = c, float(np.cbrt(np.prod(a)))
         sol = _solve(o, d, "none", c0, r0, np.r_[np.zeros(3), np.log(a / r0), np.zeros(3)], VOLUME_PUSH)
@@ -368,8 +369,16 @@ def ellipsoid_from_rays(origins, dirs, view_index, centre_guess_m, *, prior: str
     size = float(np.cbrt(np.prod(a)))
     tol = max(0.1 * size, 1.0 * px)
     if not np.isfinite(rms) or rms > tol or np.max(a) > 20 * np.min(a):
+        hint = "" if prior == "none" else ", or a shape the vertical spheroid cannot represent (prior 'none')"
         return EllipsoidFit.failed(prior, f"the rays do not bound a common ellipsoid (rms {rms:.3g} m for a "
-                                          f"size {size:.3g} m): a wrong match or a merged silhouette", n, nv)
+                                          f"size {size:.3g} m): a wrong match or a merged silhouette{hint}",
+                                   n, nv)
+    if prior == "none" and not spheroid_fits and px > 0 and rms > 0.25 * px:
+        # silhouettes the spheroid cannot explain must be matched to sub-pixel by the general ellipsoid to be
+        # believed (two bubbles merged in one view give ~0.4-1.3 px here, good fits ~0.1 px)
+        return EllipsoidFit.failed(prior, f"neither the vertical spheroid nor the general ellipsoid fits the "
+                                          f"rays (rms {rms / px:.2f} px): a merged silhouette or a wrong match",
+                                   n, nv)
     if np.mean(t <= 0) > 0.1:
         return EllipsoidFit.failed(prior, "the ellipsoid lies behind the ray origins", n, nv)
     vol = ellipsoid_volume(*a)
