@@ -64,12 +64,13 @@ def contour_samples(contour_px, samples: int = 48, *, image=None, threshold=None
     """A closed outer contour (K,2) (cv2.findContours pixel centres, x right / y down) -> (`samples` edge
     points (n,2) evenly spaced in arc length, their outward unit normals (n,2)).
 
-    The contour pixels of a thresholded mask are the centres of its boundary pixels: they lie inside the
-    silhouette's edge by 0.5 max(|n_x|, |n_y|) px on average (a boundary pixel's centre is uniformly within one
-    pixel step along the normal of the edge). The edge is recovered by
+    The contour pixels of a thresholded mask are the centres of its boundary pixels, about half a pixel inside
+    the silhouette's edge. The edge is recovered by
     - `image` (grey, the one that was thresholded) and `threshold` given: the threshold crossing of the grey
       profile along the outward normal (bilinear, sub-pixel); points whose profile has no crossing fall back to
-    - `edge_offset_px`: "pixel-centre" (the offset above), a number (a fixed offset along the normal, px) or 0.
+    - `edge_offset_px`: a fixed offset along the normal (px; 0.5 measured best on the simulator, see
+      docs/bubble-shape.md), or "pixel-centre": 0.5 max(|n_x|, |n_y|) (a boundary pixel's centre lies uniformly
+      within one pixel step of the edge along its normal; measured worse than 0.5).
     """
     P = np.asarray(contour_px, float).reshape(-1, 2)
     seg = np.linalg.norm(np.diff(np.vstack([P, P[:1]]), axis=0), axis=1)
@@ -177,9 +178,9 @@ class EllipsoidFit:
     the rays as well as the vertical spheroid does (rms within sqrt(rms^2 + edge_sigma_m^2)), along the weakest
     direction of the 9-parameter problem at the spheroid (for both priors: a property of the silhouettes and
     the geometry): large where the two silhouettes leave a near one-parameter family of tangent ellipsoids
-    (small baselines), small at 90 deg. `cond`: weakest / strongest stiffness of that problem. `volume_spheroid_m3`: the
-    vertical-spheroid volume (= `volume_m3` with that prior; with prior "none" the ratio of the two shows how
-    much the choice inside the family matters)."""
+    (small baselines), small at 90 deg. `cond`: weakest / strongest stiffness of that problem.
+    `volume_spheroid_m3`: the vertical-spheroid volume (= `volume_m3` with that prior; with prior "none" the
+    ratio of the two shows how much the choice inside the family matters)."""
     centre_m: np.ndarray
     semi_axes_m: np.ndarray
     rig_from_ellipsoid: np.ndarray
