@@ -112,6 +112,38 @@ def test_metric_residual_is_exact_for_a_sphere():
     np.testing.assert_allclose(res, D - r, atol=1e-15)
 
 
+def _silhouette_rays(view_dir, r, n=64):
+    """Orthographic silhouette rays of a sphere of radius r at the origin seen along unit `view_dir`."""
+    d = np.asarray(view_dir, float)
+    d /= np.linalg.norm(d)
+    e1 = np.cross(d, [0, 0, 1.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(d, e1)
+    phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    pts = r * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
+    return pts - 1.0 * d, np.tile(d, (n, 1))
+
+
+def test_two_orthographic_silhouettes_leave_a_family():
+    """The two-view ambiguity, independently of the fit: along x and y the silhouettes of a sphere and of a
+    vertical-axis ellipsoid with a horizontal S_xy (axes r sqrt(1.5), r sqrt(0.5) at 45 deg yaw, 13 % less
+    volume) are identical -- every silhouette ray of the sphere is tangent to both; a view at 20 deg from x
+    tells them apart. (Hence the vertical-axis prior is a spheroid: a free yaw and two free horizontal axes
+    are not determined by two views.)"""
+    r = 2e-3
+    c45, s45 = np.cos(np.pi / 4), np.sin(np.pi / 4)
+    R = np.array([[c45, -s45, 0], [s45, c45, 0], [0, 0, 1.0]])
+    a2 = np.array([r * np.sqrt(1.5), r * np.sqrt(0.5), r])
+    for view in ([1.0, 0, 0], [0, 1.0, 0]):
+        o, d = _silhouette_rays(view, r)
+        np.testing.assert_allclose(shape.tangency_residuals(o, d, np.zeros(3), np.full(3, r), np.eye(3))[0], 0,
+                                   atol=1e-15)
+        np.testing.assert_allclose(shape.tangency_residuals(o, d, np.zeros(3), a2, R)[0], 0, atol=1e-15)
+    o, d = _silhouette_rays([np.cos(np.radians(20)), np.sin(np.radians(20)), 0], r)
+    assert np.max(np.abs(shape.tangency_residuals(o, d, np.zeros(3), a2, R)[0])) > 0.1 * r
+    assert np.prod(a2) / r ** 3 == pytest.approx(np.sqrt(0.75))
+
+
 def test_jacobians_match_finite_differences():
     rng = np.random.default_rng(5)
     c, a, R = _random_ellipsoid(rng)
