@@ -80,10 +80,11 @@ def contour_samples(contour_px, samples: int = 48, *, image=None, threshold=None
     s_cum = np.r_[0.0, np.cumsum(seg)]
     Pc = np.vstack([P, P[:1]])
     s = (np.arange(samples) + 0.5) * (L / samples)
-    X = _closed_interp(Pc, s_cum, L, s)
     # tangent over +-h of arc length: smooths the 8-connected staircase of small contours
     h = max(2.0, 0.5 * L / samples)
-    T = _closed_interp(Pc, s_cum, L, s + h) - _closed_interp(Pc, s_cum, L, s - h)
+    Y = _closed_interp(Pc, s_cum, L, np.r_[s, s + h, s - h])
+    X = Y[:samples]
+    T = Y[samples:2 * samples] - Y[2 * samples:]
     T /= np.linalg.norm(T, axis=1, keepdims=True) + 1e-300
     N = np.c_[T[:, 1], -T[:, 0]]
     if np.sum(np.einsum("ij,ij->i", N, X - P.mean(0))) < 0:
@@ -110,9 +111,10 @@ def _subpixel_edge(img, thr, X, N, fallback):
     y = np.clip(Q[..., 1], 0, H - 1.001)
     x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
     fx, fy = x - x0, y - y0
-    g = lambda yy, xx: img[yy, xx].astype(float)  # noqa: E731  (only the profile pixels are converted)
-    v = (g(y0, x0) * (1 - fx) * (1 - fy) + g(y0, x0 + 1) * fx * (1 - fy)
-         + g(y0 + 1, x0) * (1 - fx) * fy + g(y0 + 1, x0 + 1) * fx * fy)
+    i00 = y0 * W + x0
+    flat = img.reshape(-1)
+    q = flat[np.stack([i00, i00 + 1, i00 + W, i00 + W + 1])].astype(float)  # only the profile pixels
+    v = (q[0] * (1 - fx) + q[1] * fx) * (1 - fy) + (q[2] * (1 - fx) + q[3] * fx) * fy
     dark = v < thr
     # last dark sample counted from inside = first dark sample counted from outside
     rev = dark[:, ::-1]
@@ -328,7 +330,7 @@ def ellipsoid_from_rays(origins, dirs, view_index, centre_guess_m, *, prior: str
     c0 = np.asarray(centre_guess_m, float).reshape(3)
     ok = np.all(np.isfinite(o), 1) & np.all(np.isfinite(d), 1)
     o, d, vi = o[ok], d[ok], vi[ok]
-    views, counts = np.unique(vi, return_counts=True)
+    views, counts = np.unique(vi, return_counts=True)  # small: a few views
     good = views[counts >= min_rays_per_view]
     nv = len(good)
     if nv < 2 or not np.all(np.isfinite(c0)):
