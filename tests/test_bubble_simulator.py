@@ -86,8 +86,10 @@ def test_paper_table1_scene_matches_the_paper_and_is_born_below_the_view(rig):
     np.testing.assert_allclose(np.diff(z) / (1 / 8), b.rise_m_s, rtol=1e-9)
 
 
-def test_every_table1_bubble_is_fully_inside_both_images_for_3_frames(rig):
-    """Independent of the renderer: project each bubble's true surface points at every frame."""
+def test_every_table1_bubble_is_fully_inside_all_three_images_for_3_frames(rig3):
+    """Independent of the renderer: project each bubble's true surface points at every frame (cam0, cam1 and
+    the 20° cam2 of the 3-camera rig; cam0/cam1 are those of bubblebox-flatport)."""
+    rig = rig3
     bs = S.paper_table1_bubbles(0)
     W, H = 1024, 1024
     counts = np.zeros(len(bs), int)
@@ -99,7 +101,7 @@ def test_every_table1_bubble_is_fully_inside_both_images_for_3_frames(rig):
             continue
         P = np.concatenate([_surface(s, 10) for s in cand])
         ok = np.ones(len(cand), bool)
-        for cam in ("cam0", "cam1"):
+        for cam in ("cam0", "cam1", "cam2"):
             px = _project_all(rig, cam, P).reshape(len(cand), -1, 2)
             inside = np.all((px > 0.5) & (px < np.array([W, H]) - 1.5), axis=(1, 2))
             ok &= inside
@@ -189,6 +191,8 @@ def test_overlaps_are_recorded_per_camera(tmp_path, rig):
     sil = T["per_frame"][0]["bubbles"][1]["silhouette"]["cam0"]
     assert sil["area_px"] > 100  # the hidden bubble's silhouette is still recorded (occluded or not)
     assert T["summary"]["overlaps"]["cam0"]["overlapping"] == 2
+    iso = [b["frames_isolated_all"] for b in T["bubbles"]]
+    assert iso == [[], [], [0]] and T["summary"]["bubbles_never_isolated"] == 2
 
 
 # ------------------------------------------------------------------------------------------------ three cameras

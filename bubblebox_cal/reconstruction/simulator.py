@@ -335,7 +335,7 @@ def _project_boxes(rig, cam, states, margin_px, W, H):
 
 
 def _render_float(rig, cam, states, *, supersample=2, margin_px=3, cache: RayCache | None = None,
-                  want_info=False):
+                  want_info=False, want_layers=False):
     """Float image (H, W) of `states` (only born ones) and, with `want_info`, per bubble id the silhouette
     (area_px, centroid_px, bbox_px, touches_border) and the overlapping pairs [[id_a, id_b], ...] (a sample ray
     hitting both). Also the per-bubble layers {id: (v0, u0, delta image patch)} for the defocus blur."""
@@ -409,6 +409,8 @@ def _render_float(rig, cam, states, *, supersample=2, margin_px=3, cache: RayCac
             pairs = sorted({(min(todo[a][0]["id"], todo[b][0]["id"]), max(todo[a][0]["id"], todo[b][0]["id"]))
                             for a, b in zip(C.row, C.col) if a < b})
             info["overlaps"] = [list(p) for p in pairs]
+    if not want_layers:
+        return img, info, layers
     # layers: bubble j's contribution (its pixels' value minus background, per pixel mean over samples)
     own = owner.reshape(-1, ss)
     dval = (val - BACKGROUND).reshape(-1, ss)
@@ -541,7 +543,7 @@ def render_frame(rig, cam: str, bubbles: list[BubbleSpec], t: float, *, supersam
         tk = t if n_mb == 1 else t + ((k + 0.5) / n_mb - 0.5) * blur.exposure_s
         sts = states if (n_mb == 1 and states is not None) else [bubble_state(b, tk) for b in bubbles]
         img, inf, layers = _render_float(rig, cam, sts, supersample=supersample, margin_px=blur_margin,
-                                         cache=cache, want_info=(n_mb == 1))
+                                         cache=cache, want_info=(n_mb == 1), want_layers=blur.defocus)
         if blur.defocus and layers:
             C = np.array([s["centre_m"] for s in sts])
             coc = circle_of_confusion_px(rig, cam, C, blur.focus_m, blur.aperture_m)
@@ -627,16 +629,24 @@ def simulate_sequence(rig, out, bubbles: list[BubbleSpec], *, frames: int, fps: 
                                        "motion_samples": {c: frame_info[c]["motion_samples"] for c in cameras}})
             if progress:
                 progress(f)
+    overlapped = {b.id: set() for b in bubbles}     # frames where the bubble overlaps another in some camera
+    for pf in truth["per_frame"]:
+        for c in cameras:
+            for i, j in pf["overlaps"][c]:
+                overlapped[i].add(pf["frame"])
+                overlapped[j].add(pf["frame"])
     for b in bubbles:
         st = bubble_state(b, 0.0)
         all_cams = sorted(set.intersection(*(set(fully[b.id][c]) for c in cameras))) if cameras else []
+        isolated = [f for f in all_cams if f not in overlapped[b.id]]
         birth_frame = 0 if not math.isfinite(b.birth_s) else max(0, math.ceil(b.birth_s * fps - 1e-9))
         truth["bubbles"].append({"id": b.id, "plume": b.plume, "equivalent_diameter_m": b.diameter_m,
                                  "volume_m3": st["volume_m3"], "rise_speed_m_s": b.rise_m_s,
                                  "zigzag_amplitude_m": b.zigzag_amp_m, "zigzag_hz": b.zigzag_hz,
                                  "birth_s": b.birth_s if math.isfinite(b.birth_s) else None,
                                  "birth_frame": birth_frame, "frames_in_view": inview[b.id],
-                                 "frames_fully_visible": fully[b.id], "frames_visible_all": all_cams})
+                                 "frames_fully_visible": fully[b.id], "frames_visible_all": all_cams,
+                                 "frames_isolated_all": isolated})
     truth["summary"] = truth_summary(truth)
     truth["ray_cache"] = {c: {"tiles": len(caches[c]._tiles), "tile_misses": caches[c].misses,
                               "bytes": caches[c].bytes} for c in cameras} if ray_cache else None
@@ -656,6 +666,10 @@ def truth_summary(truth: dict) -> dict:
         out["total_volume_m3"] = float(np.sum([b["volume_m3"] for b in bs]))
         out["mean_rise_speed_m_s"] = float(np.mean([b["rise_speed_m_s"] for b in bs]))
         out["min_frames_visible_all"] = int(min(len(b["frames_visible_all"]) for b in bs))
+        if all("frames_isolated_all" in b for b in bs):
+            iso = np.array([len(b["frames_isolated_all"]) for b in bs])
+            out["bubbles_isolated_3_frames"] = int((iso >= 3).sum())
+            out["bubbles_never_isolated"] = int((iso == 0).sum())
     ov = {}
     for c in cams:
         n_vis = n_ov = 0
