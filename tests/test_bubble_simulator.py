@@ -77,6 +77,11 @@ def test_paper_table1_scene_matches_the_paper_and_is_born_below_the_view(rig):
     for cam in ("cam0", "cam1"):
         top = np.array([_project_all(rig, cam, _surface(S.bubble_state(b, b.birth_s)))[:, 1].min() for b in bs])
         assert np.all(top > rig.cameras[cam].height - 0.5)
+    # a distribution of one's own is used as drawn (not scaled to the paper's mean)
+    own = S.paper_table1_bubbles(0, diameter_m=(0.002, 0.003), rise_m_s=(0.25, 0.01))
+    d = np.array([b.diameter_m for b in own])
+    assert d.min() >= 0.002 and d.max() <= 0.003
+    assert abs(np.mean([b.rise_m_s for b in own]) - 0.25) < 0.003
     # volume is kept over time; the vertical speed is exactly the truth's rise speed
     b = bs[17]
     sts = [S.bubble_state(b, t) for t in np.linspace(b.birth_s, b.birth_s + 1, 9)]
@@ -232,6 +237,12 @@ def test_cli_three_cameras_and_camera_choice(tmp_path, capsys):
     assert main(["simulate-bubbles", "--rig", "bubblebox-flatport-3cam", "--cameras", "cam0,cam2", "--bubbles", "1",
                  "--frames", "1", "--out", str(out2), "--no-progress"]) == 0
     assert (out2 / "cam2").is_dir() and not (out2 / "cam1").exists()
+    out3 = tmp_path / "s2-uncached"
+    assert main(["simulate-bubbles", "--rig", "bubblebox-flatport-3cam", "--cameras", "cam0,cam2", "--bubbles", "1",
+                 "--frames", "1", "--out", str(out3), "--no-progress", "--no-ray-cache"]) == 0
+    for c in ("cam0", "cam2"):
+        a = cv2.imread(str(out2 / c / "000000.png"), cv2.IMREAD_UNCHANGED)
+        assert a.min() < 100 and np.array_equal(a, cv2.imread(str(out3 / c / "000000.png"), cv2.IMREAD_UNCHANGED))
     capsys.readouterr()
     assert main(["simulate-bubbles", "--cameras", "cam0,cam7", "--out", str(tmp_path / "x"), "--no-progress"]) == 2
     assert "--cameras" in capsys.readouterr().err

@@ -31,7 +31,8 @@ def add_arguments(p):
     p.add_argument("--fps", type=float, default=None, help="frame rate, Hz (default 60; paper-table1: 20)")
     p.add_argument("--plumes", type=int, default=None, help="number of plumes (default 3)")
     p.add_argument("--diameter-mm", default=None, metavar="SPEC",
-                   help="equivalent-diameter distribution in mm (default 2:6; paper-table1: lognormal:4.19:0.15)")
+                   help="equivalent-diameter distribution in mm (default 2:6; paper-table1: lognormal:4.19:0.15 scaled to "
+                        "the paper's mean volume 42.62 mm^3)")
     p.add_argument("--cameras", default=None, metavar="LIST",
                    help="comma-separated cameras to render, e.g. cam0,cam1,cam2 (default: every camera of the rig)")
     p.add_argument("--noise", type=float, default=1.0, help="read noise, 8-bit digital numbers (default 1)")
@@ -59,7 +60,7 @@ def _defaults(args):
 
     d = {"bubbles": 300 if table1 else 15, "frames": 100 if table1 else 12,
          "fps": S.PAPER_TABLE1_FPS if table1 else 60.0, "plumes": 3,
-         "diameter_mm": "lognormal:4.19:0.15" if table1 else "2:6"}
+         "diameter_mm": None if table1 else "2:6"}   # paper-table1: its own (matched to the paper's mean)
     for k, v in d.items():
         if getattr(args, k) is None:
             setattr(args, k, v)
@@ -77,11 +78,14 @@ def run(args) -> int:
         raise InputError("--bubbles >= 0, --frames >= 1, --plumes >= 1 and --fps > 0 please")
     if not 1 <= args.supersample <= 8:
         raise InputError(f"--supersample {args.supersample}: use 1..8")
-    try:
-        kind, a, b = S.parse_diameter_spec(args.diameter_mm, scale=1e-3, what="--diameter-mm")
-    except S.DiameterSpecError as e:
-        raise InputError(f"{e} (millimetres)") from None
-    diameter = (a, b) if kind == "uniform" else f"{kind}:{a!r}:{b!r}"
+    if args.diameter_mm is None:
+        diameter, kind = S.PAPER_TABLE1_DIAMETER, "lognormal"
+    else:
+        try:
+            kind, a, b = S.parse_diameter_spec(args.diameter_mm, scale=1e-3, what="--diameter-mm")
+        except S.DiameterSpecError as e:
+            raise InputError(f"{e} (millimetres)") from None
+        diameter = (a, b) if kind == "uniform" else f"{kind}:{a!r}:{b!r}"
     if args.exposure_s < 0 or args.exposure_s > 1.0:
         raise InputError(f"--exposure-s {args.exposure_s}: give 0 .. 1 s")
     if args.blur_samples is not None and not 1 <= args.blur_samples <= 256:

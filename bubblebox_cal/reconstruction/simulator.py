@@ -147,7 +147,7 @@ def paper_table1_bubbles(seed: int = 0, *, n: int = 300, frames: int = 100, fps:
                          diameter_m=PAPER_TABLE1_DIAMETER, sources_m=PAPER_TABLE1_SOURCES,
                          rise_m_s=(0.3594, 0.03), source_z_m: float = -0.14, full_view_z_m: float = -0.075,
                          min_frames: int = 3, plume_sd_m: float = 0.003,
-                         match_paper_means: bool = True) -> list[BubbleSpec]:
+                         match_paper_means: bool | None = None) -> list[BubbleSpec]:
     """The Table 1 scene of Jordt et al. 2015: `n` bubbles in len(`sources_m`) plumes (x, y of each source, m),
     each released at height `source_z_m` (below every camera's view) at its birth time, rising at a normal
     (mean, sd) speed (m/s, truncated at mean +- 2.5 sd).
@@ -158,6 +158,8 @@ def paper_table1_bubbles(seed: int = 0, *, n: int = 300, frames: int = 100, fps:
     seen whole for at least `min_frames` frames (checked from the renders: `frames_visible_all` in the truth).
     `match_paper_means`: scale the drawn diameters and speeds so that the scene's mean volume and mean rise
     speed are exactly the paper's ground truth (42.62 mm^3, 35.94 cm/s); the distributions keep their shapes.
+    None (default): only the quantities left at their defaults (the paper's) are matched; a `diameter_m` or
+    `rise_m_s` mean of your own is used as drawn.
     """
     if n < 0 or frames < 1 or fps <= 0 or not sources_m:
         raise ValueError("paper_table1_bubbles: n >= 0, frames >= 1, fps > 0 and at least one source please")
@@ -166,8 +168,11 @@ def paper_table1_bubbles(seed: int = 0, *, n: int = 300, frames: int = 100, fps:
     diams = sample_diameters(diameter_m, n, rng)
     mean, sd = rise_m_s
     v = np.clip(rng.normal(mean, sd, size=n), mean - 2.5 * sd, mean + 2.5 * sd)
-    if match_paper_means and n:
+    match_d = (diameter_m == PAPER_TABLE1_DIAMETER) if match_paper_means is None else match_paper_means
+    match_v = (mean == PAPER_TABLE1["mean_rise_m_s"]) if match_paper_means is None else match_paper_means
+    if match_d and n:
         diams = diams * (PAPER_TABLE1["mean_volume_m3"] / np.mean(np.pi / 6 * diams ** 3)) ** (1 / 3)
+    if match_v and n:
         v = v * PAPER_TABLE1["mean_rise_m_s"] / v.mean()
     if np.any(v <= 0):
         raise ValueError(f"paper_table1_bubbles: rise_m_s {rise_m_s} gives non-positive speeds")
