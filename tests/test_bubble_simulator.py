@@ -195,6 +195,11 @@ def test_overlaps_are_recorded_per_camera(tmp_path, rig):
     assert ov["cam0"] == [[0, 1]] and ov["cam1"] == []
     sil = T["per_frame"][0]["bubbles"][1]["silhouette"]["cam0"]
     assert sil["area_px"] > 100  # the hidden bubble's silhouette is still recorded (occluded or not)
+    front = T["per_frame"][0]["bubbles"][0]["silhouette"]["cam0"]      # bubble 0 is nearer to cam0 (x = -0.02)
+    assert front["visible_area_px"] == front["area_px"]
+    assert sil["visible_area_px"] < 0.5 * sil["area_px"]             # bubble 1 is mostly hidden behind it
+    side = T["per_frame"][0]["bubbles"][1]["silhouette"]["cam1"]
+    assert side["visible_area_px"] == side["area_px"]
     assert T["summary"]["overlaps"]["cam0"]["overlapping"] == 2
     iso = [b["frames_isolated_all"] for b in T["bubbles"]]
     assert iso == [[], [], [0]] and T["summary"]["bubbles_never_isolated"] == 2

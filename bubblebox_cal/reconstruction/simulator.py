@@ -403,6 +403,10 @@ def _render_float(rig, cam, states, *, supersample=2, margin_px=3, cache: RayCac
                                            or pv_i.max() == H - 1)}
     val[~np.isfinite(o[:, 0])] = 0.0
     img[vv, uu] = val.reshape(-1, ss).mean(1)
+    if want_info:  # the unoccluded part of each silhouette (samples where the bubble is the nearest hit)
+        for j, hs in enumerate(hit_lists):
+            if hs.size:
+                info["silhouettes"][todo[j][0]["id"]]["visible_area_px"] = float((owner[hs] == j).sum() / ss)
     if want_info and len(hit_lists) > 1:
         import scipy.sparse as sp
 
