@@ -522,14 +522,9 @@ def _motion_samples(rig, cam, blur: Blur, t: float, bubbles) -> int:
 
 
 def _quantize(img, noise, rng):
-    """8-bit image from a float one (full scale 1.0) plus Gaussian read noise of `noise` DN (float32 noise)."""
     if noise > 0:
         rng = rng or np.random.default_rng()
-        x = (img * 255).astype(np.float32)
-        x += rng.standard_normal(size=img.shape, dtype=np.float32) * np.float32(noise)
-        np.rint(x, out=x)
-        np.clip(x, 0, 255, out=x)
-        return x.astype(np.uint8)
+        img = img + rng.normal(scale=noise / 255.0, size=img.shape)
     return np.clip(np.rint(img * 255), 0, 255).astype(np.uint8)
 
 
