@@ -356,12 +356,19 @@ def _render_float(rig, cam, states, *, supersample=2, margin_px=3, cache: RayCac
     todo = [(st, bx) for st, bx in zip(live, boxes) if bx is not None]
     if not todo:
         return img, info, layers
-    mask = np.zeros((H, W), bool)
+    # work inside the bounding rectangle of the boxes (same row-major pixel order as over the whole image)
+    bu0 = min(b[0] for _, b in todo)
+    bv0 = min(b[1] for _, b in todo)
+    bu1 = max(b[2] for _, b in todo)
+    bv1 = max(b[3] for _, b in todo)
+    mask = np.zeros((bv1 - bv0 + 1, bu1 - bu0 + 1), bool)
     for _, (u0, v0, u1, v1) in todo:
-        mask[v0:v1 + 1, u0:u1 + 1] = True
+        mask[v0 - bv0:v1 - bv0 + 1, u0 - bu0:u1 - bu0 + 1] = True
     vv, uu = np.nonzero(mask)
-    pix_index = np.full((H, W), -1, np.int64)
+    pix_index = np.full(mask.shape, -1, np.int64)
     pix_index[vv, uu] = np.arange(vv.size)
+    vv = vv + bv0
+    uu = uu + bu0
     if cache is None:
         du, dv = _offsets(s)
         pu = (uu[:, None] + du[None, :]).ravel()
@@ -378,7 +385,7 @@ def _render_float(rig, cam, states, *, supersample=2, margin_px=3, cache: RayCac
     kk = np.arange(ss)
     du, dv = _offsets(s)
     for j, (st, (u0, v0, u1, v1)) in enumerate(todo):
-        pidx = pix_index[v0:v1 + 1, u0:u1 + 1].ravel()
+        pidx = pix_index[v0 - bv0:v1 - bv0 + 1, u0 - bu0:u1 - bu0 + 1].ravel()
         sel = (pidx[:, None] * ss + kk[None, :]).ravel()
         t, cosi = _hits(o[sel], d[sel], st)
         hit = np.isfinite(t)
@@ -424,7 +431,7 @@ def _render_float(rig, cam, states, *, supersample=2, margin_px=3, cache: RayCac
     own = owner.reshape(-1, ss)
     dval = (val - BACKGROUND).reshape(-1, ss)
     for j, (st, (u0, v0, u1, v1)) in enumerate(todo):
-        pidx = pix_index[v0:v1 + 1, u0:u1 + 1]
+        pidx = pix_index[v0 - bv0:v1 - bv0 + 1, u0 - bu0:u1 - bu0 + 1]
         mine = (own[pidx.ravel()] == j)
         patch = np.where(mine, dval[pidx.ravel()], 0.0).mean(1).reshape(pidx.shape)
         layers[st["id"]] = (v0, u0, patch)
