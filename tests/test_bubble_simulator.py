@@ -77,6 +77,11 @@ def test_paper_table1_scene_matches_the_paper_and_is_born_below_the_view(rig):
     for cam in ("cam0", "cam1"):
         top = np.array([_project_all(rig, cam, _surface(S.bubble_state(b, b.birth_s)))[:, 1].min() for b in bs])
         assert np.all(top > rig.cameras[cam].height - 0.5)
+    # a distribution of one's own is used as drawn (not scaled to the paper's mean)
+    own = S.paper_table1_bubbles(0, diameter_m=(0.002, 0.003), rise_m_s=(0.25, 0.01))
+    d = np.array([b.diameter_m for b in own])
+    assert d.min() >= 0.002 and d.max() <= 0.003
+    assert abs(np.mean([b.rise_m_s for b in own]) - 0.25) < 0.003
     # volume is kept over time; the vertical speed is exactly the truth's rise speed
     b = bs[17]
     sts = [S.bubble_state(b, t) for t in np.linspace(b.birth_s, b.birth_s + 1, 9)]
@@ -86,8 +91,10 @@ def test_paper_table1_scene_matches_the_paper_and_is_born_below_the_view(rig):
     np.testing.assert_allclose(np.diff(z) / (1 / 8), b.rise_m_s, rtol=1e-9)
 
 
-def test_every_table1_bubble_is_fully_inside_both_images_for_3_frames(rig):
-    """Independent of the renderer: project each bubble's true surface points at every frame."""
+def test_every_table1_bubble_is_fully_inside_all_three_images_for_3_frames(rig3):
+    """Independent of the renderer: project each bubble's true surface points at every frame (cam0, cam1 and
+    the 20° cam2 of the 3-camera rig; cam0/cam1 are those of bubblebox-flatport)."""
+    rig = rig3
     bs = S.paper_table1_bubbles(0)
     W, H = 1024, 1024
     counts = np.zeros(len(bs), int)
@@ -99,7 +106,7 @@ def test_every_table1_bubble_is_fully_inside_both_images_for_3_frames(rig):
             continue
         P = np.concatenate([_surface(s, 10) for s in cand])
         ok = np.ones(len(cand), bool)
-        for cam in ("cam0", "cam1"):
+        for cam in ("cam0", "cam1", "cam2"):
             px = _project_all(rig, cam, P).reshape(len(cand), -1, 2)
             inside = np.all((px > 0.5) & (px < np.array([W, H]) - 1.5), axis=(1, 2))
             ok &= inside
@@ -188,7 +195,14 @@ def test_overlaps_are_recorded_per_camera(tmp_path, rig):
     assert ov["cam0"] == [[0, 1]] and ov["cam1"] == []
     sil = T["per_frame"][0]["bubbles"][1]["silhouette"]["cam0"]
     assert sil["area_px"] > 100  # the hidden bubble's silhouette is still recorded (occluded or not)
+    front = T["per_frame"][0]["bubbles"][0]["silhouette"]["cam0"]      # bubble 0 is nearer to cam0 (x = -0.02)
+    assert front["visible_area_px"] == front["area_px"]
+    assert sil["visible_area_px"] < 0.5 * sil["area_px"]             # bubble 1 is mostly hidden behind it
+    side = T["per_frame"][0]["bubbles"][1]["silhouette"]["cam1"]
+    assert side["visible_area_px"] == side["area_px"]
     assert T["summary"]["overlaps"]["cam0"]["overlapping"] == 2
+    iso = [b["frames_isolated_all"] for b in T["bubbles"]]
+    assert iso == [[], [], [0]] and T["summary"]["bubbles_never_isolated"] == 2
 
 
 # ------------------------------------------------------------------------------------------------ three cameras
@@ -228,6 +242,12 @@ def test_cli_three_cameras_and_camera_choice(tmp_path, capsys):
     assert main(["simulate-bubbles", "--rig", "bubblebox-flatport-3cam", "--cameras", "cam0,cam2", "--bubbles", "1",
                  "--frames", "1", "--out", str(out2), "--no-progress"]) == 0
     assert (out2 / "cam2").is_dir() and not (out2 / "cam1").exists()
+    out3 = tmp_path / "s2-uncached"
+    assert main(["simulate-bubbles", "--rig", "bubblebox-flatport-3cam", "--cameras", "cam0,cam2", "--bubbles", "1",
+                 "--frames", "1", "--out", str(out3), "--no-progress", "--no-ray-cache"]) == 0
+    for c in ("cam0", "cam2"):
+        a = cv2.imread(str(out2 / c / "000000.png"), cv2.IMREAD_UNCHANGED)
+        assert a.min() < 100 and np.array_equal(a, cv2.imread(str(out3 / c / "000000.png"), cv2.IMREAD_UNCHANGED))
     capsys.readouterr()
     assert main(["simulate-bubbles", "--cameras", "cam0,cam7", "--out", str(tmp_path / "x"), "--no-progress"]) == 2
     assert "--cameras" in capsys.readouterr().err
