@@ -70,12 +70,13 @@ class Camera:
         lens = self.lens.with_params(self.lens.params + delta[:k])
         return Camera(lens, None if self.housing is None else self.housing.apply_update(delta[k:]))
 
-    def project_jacobians(self, points: np.ndarray):
+    def project_jacobians(self, points: np.ndarray, *, check_image: bool = True):
         """Projection with exact derivatives.
 
         (N,3) points (camera frame, m) -> (pixels (N,2), valid (N,), d pixel/d point (N,2,3),
         d pixel/d params (N,2,P), names (P,) = `param_names`). All analytic: the lens model's own Jacobians
         composed with the housing's (implicit function theorem through its 1-D solve). NaN where invalid.
+        `check_image=False` keeps projections that fall off the imager, as in `project_valid`.
         """
         P = np.asarray(points, float).reshape(-1, 3)
         if self.housing is None:
@@ -84,7 +85,7 @@ class Camera:
         else:
             dirs, ok, J_dP, J_dh = self.housing.solve_in_jacobian(P)
         px, valid, J_l, J_lens = self.lens.project_with_jacobian(np.where(ok[:, None], dirs, np.nan),
-                                                                 wrt_params=True)
+                                                                 wrt_params=True, check_image=check_image)
         valid &= ok
         if J_dP is None:
             J_point, J_par = J_l, J_lens

@@ -93,6 +93,11 @@ class DomePort:
         return DomePort(self.centre + delta, self.inner_radius, self.thickness, self.glass_index,
                         self.outer_index, self.inner_index)
 
+    def update_jacobian(self, delta) -> np.ndarray:
+        """(3, 3) derivative of the updated centre with respect to `delta` of `apply_update`: the identity (the
+        centre moves additively)."""
+        return np.eye(3)
+
     def with_outer_index(self, n: float) -> "DomePort":
         return DomePort(self.centre, self.inner_radius, self.thickness, self.glass_index, n, self.inner_index)
 

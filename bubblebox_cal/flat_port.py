@@ -121,6 +121,32 @@ class FlatPort:
         return FlatPort(n / np.linalg.norm(n), self.distance + delta[2], layers, self.outer_index,
                         self.inner_index)
 
+    def update_jacobian(self, delta) -> np.ndarray:
+        """(K, K) derivative of the updated port's parameters in local coordinates (tangent-plane angles about
+        `tangent_basis` of the updated normal, as `solve_in_jacobian` uses them; distance; thicknesses) with
+        respect to `delta` of `apply_update`, at `delta`. The identity at zero; away from zero the exponential map
+        and the change of tangent basis mix the two angles (an optimizer that holds `delta` needs this to have
+        the exact Jacobian in its own coordinates)."""
+        delta = np.asarray(delta, float).reshape(-1)
+        n = self.normal
+        t1, t2 = tangent_basis(n)
+        w = delta[0] * t1 + delta[1] * t2
+        th = float(np.linalg.norm(w))
+        B = np.stack([t1, t2], axis=1)
+        if th < 1e-12:
+            D = B
+        else:
+            u = w / th
+            s, c = math.sin(th), math.cos(th)
+            dn_dw = (-s * np.outer(n, u) + c * np.outer(u, u)
+                     + (s / th) * (np.eye(3) - np.outer(u, u) - np.outer(n, n)))
+            D = dn_dw @ B  # d n' / d(a, b), tangent at n'
+        n_new = self.apply_update(delta).normal
+        s1, s2 = tangent_basis(n_new)
+        M = np.eye(len(self.param_names))
+        M[:2, :2] = np.stack([s1, s2]) @ D
+        return M
+
     def with_outer_index(self, n: float) -> "FlatPort":
         return FlatPort(self.normal, self.distance, self.layers, n, self.inner_index)
 

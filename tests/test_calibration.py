@@ -18,13 +18,13 @@ import calib_scenes as S
 
 
 def _check_rotation(result, err):
-    """Rig rotation error: within 3 sigma of the reported covariance, and under 0.03°. (The issue asks 0.02°;
-    with 40 pairs at 0.3 px the reported sigma of the rotation is ~0.008°, so 0.02° is ~2.5 sigma and not met for
-    every noise draw - see docs/calibration.md.)"""
+    """Rig rotation error within the issue's 0.02° and within 3 sigma of the reported covariance (sigma: the
+    RMS length of the rotation error, sqrt(trace); ~0.0065° for 40 pairs of the 247-corner board, so 0.02° is
+    ~3 sigma - see docs/calibration.md for the seed sweep)."""
     e = np.degrees(np.linalg.norm(poses.rt_from_matrix(err)[0]))
     sd = np.degrees(np.linalg.norm(list(result.std_of("camera_pose[cam1].r").values())))
-    assert 0 < sd < 0.015
-    assert e < 3 * sd and e < 0.03, (e, sd)
+    assert 0 < sd < 0.0085
+    assert e <= 0.02 and e < 3 * sd, (e, sd)
 
 
 def _angle_deg(a, b):
@@ -34,7 +34,8 @@ def _angle_deg(a, b):
 @pytest.fixture(scope="module")
 def flat_stereo():
     """The Bubble Box flat ports (air | 10 mm glass | 78 mm water | 6 mm acrylic wall | water), two cameras at
-    90°, 40 synchronized pairs, 0.3 px noise; started from the design port (normal on the optical axis)."""
+    90°, 40 synchronized pairs of the 247-corner board in the corridor (the recommended protocol), 0.3 px noise;
+    started from the design port (normal on the optical axis)."""
     from bubblebox_cal.default_cameras import bubblebox_flatport_camera
     from bubblebox_cal.flat_port import FlatPort
 
@@ -44,8 +45,8 @@ def flat_stereo():
     truth = {"cam0": cam,
              "cam1": Camera(cam.lens, h.apply_update(np.r_[0.008, -0.006, 0.0005, np.zeros(len(h.layers))]))}
     rig = S.rig_90()
-    boards = S.board_poses(40, rng, tilt_sigma=0.5, spread=0.06)
-    views, exact = S.observe(truth, rig, boards, rng)
+    boards = S.corridor_board_poses(40, rng, board=S.STEREO_BOARD)
+    views, exact = S.observe(truth, rig, boards, rng, board=S.STEREO_BOARD)
     nominal = {k: Camera(cam.lens, FlatPort([0, 0, 1], 0.012, h.layers, h.outer_index)) for k in truth}
     rep = calibrate_stereo(nominal, views, refine_housings=True, n_samples=50)
     return truth, rig, boards, views, exact, rep
@@ -72,7 +73,7 @@ def test_flat_stereo_3d_distances_at_the_corridor(flat_stereo):
     """Triangulate the exact corner pixels through the calibrated rig; board distances within 0.1 mm RMS."""
     truth, rig, boards, views, exact, rep = flat_stereo
     r = rep.result
-    X = S.BOARD.corner_points()
+    X = S.STEREO_BOARD.corner_points()
     errs = []
     for f in range(len(boards)):
         if ("cam0", f) not in exact or ("cam1", f) not in exact:
@@ -98,8 +99,10 @@ def test_flat_stereo_3d_distances_at_the_corridor(flat_stereo):
 
 @pytest.mark.xdist_group("flat_stereo")
 def test_perspective_fit_is_measurably_worse_for_flat_ports(flat_stereo):
+    """Measurably: more than 5 % above the refractive RMS, the trust rule's margin (~20 standard errors of an RMS
+    of ~19 000 residuals); ~1.10x here with the boards held inside the corridor."""
     rep = flat_stereo[-1]
-    assert rep.perspective["rms_px"] > 1.2 * rep.result.rms_px
+    assert rep.perspective["rms_px"] > 1.05 * rep.result.rms_px
     assert rep.trust.startswith("refractive")
 
 
@@ -227,18 +230,23 @@ def test_solve_cli_bad_input_exit_2(tmp_path):
 
 
 def test_solver_jacobian_matches_central_differences():
-    """The analytic sparse Jacobian (lens, housing, poses) against central differences of the residuals."""
+    """The analytic sparse Jacobian (lens, housing, poses) against central differences of the residuals, at a
+    port normal 2° away from the start (as when refining the design port to the real one): the solver's housing
+    coordinates are a delta from the start, so the local derivatives must be chained through the update."""
     from bubblebox_cal.calibration.adjustment import Adjustment, Estimate
     from bubblebox_cal.calibration.initialization import initial_poses
 
     rng = np.random.default_rng(11)
     truth = {k: Camera(S.LENS, S.flat([0.02, -0.01, 1], 0.02)) for k in ("cam0", "cam1")}
-    views, _ = S.observe(truth, S.rig_90(), S.board_poses(4, rng), rng)
+    views, _ = S.observe(truth, S.rig_90(), S.corridor_board_poses(4, rng), rng)
     st = initial_poses(truth, views)
     adj = Adjustment(truth, st.views, st.rig_from_camera, st.rig_from_target,
-                     Estimate(lens={"cam0": ["fx", "k1"]}, housing={"cam1": ["distance", "thickness_1"]},
+                     Estimate(lens={"cam0": ["fx", "k1"]},
+                              housing={"cam1": ["normal_a", "normal_b", "distance", "thickness_1"]},
                               camera_poses=["cam1"]))
     x = adj.x0 + rng.normal(0, 1e-4, adj.x0.size)
+    i = adj.parameter_names.index("housing[cam1].normal_a")
+    x[i:i + 2] = [0.03, -0.02]
     Ja = adj.solver_jacobian(x).toarray()
     Jn = adj.jacobian(x, step=1e-6).toarray()
     names = adj.parameter_names
@@ -269,14 +277,16 @@ def test_kfold_holdout_generalizes_on_good_data_and_runs_in_validation():
 
 
 def test_deepsea_dome_stereo_against_ground_truth():
-    """The default deep-sea cameras (10 cm domes, decentred): 40 pairs at 90°, 0.3 px noise; domes refined."""
+    """The default deep-sea cameras (10 cm domes, decentred): 40 pairs at 90° (the recommended protocol), 0.3 px
+    noise; domes refined."""
     from bubblebox_cal.default_cameras import bubblebox_dome_camera
 
     rng = np.random.default_rng(0)
     cam = bubblebox_dome_camera()
     truth = {"cam0": cam, "cam1": cam}
     rig = S.rig_90()
-    views, _ = S.observe(truth, rig, S.board_poses(40, rng, tilt_sigma=0.5, spread=0.06), rng)
+    views, _ = S.observe(truth, rig, S.corridor_board_poses(40, rng, board=S.STEREO_BOARD), rng,
+                         board=S.STEREO_BOARD)
     start = {k: Camera(cam.lens, cam.housing.apply_update([0.001, -0.001, 0.001])) for k in truth}
     r = calibrate_stereo(start, views, refine_housings=True, compare_perspective=False, n_samples=0).result
     for k in truth:

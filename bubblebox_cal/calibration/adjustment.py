@@ -19,6 +19,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
+from threadpoolctl import threadpool_limits
 
 from .. import poses
 from ..camera import Camera
@@ -271,9 +272,12 @@ class Adjustment:
             x = self.x0
             res = None
         else:
-            res = least_squares(self.residual_vector, self.x0, jac=self.solver_jacobian, method="trf",
-                                loss=loss, f_scale=f_scale_px, x_scale="jac", max_nfev=max_nfev,
-                                ftol=1e-9, xtol=1e-9, gtol=1e-9, tr_solver="lsmr", verbose=verbose)
+            # one BLAS thread: LSMR's work is level-1 BLAS on vectors of 1e4-1e5 residuals, where threads only
+            # add synchronization (3-4x the CPU time on a loaded 2-core machine, measured)
+            with threadpool_limits(limits=1, user_api="blas"):
+                res = least_squares(self.residual_vector, self.x0, jac=self.solver_jacobian, method="trf",
+                                    loss=loss, f_scale=f_scale_px, x_scale="jac", max_nfev=max_nfev,
+                                    ftol=1e-9, xtol=1e-9, gtol=1e-9, tr_solver="lsmr", verbose=verbose)
             x = res.x
         return self._result(x, res)
 
@@ -327,9 +331,11 @@ class Adjustment:
 
     def solver_jacobian(self, x) -> sp.csr_matrix:
         """Jacobian in the solver's own coordinates: the local one with each rotation block mapped through the
-        left Jacobian of SO(3) (exp(r + dr) = exp(J_l(r) dr) exp(r)). Housing columns stay local (the housing
-        update is the identity at zero and the same stationary points follow)."""
-        J = self.local_jacobian(x)
+        left Jacobian of SO(3) (exp(r + dr) = exp(J_l(r) dr) exp(r)) and each housing block through the
+        housing's `update_jacobian` (the solver holds a delta from the starting housing). Exact: with local
+        columns instead, the solver stalls short of the optimum along the valley where a port's tilt trades
+        against the camera rotation (seen as rig rotation errors of ~8 sigma)."""
+        J = self.local_jacobian(x, solver_housing=True)
         rot = [b for b in self.blocks if b.kind in ("camera_pose", "target_pose")]
         if not rot:
             return J
@@ -348,13 +354,14 @@ class Adjustment:
         M = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
         return (J @ M).tocsr()
 
-    def local_jacobian(self, x) -> sp.csr_matrix:
+    def local_jacobian(self, x, solver_housing: bool = False) -> sp.csr_matrix:
         """Exact sparse Jacobian at `x` in local coordinates: lens parameters as they are, housing parameters as
         the housing's own `apply_update` around its current value, poses as a small rotation about the rig axes
         (left-multiplied, rad) plus a translation (m). The covariance is reported in these coordinates.
 
         Uses Camera.project_jacobians (analytic lens and housing derivatives); rows of invalid projections are
-        zero (they carry no information)."""
+        zero (they carry no information). With `solver_housing` the housing columns are instead derivatives with
+        respect to the solver's housing deltas (chained through the housing's `update_jacobian`)."""
         cams = self.cameras_at(x)
         cam_poses = self.camera_poses_at(x)
         R, t = self._target_rt(x)
@@ -367,7 +374,9 @@ class Adjustment:
             T = cam_poses[c]
             Rc = T[:3, :3]
             Xc = (Y - T[:3, 3]) @ Rc
-            _, valid, Jp, Jpar, names = cams[c].project_jacobians(Xc)
+            # off-image projections keep their rows: the residuals keep them too (check_image=False), and a
+            # zero row beside a non-zero residual is a wrong gradient
+            _, valid, Jp, Jpar, names = cams[c].project_jacobians(Xc, check_image=False)
             Jp = np.where(valid[:, None, None], Jp, 0.0)
             Jpar = np.where(valid[:, None, None], Jpar, 0.0)
             m = len(fi)
@@ -389,8 +398,14 @@ class Adjustment:
             if b is not None:
                 nl = len(cams[c].lens.param_names)
                 hn = list(cams[c].housing.param_names)
-                idx = [nl + hn.index(n) for n in b.names]
-                put(b.start, Jpar[:, :, idx])
+                idx = [hn.index(n) for n in b.names]
+                if solver_housing:
+                    delta = np.zeros(len(hn))
+                    delta[idx] = x[b.start:b.stop]
+                    M = self.cameras0[c].housing.update_jacobian(delta)[:, idx]
+                    put(b.start, np.einsum("nik,kj->nij", Jpar[:, :, nl:nl + len(hn)], M))
+                else:
+                    put(b.start, Jpar[:, :, [nl + i for i in idx]])
             b = self._pose_block.get(c)
             if b is not None:
                 D = np.concatenate([np.einsum("nij,njk->nik", JpRcT, _skew(Y - T[:3, 3])), -JpRcT], axis=2)
