@@ -1,7 +1,10 @@
 """Refractive stereo calibration: our adjustment (40 pairs x 2 cameras, housings refined) vs OpenCV's
 perspective stereoCalibrate on the same corners, and the accuracy of both against ground truth.
 
-    .venv/bin/python benchmarks/bench_calibration.py [--pairs 40] [--noise 0.3] [--seed 0]
+    .venv/bin/python benchmarks/bench_calibration.py [--pairs 40] [--noise 0.3] [--seed 0] [--board stereo|legacy]
+
+Boards: the recommended stereo protocol (docs/calibration.md): the 247-corner 20x14 ChArUco of 9.8 mm squares held
+inside the corridor (`--board legacy`: the 117-corner 14x10 board, same poses).
 
 Prints a markdown table: per housing, time (ours, OpenCV, ratio), RMS, rig error and the 3D distance error of
 triangulated board corners at the corridor centre for the refractive and the perspective model.
@@ -24,8 +27,8 @@ from bubblebox_cal.lens_models import LensModel  # noqa: E402
 from bubblebox_cal.triangulation import triangulate_midpoint  # noqa: E402
 
 
-def distance_rms(cameras, rig_from_camera, exact, n_frames):
-    X = S.BOARD.corner_points()
+def distance_rms(cameras, rig_from_camera, exact, n_frames, board):
+    X = board.corner_points()
     errs = []
     for f in range(n_frames):
         if ("cam0", f) not in exact or ("cam1", f) not in exact:
@@ -59,8 +62,9 @@ def run(name, cam, args):
     rng = np.random.default_rng(args.seed)
     truth = {"cam0": cam, "cam1": cam}
     rig = S.rig_90()
-    boards = S.board_poses(args.pairs, rng, tilt_sigma=0.5, spread=0.06)
-    views, exact = S.observe(truth, rig, boards, rng, noise_px=args.noise)
+    board = S.STEREO_BOARD if args.board == "stereo" else S.BOARD
+    boards = S.corridor_board_poses(args.pairs, rng, board=board)
+    views, exact = S.observe(truth, rig, boards, rng, noise_px=args.noise, board=board)
     start = {k: perturbed(c) for k, c in truth.items()}
     t0 = time.perf_counter()
     rep = W.calibrate_stereo(start, views, refine_housings=True, compare_perspective=False, n_samples=50)
@@ -76,8 +80,8 @@ def run(name, cam, args):
         "rms": r.rms_px, "rms_p": persp["rms_px"],
         "rig_t_mm": np.linalg.norm(err[:3, 3]) * 1e3,
         "rig_r_deg": np.degrees(np.linalg.norm(poses.rt_from_matrix(err)[0])),
-        "d3": distance_rms(r.cameras, r.rig_from_camera, exact, args.pairs) * 1e3,
-        "d3_p": distance_rms(pc, persp["rig_from_camera"], exact, args.pairs) * 1e3,
+        "d3": distance_rms(r.cameras, r.rig_from_camera, exact, args.pairs, board) * 1e3,
+        "d3_p": distance_rms(pc, persp["rig_from_camera"], exact, args.pairs, board) * 1e3,
         "tri": rep.triangulation_std_m * 1e3,
     }
 
@@ -87,11 +91,12 @@ def main():
     ap.add_argument("--pairs", type=int, default=40)
     ap.add_argument("--noise", type=float, default=0.3)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--board", choices=("stereo", "legacy"), default="stereo")
     args = ap.parse_args()
     rows = [run("bubblebox flat port (air|glass|water|acrylic|water)", bubblebox_flatport_camera(), args),
             run("bubblebox dome (10 cm, decentred)", bubblebox_dome_camera(), args),
             run("GoPro-class flat housing", gopro_flat_camera(), args)]
-    print(f"{args.pairs} synchronized pairs, {args.noise} px corner noise, seed {args.seed}\n")
+    print(f"{args.pairs} synchronized pairs, {args.noise} px corner noise, seed {args.seed}, board {args.board}\n")
     print("| housing | views | ours s | OpenCV s | ratio | RMS px refractive / perspective | rig error mm / deg "
           "| 3D distance RMS mm refractive / perspective | calib. triangulation std mm |")
     print("|---|---|---|---|---|---|---|---|---|")
