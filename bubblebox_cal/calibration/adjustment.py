@@ -332,9 +332,9 @@ class Adjustment:
     def solver_jacobian(self, x) -> sp.csr_matrix:
         """Jacobian in the solver's own coordinates: the local one with each rotation block mapped through the
         left Jacobian of SO(3) (exp(r + dr) = exp(J_l(r) dr) exp(r)) and each housing block through the
-        housing's `update_jacobian` (the solver holds a delta from the starting housing). Exact: with local
-        columns instead, the solver stalls short of the optimum along the valley where a port's tilt trades
-        against the camera rotation (seen as rig rotation errors of ~8 sigma)."""
+        housing's `update_jacobian` (the solver holds a delta from the starting housing). Exact: the local
+        columns alone are off by ~1e-3 relative for a 2° port correction, in the weak direction where a port's
+        tilt trades against the camera rotation."""
         J = self.local_jacobian(x, solver_housing=True)
         rot = [b for b in self.blocks if b.kind in ("camera_pose", "target_pose")]
         if not rot:
