@@ -108,7 +108,16 @@ def test_outputs_and_summary(run):
     assert len(rows) == s["count"] >= 0.85 * N_BUBBLES
     assert {"id", "n_frames", "volume_m3", "equivalent_diameter_m", "rise_speed_m_s", "monocular"} <= set(rows[0])
     assert sum(float(r["volume_m3"]) for r in rows) == pytest.approx(s["total_volume_m3"], rel=1e-9)
-    assert s["flux_m3_s"] == pytest.approx(s["total_volume_m3"] / s["duration_s"])
+    assert s["flux_tracked_m3_s"] == pytest.approx(s["total_volume_m3"] / s["duration_s"])
+    # crossing flux against the truth: the bubbles whose true centre passes z = 0 during the sequence
+    z = np.array([[b["centre_m"][2] for b in f["bubbles"]] for f in run["truth"]["per_frame"]])
+    crossing = [b for b in run["truth"]["bubbles"] if z[0, b["id"]] < 0 <= z[-1, b["id"]]]
+    assert len(crossing) >= 3
+    true_flux = sum(b["volume_m3"] for b in crossing) / s["duration_s"]
+    assert s["flux_m3_s"] == pytest.approx(true_flux, rel=0.1)
+    assert s["flux_ml_s"] == pytest.approx(s["flux_m3_s"] * 1e6) and s["flux_ml_min"] == pytest.approx(
+        s["flux_m3_s"] * 6e7)
+    assert s["flux_crossing_count"] == len(crossing)
     true_total = sum(b["volume_m3"] for b in run["truth"]["bubbles"])
     assert abs(s["total_volume_m3"] / true_total - 1) < 0.25  # includes monocular guesses; see docs
 

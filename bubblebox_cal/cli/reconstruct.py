@@ -20,6 +20,15 @@ def add_arguments(p):
     p.add_argument("--fps", type=float, default=None, help="frame rate (Hz) where frames carry no timestamps")
     p.add_argument("--allow-unvalidated", action="store_true",
                    help="accept a NOT_VALIDATED bundle (results are flagged as such)")
+    p.add_argument("--cameras", default=None, metavar="A,B|A",
+                   help="cameras to use: two names for stereo (any pair of the bundle, e.g. cam0,cam2 for the "
+                        "small baseline), one name for monocular mode; default the bundle's first two")
+    p.add_argument("--mono-distance-m", type=float, default=None,
+                   help="monocular mode: assumed camera-to-bubble distance along the optical axis (m); default "
+                        "the camera's distance to the corridor centre")
+    p.add_argument("--flux-plane-z-m", type=float, default=0.0,
+                   help="height (rig frame, m) of the horizontal plane whose crossings give the flux (default 0, "
+                        "the corridor centre)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -42,15 +51,24 @@ def run(args) -> int:
     if unvalidated:
         print(f"WARNING: bundle {rig.info.bundle_id} is NOT VALIDATED; results are flagged as unvalidated",
               file=sys.stderr)
+    cams = tuple(c.strip() for c in args.cameras.split(",")) if args.cameras else tuple(rig.names[:2])
+    if not 1 <= len(cams) <= 2 or len(set(cams)) != len(cams) or not all(cams):
+        raise InputError(f"--cameras {args.cameras!r}: give two different camera names (stereo) or one (mono)")
+    bad = [c for c in cams if c not in rig.names]
+    if bad:
+        raise InputError(f"--cameras: {', '.join(bad)} not in the bundle (its cameras: {', '.join(rig.names)})")
+    if args.mono_distance_m is not None and (len(cams) != 1 or not args.mono_distance_m > 0):
+        raise InputError("--mono-distance-m: give a positive distance (m), with one camera in --cameras")
     try:
         session = open_session(args.sequence)
-        n = len(session.synchronized_frames(rig.names[:2])) if len(rig.names) >= 2 else 0
+        n = len(session.synchronized_frames(list(cams)))
         bar = None
         if not args.no_progress and not args.json:
             from tqdm import tqdm
             bar = tqdm(total=n, desc="reconstructing", unit="frame")
         try:
-            result = reconstruct(rig, session, fps=args.fps, cams=tuple(rig.names[:2]),
+            result = reconstruct(rig, session, fps=args.fps, cams=cams, mono_distance_m=args.mono_distance_m,
+                                 flux_plane_z_m=args.flux_plane_z_m,
                                  progress=(lambda i: bar.update(1)) if bar else None)
         finally:
             if bar:
@@ -70,5 +88,5 @@ def run(args) -> int:
     emit(args, s, f"{args.out}: {s['count']} bubbles ({s['count_stereo']} stereo, {s['count_monocular']} "
                   f"monocular), total {s['total_volume_m3'] * 1e6:.4f} mL, mean "
                   f"{(mv or 0) * 1e9:.2f} uL, mean rise {s['mean_rise_speed_m_s'] or float('nan'):.3f} m/s, "
-                  f"flux {s['flux_m3_s'] * 6e7:.3f} mL/min{flags}")
+                  f"flux {s['flux_ml_min']:.3f} mL/min{flags}")
     return 1 if data_flags else 0

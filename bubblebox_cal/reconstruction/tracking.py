@@ -1,4 +1,5 @@
-"""Tracking 3D bubble observations over frames: motion-gated minimum-cost assignment per frame."""
+"""Tracking 3D bubble observations over frames: motion-gated minimum-cost assignment per frame (Hungarian),
+then a second pass joining track fragments of one bubble (gaps allowed)."""
 from __future__ import annotations
 
 import dataclasses
@@ -16,21 +17,50 @@ class Track:
     times: list = dataclasses.field(default_factory=list)
     obs: list = dataclasses.field(default_factory=list)   # dicts with centre_m, volume_m3, monocular, axes
 
+    def velocity(self, prior_rise_m_s: float, n: int = 4) -> np.ndarray:
+        """Velocity (m/s) from the last `n` observations (least squares); the rise prior for one."""
+        if len(self.obs) < 2:
+            return np.array([0.0, 0.0, prior_rise_m_s])
+        t = np.asarray(self.times[-n:])
+        X = np.array([o["centre_m"] for o in self.obs[-n:]])
+        return np.polyfit(t - t[-1], X, 1)[0]
+
     def predict(self, t: float, prior_rise_m_s: float) -> np.ndarray:
-        X = self.obs[-1]["centre_m"]
-        if len(self.obs) >= 2:
-            v = (X - self.obs[-2]["centre_m"]) / (self.times[-1] - self.times[-2])
-        else:
-            v = np.array([0.0, 0.0, prior_rise_m_s])
-        return X + v * (t - self.times[-1])
+        return self.obs[-1]["centre_m"] + self.velocity(prior_rise_m_s) * (t - self.times[-1])
+
+
+def estimate_rise_speed(frames: list[tuple[int, float, list[dict]]], *, max_horizontal_m: float = 0.004,
+                        max_log_volume: float = 0.3, default: float = 0.2) -> float:
+    """The stream's typical rise speed (m/s) from the observations themselves: the mode of dz/dt over pairs of
+    observations in consecutive frames that are nearly above each other and of similar volume. `default` when
+    there are too few pairs. Used as the first-step prediction of a new track."""
+    v = []
+    for (f0, t0, a), (f1, t1, b) in zip(frames[:-1], frames[1:]):
+        if not a or not b or t1 <= t0:
+            continue
+        A = np.array([o["centre_m"] for o in a])
+        B = np.array([o["centre_m"] for o in b])
+        va = np.log([o["volume_m3"] for o in a])
+        vb = np.log([o["volume_m3"] for o in b])
+        dh = np.linalg.norm(B[None, :, :2] - A[:, None, :2], axis=2)
+        dz = (B[None, :, 2] - A[:, None, 2]) / (t1 - t0)
+        ok = (dh < max_horizontal_m) & (np.abs(vb[None] - va[:, None]) < max_log_volume) & (dz > 0.02) & (dz < 2.0)
+        v.append(dz[ok])
+    v = np.concatenate(v) if v else np.zeros(0)
+    if len(v) < 5:
+        return default
+    h, e = np.histogram(v, bins=np.arange(0.02, 2.0, 0.01))
+    m = 0.5 * (e[h.argmax()] + e[h.argmax() + 1])
+    near = v[np.abs(v - m) < 0.03]
+    return float(np.median(near))
 
 
 def track(frames: list[tuple[int, float, list[dict]]], *, gate_m: float = 0.006,
-          prior_rise_m_s: float = 0.2, max_gap: int = 3,
+          prior_rise_m_s: float = 0.2, first_step_uncertainty: float = 0.25, max_gap: int = 3,
           max_log_volume_step: float = 0.4) -> list[Track]:
     """frames: (frame index, time s, observations) in time order -> tracks. An observation joins the track
-    whose predicted centre is nearest (within `gate_m` plus the first-step uncertainty of the rise-speed
-    prior), volume similarity breaking ties; tracks unseen for more than `max_gap` frames end."""
+    whose predicted centre is nearest (within `gate_m`, plus `first_step_uncertainty` x the rise prior's step
+    for a track seen once), volume similarity breaking ties; tracks unseen for more than `max_gap` frames end."""
     active: list[Track] = []
     done: list[Track] = []
     next_id = 0
@@ -41,15 +71,16 @@ def track(frames: list[tuple[int, float, list[dict]]], *, gate_m: float = 0.006,
         pairs = []
         if active and obs:
             C = np.full((len(active), len(obs)), INFEASIBLE)
+            X = np.array([o["centre_m"] for o in obs])
+            lv = np.log([o["volume_m3"] for o in obs])
             for i, tr in enumerate(active):
                 pred = tr.predict(t, prior_rise_m_s)
                 dt = t - tr.times[-1]
-                g = gate_m + (0.5 * prior_rise_m_s * dt if len(tr.obs) < 2 else 0.0)
-                for j, o in enumerate(obs):
-                    dist = np.linalg.norm(o["centre_m"] - pred)
-                    dv = abs(np.log(o["volume_m3"] / tr.obs[-1]["volume_m3"]))
-                    if dist <= g and dv <= max_log_volume_step:  # a bubble keeps its volume
-                        C[i, j] = dist + 0.002 * dv
+                g = gate_m + (first_step_uncertainty * prior_rise_m_s * dt if len(tr.obs) < 2 else 0.0)
+                dist = np.linalg.norm(X - pred, axis=1)
+                dv = np.abs(lv - np.log(tr.obs[-1]["volume_m3"]))
+                ok = (dist <= g) & (dv <= max_log_volume_step)   # a bubble keeps its volume
+                C[i, ok] = dist[ok] + 0.004 * dv[ok]
             r, k = linear_sum_assignment(C)
             pairs = [(i, j) for i, j in zip(r, k) if C[i, j] < INFEASIBLE]
         used = set()
@@ -67,9 +98,66 @@ def track(frames: list[tuple[int, float, list[dict]]], *, gate_m: float = 0.006,
     return sorted(done + active, key=lambda tr: tr.id)
 
 
+def _track_volume(tr: Track) -> float:
+    v = [o["volume_m3"] for o in tr.obs if o.get("sized", True)]
+    return float(np.median(v if v else [o["volume_m3"] for o in tr.obs]))
+
+
+def merge_fragments(tracks: list[Track], *, prior_rise_m_s: float, max_gap_s: float = 0.5,
+                    gate_m: float = 0.004, gate_per_s_m: float = 0.02, max_log_volume: float = 0.25) -> list[Track]:
+    """Join fragments of one bubble: fragment B starts after fragment A ends (within `max_gap_s`), A's path
+    extrapolated linearly in time (its fitted velocity, the rise prior for a one-frame fragment) meets B's
+    first centre within `gate_m` + `gate_per_s_m` x gap, B's path extrapolated backwards meets A's last centre
+    as well, and their volumes agree within `max_log_volume`. Minimum-cost one-to-one joins, repeated until
+    none is left. Returns the merged tracks (the earlier fragment's id)."""
+    tracks = sorted(tracks, key=lambda tr: tr.times[0])
+    while True:
+        n = len(tracks)
+        if n < 2:
+            return tracks
+        C = np.full((n, n), INFEASIBLE)
+        vol = [np.log(_track_volume(tr)) for tr in tracks]
+        for i, a in enumerate(tracks):
+            va = a.velocity(prior_rise_m_s, n=8)
+            for j, b in enumerate(tracks):
+                gap = b.times[0] - a.times[-1]
+                if i == j or gap <= 0 or gap > max_gap_s or abs(vol[i] - vol[j]) > max_log_volume:
+                    continue
+                if b.frames[0] <= a.frames[-1]:
+                    continue
+                vb = b.velocity(prior_rise_m_s, n=8) if len(b.obs) >= 2 else va
+                g = gate_m + gate_per_s_m * gap
+                ea = np.linalg.norm(a.obs[-1]["centre_m"] + va * gap - b.obs[0]["centre_m"])
+                eb = np.linalg.norm(b.obs[0]["centre_m"] - vb * gap - a.obs[-1]["centre_m"])
+                if ea <= g and eb <= 2 * g:
+                    C[i, j] = ea + 0.5 * eb + 0.004 * abs(vol[i] - vol[j])
+        if not (C < INFEASIBLE).any():
+            return tracks
+        r, k = linear_sum_assignment(C)
+        joins = {int(i): int(j) for i, j in zip(r, k) if C[i, j] < INFEASIBLE}
+        # apply chains: i -> j, j -> l ... become one track
+        heads = [i for i in joins if i not in joins.values()]
+        merged, gone = [], set()
+        for h in heads:
+            tr = tracks[h]
+            cur = h
+            while cur in joins:
+                nxt = tracks[joins[cur]]
+                tr = Track(tr.id, tr.frames + nxt.frames, tr.times + nxt.times, tr.obs + nxt.obs)
+                gone.add(cur)
+                cur = joins[cur]
+                gone.add(cur)
+            merged.append(tr)
+        tracks = sorted([t for i, t in enumerate(tracks) if i not in gone] + merged, key=lambda tr: tr.times[0])
+        if len(tracks) == n:
+            return tracks
+
+
 def rise_speed(tr: Track) -> float:
-    """Vertical speed (m/s): least-squares slope of z(t); NaN for a single observation."""
-    if len(tr.obs) < 2:
+    """Vertical speed (m/s): least-squares slope of z(t) over the observations that carry a 3D position
+    (`positioned`, default True); NaN with fewer than two."""
+    sel = [(t, o["centre_m"][2]) for t, o in zip(tr.times, tr.obs) if o.get("positioned", True)]
+    if len(sel) < 2:
         return float("nan")
-    z = np.array([o["centre_m"][2] for o in tr.obs])
-    return float(np.polyfit(np.asarray(tr.times), z, 1)[0])
+    t, z = np.array(sel).T
+    return float(np.polyfit(t, z, 1)[0])
