@@ -286,12 +286,33 @@ def _track_position(st, f, max_extrapolate: int = 2):
         return None
     if len(fr) == 1:
         return X[0]
-    if f < fr[0] or f > fr[-1]:
-        k = slice(0, 2) if f < fr[0] else slice(-2, None)
-        v = (X[k][1] - X[k][0]) / (fr[k][1] - fr[k][0])
+    if f < fr[0] or f > fr[-1]:   # the mean velocity of the 8 nearest observations (averages the zig-zag)
+        k = slice(0, 8) if f < fr[0] else slice(-8, None)
+        v = np.polyfit(fr[k], X[k], 1)[0]
         ref = 0 if f < fr[0] else -1
         return X[ref] + v * (f - fr[ref])
     return np.array([np.interp(f, fr, X[:, k]) for k in range(3)])
+
+
+def _merged_tracks(tracks) -> set:
+    """Indices of 3D tracks that are two bubbles merged in both views: at most of their frames the centre of
+    another, at least as long, track (interpolated, or extrapolated up to 3 frames: a blob that splits into two
+    tracks) lies inside their (median) ellipsoid's largest semi-axis."""
+    out = set()
+    for i, a in enumerate(tracks):
+        r = float(np.max(np.median([o["semi_axes_m"] for o in a.obs], axis=0)))
+        hits = 0
+        for f, o in zip(a.frames, a.obs):
+            for j, b in enumerate(tracks):
+                if j == i or j in out or len(b.obs) < len(a.obs):
+                    continue
+                X = _track_position(b, f, max_extrapolate=3)
+                if X is not None and np.linalg.norm(X - o["centre_m"]) < r:
+                    hits += 1
+                    break
+        if hits > 0.5 * len(a.obs):
+            out.add(i)
+    return out
 
 
 def _near_stereo_track(f, o, stereo_tracks) -> bool:
@@ -378,6 +399,8 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
     n_fragments = len(tracks)
     tracks = tracking.merge_fragments(tracks, prior_rise_m_s=prior)
     n_joined = n_fragments - len(tracks)
+    merged = _merged_tracks(tracks) if not mono_mode else set()
+    tracks = [tr for k, tr in enumerate(tracks) if k not in merged]
     n_absorbed = 0
     if not mono_mode:
         stereo_tracks = [tr for tr in tracks if len(tr.obs) >= min_track_frames]
@@ -460,7 +483,7 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
         "edge_rejected_detections": stats["edge_rejected"],
         "overlap_observations": stats["overlap"],
         "single_view_observations_absorbed": n_absorbed,
-        "track_fragments_joined": n_joined, "rise_speed_prior_m_s": prior,
+        "track_fragments_joined": n_joined, "merged_tracks_dropped": len(merged), "rise_speed_prior_m_s": prior,
         "stereo_match_rate": match_rate,
         "flags": flags,
         "prior": ("rotationally symmetric about the vertical, fixed pixel-to-mm ratio" if mono_mode else

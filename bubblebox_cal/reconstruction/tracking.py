@@ -17,8 +17,9 @@ class Track:
     times: list = dataclasses.field(default_factory=list)
     obs: list = dataclasses.field(default_factory=list)   # dicts with centre_m, volume_m3, monocular, axes
 
-    def velocity(self, prior_rise_m_s: float, n: int = 4) -> np.ndarray:
-        """Velocity (m/s) from the last `n` observations (least squares); the rise prior for one."""
+    def velocity(self, prior_rise_m_s: float, n: int = 8) -> np.ndarray:
+        """Mean velocity (m/s) over the last `n` observations (least squares: averages the zig-zag out); the
+        rise prior for a track seen once."""
         if len(self.obs) < 2:
             return np.array([0.0, 0.0, prior_rise_m_s])
         t = np.asarray(self.times[-n:])
@@ -55,12 +56,14 @@ def estimate_rise_speed(frames: list[tuple[int, float, list[dict]]], *, max_hori
     return float(np.median(near))
 
 
-def track(frames: list[tuple[int, float, list[dict]]], *, gate_m: float = 0.006,
+def track(frames: list[tuple[int, float, list[dict]]], *, gate_z_m: float = 0.004, gate_h_m: float = 0.008,
           prior_rise_m_s: float = 0.2, first_step_uncertainty: float = 0.25, max_gap: int = 3,
           max_log_volume_step: float = 0.4) -> list[Track]:
     """frames: (frame index, time s, observations) in time order -> tracks. An observation joins the track
-    whose predicted centre is nearest (within `gate_m`, plus `first_step_uncertainty` x the rise prior's step
-    for a track seen once), volume similarity breaking ties; tracks unseen for more than `max_gap` frames end."""
+    whose predicted centre (mean velocity) is nearest, within `gate_z_m` vertically (plus
+    `first_step_uncertainty` x the rise prior's step for a track seen once) and `gate_h_m` horizontally (the
+    zig-zag is not predicted), volume similarity breaking ties (minimum total cost per frame, Hungarian);
+    tracks unseen for more than `max_gap` frames end."""
     active: list[Track] = []
     done: list[Track] = []
     next_id = 0
@@ -76,11 +79,13 @@ def track(frames: list[tuple[int, float, list[dict]]], *, gate_m: float = 0.006,
             for i, tr in enumerate(active):
                 pred = tr.predict(t, prior_rise_m_s)
                 dt = t - tr.times[-1]
-                g = gate_m + (first_step_uncertainty * prior_rise_m_s * dt if len(tr.obs) < 2 else 0.0)
-                dist = np.linalg.norm(X - pred, axis=1)
+                gz = gate_z_m + (first_step_uncertainty * prior_rise_m_s * dt if len(tr.obs) < 2 else 0.0)
+                gh = gate_h_m * max(1.0, dt * 25.0) ** 0.5
+                ez = np.abs(X[:, 2] - pred[2]) / gz
+                eh = np.linalg.norm(X[:, :2] - pred[:2], axis=1) / gh
                 dv = np.abs(lv - np.log(tr.obs[-1]["volume_m3"]))
-                ok = (dist <= g) & (dv <= max_log_volume_step)   # a bubble keeps its volume
-                C[i, ok] = dist[ok] + 0.004 * dv[ok]
+                ok = (ez <= 1) & (eh <= 1) & (dv <= max_log_volume_step)   # a bubble keeps its volume
+                C[i, ok] = np.hypot(ez[ok], eh[ok]) + 0.5 * dv[ok]
             r, k = linear_sum_assignment(C)
             pairs = [(i, j) for i, j in zip(r, k) if C[i, j] < INFEASIBLE]
         used = set()
@@ -104,10 +109,11 @@ def _track_volume(tr: Track) -> float:
 
 
 def merge_fragments(tracks: list[Track], *, prior_rise_m_s: float, max_gap_s: float = 0.5,
-                    gate_m: float = 0.004, gate_per_s_m: float = 0.02, max_log_volume: float = 0.25) -> list[Track]:
+                    gate_m: float = 0.004, gate_h_m: float = 0.010, gate_per_s_m: float = 0.02,
+                    max_log_volume: float = 0.25) -> list[Track]:
     """Join fragments of one bubble: fragment B starts after fragment A ends (within `max_gap_s`), A's path
     extrapolated linearly in time (its fitted velocity, the rise prior for a one-frame fragment) meets B's
-    first centre within `gate_m` + `gate_per_s_m` x gap, B's path extrapolated backwards meets A's last centre
+    first centre within `gate_m` (vertically; `gate_h_m` horizontally) + `gate_per_s_m` x gap, B's path extrapolated backwards meets A's last centre
     as well, and their volumes agree within `max_log_volume`. Minimum-cost one-to-one joins, repeated until
     none is left. Returns the merged tracks (the earlier fragment's id)."""
     tracks = sorted(tracks, key=lambda tr: tr.times[0])
@@ -126,11 +132,14 @@ def merge_fragments(tracks: list[Track], *, prior_rise_m_s: float, max_gap_s: fl
                 if b.frames[0] <= a.frames[-1]:
                     continue
                 vb = b.velocity(prior_rise_m_s, n=8) if len(b.obs) >= 2 else va
-                g = gate_m + gate_per_s_m * gap
-                ea = np.linalg.norm(a.obs[-1]["centre_m"] + va * gap - b.obs[0]["centre_m"])
-                eb = np.linalg.norm(b.obs[0]["centre_m"] - vb * gap - a.obs[-1]["centre_m"])
-                if ea <= g and eb <= 2 * g:
-                    C[i, j] = ea + 0.5 * eb + 0.004 * abs(vol[i] - vol[j])
+                gz = gate_m + gate_per_s_m * gap
+                gh = gate_h_m + gate_per_s_m * gap
+                pa = a.obs[-1]["centre_m"] + va * gap - b.obs[0]["centre_m"]
+                pb = b.obs[0]["centre_m"] - vb * gap - a.obs[-1]["centre_m"]
+                ea = np.hypot(pa[2] / gz, np.linalg.norm(pa[:2]) / gh)
+                eb = np.hypot(pb[2] / gz, np.linalg.norm(pb[:2]) / gh)
+                if ea <= 1 and eb <= 2:
+                    C[i, j] = ea + 0.5 * eb + abs(vol[i] - vol[j])
         if not (C < INFEASIBLE).any():
             return tracks
         r, k = linear_sum_assignment(C)
