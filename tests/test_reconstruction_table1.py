@@ -1,0 +1,80 @@
+"""The paper's Table 1 setup (300 bubbles, 100 frames, three plumes) on a three-camera flat-port rig, rendered
+once: wide baseline (cam0+cam1), small baseline (cam0+cam2, 20 deg) and mono (cam0) against the ground truth.
+Scene: tests/recon_table1_scene.py; the table itself: benchmarks/table1_reconstruction.py."""
+import numpy as np
+import pytest
+from bubblebox_ctrl.session import open_session
+
+import recon_table1_scene as T
+from bubblebox_cal.reconstruction import pipeline
+
+pytestmark = pytest.mark.xdist_group("reconstruction-table1")
+SUPERSAMPLE = 2
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    d = tmp_path_factory.mktemp("table1")
+    rig, truth = T.render_table1(d / "seq", supersample=SUPERSAMPLE)
+    s = open_session(d / "seq")
+    res = {name: pipeline.reconstruct(rig, s, cams=cams) for name, cams in
+           (("WB", ("cam0", "cam1")), ("SB", ("cam0", "cam2")), ("Mono", ("cam0",)))}
+    tc = T.truth_column(truth, T.N_FRAMES / T.FPS)
+    cols = {n: T.table_column(truth, r["summary"], r["rows"],
+                              **({"rig": rig, "cam": "cam0"} if n == "Mono" else {})) for n, r in res.items()}
+    return {"rig": rig, "truth": truth, "res": res, "truth_col": tc, "cols": cols}
+
+
+def test_scene_matches_the_paper_setup(scene):
+    truth, tc = scene["truth"], scene["truth_col"]
+    assert len(truth["bubbles"]) == 300 and len(truth["per_frame"]) == 100
+    assert len({b["plume"] for b in truth["bubbles"]}) == 3
+    assert tc["crossing"] == 300                       # every bubble crosses z = 0 during the sequence
+    assert 35e-9 < tc["mean_volume_m3"] < 50e-9        # the paper's 42.62 mm^3
+    z = T.true_paths(truth)[..., 2]
+    assert (z[0] < -0.1).sum() > 100 and (z[-1] > 0.1).sum() > 100   # born below the view, leaving above it
+
+
+def test_wide_baseline_meets_the_targets(scene):
+    tc, wb = scene["truth_col"], scene["cols"]["WB"]
+    assert wb["recall"] >= 0.99, wb["recall"]
+    assert wb["duplicated"] == 0 and wb["unassociated_rows"] <= 1
+    assert wb["total_volume_m3"] == pytest.approx(tc["total_volume_m3"], rel=0.02)
+    assert wb["mean_volume_m3"] == pytest.approx(tc["mean_volume_m3"], rel=0.02)
+    assert wb["mean_rise_speed_m_s"] == pytest.approx(tc["mean_rise_speed_m_s"], rel=0.002)
+    assert wb["flux_m3_s"] == pytest.approx(tc["flux_m3_s"], rel=0.02)
+    s = scene["res"]["WB"]["summary"]
+    assert s["count_monocular"] == 0 and not s["flags"]
+    # per bubble: the volume of each found bubble, not only the sums
+    V = np.array([scene["truth"]["bubbles"][k]["volume_m3"] for k in wb["found"]])
+    Ve = np.array([v[0]["volume_m3"] for v in wb["found"].values()])
+    assert np.median(np.abs(Ve / V - 1)) < 0.03
+
+
+def test_small_baseline_is_worse_and_the_prior_matters_more_there(scene):
+    tc, wb, sb = scene["truth_col"], scene["cols"]["WB"], scene["cols"]["SB"]
+    assert sb["recall"] >= 0.9
+    err = lambda c, k="mean_volume_m3": c[k] / tc["mean_volume_m3"] - 1  # noqa: E731
+    # without the prior (largest ellipsoid inside the two cones) the small baseline over-estimates, as in the
+    # paper; at the wide baseline the same estimate stays close
+    assert err(sb, "mean_volume_noprior_m3") > 0.5
+    assert abs(err(wb, "mean_volume_noprior_m3")) < 0.06
+    assert err(sb, "mean_volume_noprior_m3") - err(sb) > 5 * abs(err(wb, "mean_volume_noprior_m3") - err(wb))
+    # with the prior the small baseline is still less accurate than the wide one (depth from a 20 deg baseline)
+    assert abs(err(sb)) > abs(err(wb))
+
+
+def test_mono_is_flagged_and_has_no_3d_speed(scene):
+    s = scene["res"]["Mono"]["summary"]
+    mono = scene["cols"]["Mono"]
+    assert s["mode"] == "mono" and s["count"] == s["count_monocular"] > 250
+    assert any("monocular mode" in f and "fixed pixel-to-mm" in f for f in s["flags"])
+    assert mono["recall"] >= 0.9
+    # the assumed distance is wrong for two of the three plumes: per-plume volume errors of tens of percent
+    truth = scene["truth"]
+    by_plume = {}
+    for k, rows in mono["found"].items():
+        by_plume.setdefault(truth["bubbles"][k]["plume"], []).append(rows[0]["volume_m3"] /
+                                                                    truth["bubbles"][k]["volume_m3"] - 1)
+    med = sorted(np.median(v) for v in by_plume.values())
+    assert med[0] < -0.2 and med[-1] > 0.2, med
