@@ -86,7 +86,7 @@ def main():
         if a.keep and (seq / "ground_truth" / "bubbles.json").exists():
             import json
             truth = json.loads((seq / "ground_truth" / "bubbles.json").read_text())
-            rig = T.three_camera_rig(seq.parent).rig("water")
+            rig = T.load_rig(T.RIG).rig("water")
         else:
             rig, truth = T.render_table1(seq, supersample=a.supersample)
         t_render = time.process_time() - t

@@ -201,3 +201,38 @@ def test_pipeline_does_not_import_the_calibration_code():
             "'bubblebox_cal.virtual_tank', 'bubblebox_cal.intrinsics'))]; print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_camera_selection_and_mono_mode(run, tmp_path, capsys):
+    out = tmp_path / "mono"
+    assert main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(out), "--cameras", "cam1",
+                 "--no-progress"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["mode"] == "mono" and s["cameras"] == ["cam1"] and s["count"] == s["count_monocular"] > 0
+    assert any("fixed pixel-to-mm" in n for n in s["notes"]) and not s["flags"]
+    assert "NOTE: monocular mode" in capsys.readouterr().out
+    with open(out / "bubbles.csv", newline="") as f:
+        assert all(r["monocular"] == "true" for r in csv.DictReader(f))
+    # an assumed distance 10 % larger scales every length by ~10 %: volumes by ~1.33
+    out2 = tmp_path / "mono2"
+    d = 1.1 * 0.206
+    assert main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(out2), "--cameras", "cam1",
+                 "--mono-distance-m", str(d), "--no-progress"]) == 0
+    s2 = json.loads((out2 / "summary.json").read_text())
+    assert s2["count"] == s["count"]
+    assert 1.2 < s2["mean_volume_m3"] / s["mean_volume_m3"] < 1.45
+    # the pair order does not matter for what is measured
+    out3 = tmp_path / "swap"
+    assert main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(out3), "--cameras", "cam1,cam0",
+                 "--no-progress"]) == 0
+    s3 = json.loads((out3 / "summary.json").read_text())
+    assert s3["count"] == run["summary"]["count"]
+    assert s3["total_volume_m3"] == pytest.approx(run["summary"]["total_volume_m3"], rel=0.01)
+    capsys.readouterr()
+    for bad in ("cam2", "cam0,cam0", "cam0,cam1,cam2"):
+        assert main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(tmp_path / "x"),
+                     "--cameras", bad, "--no-progress"]) == 2
+        assert "--cameras" in capsys.readouterr().err
+    assert main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(tmp_path / "x"),
+                 "--mono-distance-m", "0.2", "--no-progress"]) == 2
+    assert "--mono-distance-m" in capsys.readouterr().err

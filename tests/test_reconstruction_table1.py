@@ -29,10 +29,11 @@ def test_scene_matches_the_paper_setup(scene):
     truth, tc = scene["truth"], scene["truth_col"]
     assert len(truth["bubbles"]) == 300 and len(truth["per_frame"]) == 100
     assert len({b["plume"] for b in truth["bubbles"]}) == 3
-    assert tc["crossing"] == 300                       # every bubble crosses z = 0 during the sequence
-    assert 35e-9 < tc["mean_volume_m3"] < 50e-9        # the paper's 42.62 mm^3
+    assert tc["mean_volume_m3"] == pytest.approx(42.62e-9, rel=1e-6)   # the paper's truth
+    assert tc["mean_rise_speed_m_s"] == pytest.approx(0.3594, rel=1e-6)
     z = T.true_paths(truth)[..., 2]
-    assert (z[0] < -0.1).sum() > 100 and (z[-1] > 0.1).sum() > 100   # born below the view, leaving above it
+    assert (z[0] < -0.12).sum() > 150 and (z[-1] > 0.12).sum() > 150   # born below the view, leaving above it
+    assert tc["crossing"] > 250                          # most cross the flux plane z = 0 within the sequence
 
 
 def test_wide_baseline_meets_the_targets(scene):
@@ -68,7 +69,7 @@ def test_mono_is_flagged_and_has_no_3d_speed(scene):
     s = scene["res"]["Mono"]["summary"]
     mono = scene["cols"]["Mono"]
     assert s["mode"] == "mono" and s["count"] == s["count_monocular"] > 250
-    assert any("monocular mode" in f and "fixed pixel-to-mm" in f for f in s["flags"])
+    assert any("monocular mode" in f and "fixed pixel-to-mm" in f for f in s["notes"])
     assert mono["recall"] >= 0.9
     # the assumed distance is wrong for two of the three plumes: per-plume volume errors of tens of percent
     truth = scene["truth"]

@@ -83,7 +83,7 @@ def run(args) -> int:
     if unvalidated:
         s["flags"].append("bundle NOT_VALIDATED: reconstructed with --allow-unvalidated")
     write_outputs(result, args.out)
-    flags = "".join(f"\n  FLAG: {f}" for f in s["flags"])
+    flags = "".join(f"\n  FLAG: {f}" for f in s["flags"]) + "".join(f"\n  NOTE: {f}" for f in s.get("notes", []))
     mv = s["mean_volume_m3"]
     emit(args, s, f"{args.out}: {s['count']} bubbles ({s['count_stereo']} stereo, {s['count_monocular']} "
                   f"monocular), total {s['total_volume_m3'] * 1e6:.4f} mL, mean "

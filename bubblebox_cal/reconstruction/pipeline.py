@@ -454,8 +454,9 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
                      " their depth and size are guesses")
     flags += [f"no bubble detected in {c} in any frame (camera black, covered or wrong exposure?): "
               + ("nothing to reconstruct" if mono_mode else "every result is monocular") for c in blank]
+    notes = []
     if mono_mode and rows:
-        flags.append(f"monocular mode ({cams[0]}): sizes from a fixed pixel-to-mm ratio at "
+        notes.append(f"monocular mode ({cams[0]}): sizes from a fixed pixel-to-mm ratio at "
                      f"{(mono_distance_m or corridor_distance_m(rig, cams[0])):.3f} m, rotationally symmetric "
                      "bubbles; rise speeds are vertical speeds on that plane, not 3D")
     if rows and not crossing:
@@ -485,7 +486,7 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
         "single_view_observations_absorbed": n_absorbed,
         "track_fragments_joined": n_joined, "merged_tracks_dropped": len(merged), "rise_speed_prior_m_s": prior,
         "stereo_match_rate": match_rate,
-        "flags": flags,
+        "flags": flags, "notes": notes,
         "prior": ("rotationally symmetric about the vertical, fixed pixel-to-mm ratio" if mono_mode else
                   "ellipsoid with a vertical axis and horizontal axes across the two viewing directions"),
     }
