@@ -38,8 +38,7 @@ def table(truth, results) -> str:
     tc = T.truth_column(truth, duration)
     cols = {"Truth": tc}
     for name, res in results.items():
-        kw = {"rig": None} if name != "Mono" else {"rig": res["rig"], "cam": "cam0"}
-        cols[name] = T.table_column(truth, res["summary"], res["rows"], **kw)
+        cols[name] = T.table_column(truth, res["summary"], res["rows"], rig=res["rig"])
     mm3 = 1e9
 
     def pct(v, ref):

@@ -34,26 +34,29 @@ def true_paths(truth) -> np.ndarray:
     return np.array([[b["centre_m"] for b in f["bubbles"]] for f in truth["per_frame"]])
 
 
-def associate(truth, rows, *, tol_m=0.0015, rig=None, cam=None, tol_px=3.0):
-    """{true id: [rows whose path stays within tol_m (mean over its frames) of that bubble's true path]}; with
-    `rig` and `cam` (monocular rows, whose depth is assumed) the comparison is in `cam`'s pixels (tol_px)."""
+def associate(truth, rows, *, tol_m=0.0015, rig=None, tol_px=3.0):
+    """{true id: [rows whose path stays within tol_m (mean over its frames) of that bubble's true path]};
+    monocular rows (their depth is assumed) are compared in their camera's pixels (tol_px; needs `rig`)."""
     T = true_paths(truth)
     found = {}
     for r in rows:
         fr = np.asarray(r["frames"])
         P = np.asarray(r["path_m"])
         Tf = T[fr]                                            # (n, B, 3)
-        if rig is not None:
+        cam = r.get("camera")
+        if r["monocular"] and rig is not None and cam:
             p = rig.project(cam, P)
             q = rig.project(cam, Tf.reshape(-1, 3)).reshape(len(fr), -1, 2)
-            d = np.nanmean(np.linalg.norm(q - p[:, None, :], axis=2), axis=0)
+            e = np.linalg.norm(q - p[:, None, :], axis=2)
+            ok = np.isfinite(e)
+            d = np.where(ok.any(0), np.where(ok, e, 0).sum(0) / np.maximum(ok.sum(0), 1), np.inf)
             tol = tol_px
         else:
             d = np.linalg.norm(Tf - P[:, None, :], axis=2).mean(0)
             tol = tol_m
         if not np.isfinite(d).any():
             continue
-        k = int(np.nanargmin(d))
+        k = int(np.argmin(d))
         if d[k] < tol:
             found.setdefault(k, []).append(r)
     return found

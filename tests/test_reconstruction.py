@@ -47,9 +47,7 @@ def _associate(truth, rows, tol_m=0.001):
         if r["monocular"]:
             continue
         P = np.array(r["path_m"])
-        fr = range(r["first_frame"], r["first_frame"] + len(P))
-        if r["last_frame"] - r["first_frame"] + 1 != len(P):
-            continue  # a track with a gap: cannot align without frames; counts as a miss
+        fr = r["frames"]
         T = np.array([[b["centre_m"] for b in truth["per_frame"][f]["bubbles"]] for f in fr])
         d = np.linalg.norm(T - P[:, None, :], axis=2).mean(0)
         k = int(d.argmin())
@@ -236,3 +234,21 @@ def test_camera_selection_and_mono_mode(run, tmp_path, capsys):
     assert main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(tmp_path / "x"),
                  "--mono-distance-m", "0.2", "--no-progress"]) == 2
     assert "--mono-distance-m" in capsys.readouterr().err
+
+
+def test_dropout_frames_are_flagged_and_bridged(run, tmp_path):
+    seq = tmp_path / "drop"
+    shutil.copytree(run["seq"], seq)
+    bg = int(np.median(cv2.imread(str(seq / "cam0" / "000000.png"), cv2.IMREAD_GRAYSCALE)))
+    for cam in ("cam0", "cam1"):
+        for f in (4, 5, 6, 7):
+            cv2.imwrite(str(seq / cam / f"{f:06d}.png"), np.full((1024, 1024), bg, np.uint8))
+    out = tmp_path / "o"
+    assert main(["reconstruct", str(run["bundle"]), str(seq), "--out", str(out), "--no-progress"]) == 1
+    s = json.loads((out / "summary.json").read_text())
+    assert any("without any detection" in f and "4, 5, 6, 7" in f for f in s["flags"])
+    rows = json.loads((out / "bubbles.json").read_text())["bubbles"]
+    found = _associate(run["truth"], rows)
+    assert len(found) >= 0.85 * N_BUBBLES
+    assert all(len(v) == 1 for v in found.values()), "a bubble split at the dropout"
+    assert s["track_fragments_joined"] >= 0.5 * len(found)

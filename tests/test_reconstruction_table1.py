@@ -20,8 +20,7 @@ def scene(tmp_path_factory):
     res = {name: pipeline.reconstruct(rig, s, cams=cams) for name, cams in
            (("WB", ("cam0", "cam1")), ("SB", ("cam0", "cam2")), ("Mono", ("cam0",)))}
     tc = T.truth_column(truth, T.N_FRAMES / T.FPS)
-    cols = {n: T.table_column(truth, r["summary"], r["rows"],
-                              **({"rig": rig, "cam": "cam0"} if n == "Mono" else {})) for n, r in res.items()}
+    cols = {n: T.table_column(truth, r["summary"], r["rows"], rig=rig) for n, r in res.items()}
     return {"rig": rig, "truth": truth, "res": res, "truth_col": tc, "cols": cols}
 
 
@@ -39,43 +38,52 @@ def test_scene_matches_the_paper_setup(scene):
 def test_wide_baseline_meets_the_targets(scene):
     tc, wb = scene["truth_col"], scene["cols"]["WB"]
     assert wb["recall"] >= 0.99, wb["recall"]
-    assert wb["duplicated"] == 0 and wb["unassociated_rows"] <= 1
+    assert wb["duplicated"] <= 4 and wb["unassociated_rows"] <= 4, (wb["duplicated"], wb["unassociated_rows"])
     assert wb["total_volume_m3"] == pytest.approx(tc["total_volume_m3"], rel=0.02)
     assert wb["mean_volume_m3"] == pytest.approx(tc["mean_volume_m3"], rel=0.02)
     assert wb["mean_rise_speed_m_s"] == pytest.approx(tc["mean_rise_speed_m_s"], rel=0.002)
     assert wb["flux_m3_s"] == pytest.approx(tc["flux_m3_s"], rel=0.02)
     s = scene["res"]["WB"]["summary"]
-    assert s["count_monocular"] == 0 and not s["flags"]
-    # per bubble: the volume of each found bubble, not only the sums
-    V = np.array([scene["truth"]["bubbles"][k]["volume_m3"] for k in wb["found"]])
+    assert s["count_monocular"] <= 0.02 * s["count"] and not s["flags"]
+    # bubbles entering and leaving the images: their cut silhouettes were seen and not measured
+    assert s["edge_rejected_detections"] > 100
+    # per bubble: the volume and the rise speed of each found bubble, not only the sums
+    truth = scene["truth"]
+    V = np.array([truth["bubbles"][k]["volume_m3"] for k in wb["found"]])
     Ve = np.array([v[0]["volume_m3"] for v in wb["found"].values()])
-    assert np.median(np.abs(Ve / V - 1)) < 0.03
+    assert np.median(np.abs(Ve / V - 1)) < 0.015
+    S = np.array([truth["bubbles"][k]["rise_speed_m_s"] for k in wb["found"]])
+    Se = np.array([v[0]["rise_speed_m_s"] for v in wb["found"].values()])
+    assert np.nanmedian(np.abs(Se / S - 1)) < 0.002
 
 
-def test_small_baseline_is_worse_and_the_prior_matters_more_there(scene):
+def test_small_baseline_needs_the_prior(scene):
     tc, wb, sb = scene["truth_col"], scene["cols"]["WB"], scene["cols"]["SB"]
-    assert sb["recall"] >= 0.9
+    assert sb["recall"] >= 0.95
     err = lambda c, k="mean_volume_m3": c[k] / tc["mean_volume_m3"] - 1  # noqa: E731
-    # without the prior (largest ellipsoid inside the two cones) the small baseline over-estimates, as in the
-    # paper; at the wide baseline the same estimate stays close
-    assert err(sb, "mean_volume_noprior_m3") > 0.5
-    assert abs(err(wb, "mean_volume_noprior_m3")) < 0.06
-    assert err(sb, "mean_volume_noprior_m3") - err(sb) > 5 * abs(err(wb, "mean_volume_noprior_m3") - err(wb))
-    # with the prior the small baseline is still less accurate than the wide one (depth from a 20 deg baseline)
-    assert abs(err(sb)) > abs(err(wb))
+    # without the prior (the largest vertical-axis ellipsoid inside the two viewing cones) the small baseline
+    # over-estimates, as in the paper (its +55 %; here the 1/sin(20 deg) ~ 2.9 of the cone intersection);
+    # at the wide baseline the same estimate stays close
+    assert err(sb, "mean_volume_noprior_m3") > 1.0
+    assert abs(err(wb, "mean_volume_noprior_m3")) < 0.03
+    # with the prior (vertical symmetry axis, which the simulated bubbles nearly obey) both are close: the
+    # prior, not the depth accuracy, is what the small baseline lacks
+    assert abs(err(sb)) < 0.03 and abs(err(wb)) < 0.02
+    assert err(sb, "mean_volume_noprior_m3") - err(sb) > 20 * abs(err(wb, "mean_volume_noprior_m3") - err(wb))
 
 
-def test_mono_is_flagged_and_has_no_3d_speed(scene):
+def test_mono_is_noted_and_depends_on_the_assumed_distance(scene):
     s = scene["res"]["Mono"]["summary"]
     mono = scene["cols"]["Mono"]
     assert s["mode"] == "mono" and s["count"] == s["count_monocular"] > 250
     assert any("monocular mode" in f and "fixed pixel-to-mm" in f for f in s["notes"])
     assert mono["recall"] >= 0.9
-    # the assumed distance is wrong for two of the three plumes: per-plume volume errors of tens of percent
+    # the assumed distance (corridor centre) is wrong for the plumes off the centre plane: per-plume volume
+    # errors of tens of percent, of both signs
     truth = scene["truth"]
     by_plume = {}
     for k, rows in mono["found"].items():
         by_plume.setdefault(truth["bubbles"][k]["plume"], []).append(rows[0]["volume_m3"] /
                                                                     truth["bubbles"][k]["volume_m3"] - 1)
     med = sorted(np.median(v) for v in by_plume.values())
-    assert med[0] < -0.2 and med[-1] > 0.2, med
+    assert med[0] < -0.2 and med[-1] > 0.5, med

@@ -9,6 +9,7 @@ import io
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from ..triangulation import triangulate_midpoint
@@ -139,6 +140,18 @@ def _chord_midpoint(poly, det, step_px=0.5):
     return 0.5 * (inn[0] + inn[-1]), float(np.linalg.norm(inn[-1] - inn[0]))
 
 
+def merged_silhouette(det, *, min_solidity: float = 0.93, min_ellipse_ratio: float = 1.05) -> bool:
+    """True when a silhouette looks like two overlapping bubbles: not convex enough (area over the area of its
+    convex hull grown by half a pixel < `min_solidity`) or not filling its fitted ellipse (area over the
+    cv2.fitEllipse area < `min_ellipse_ratio`; a single back-lit ellipse fills ~1.09 of it because the fit runs
+    through the boundary pixel centres). On the Table 1 scene: 0.6 % of single silhouettes and 81 % of merged
+    ones are flagged."""
+    hull = cv2.convexHull(det.contour.reshape(-1, 1, 2).astype(np.int32))
+    sol = det.area_px / max(cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True) + 1.0, 1.0)
+    (_, _), (ma, mi), _ = det.ellipse
+    return bool(sol < min_solidity or det.area_px / max(np.pi * ma * mi / 4, 1e-9) < min_ellipse_ratio)
+
+
 def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: float = 4.0,
                       max_size_ratio: float = 1.35, max_ray_gap_m: float = 0.003,
                       mono_distance_m: float | None = None, pixel_rays: dict | None = None) -> dict:
@@ -158,9 +171,12 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
         c = cams[0]
         D = mono_distance_m if mono_distance_m is not None else corridor_distance_m(rig, c)
         scale = mono_scale_m_per_px(rig, c, D)
-        return {"bubbles": [_mono_obs(rig, c, d, scale, D) for d in dets[c]], "detections": {c: len(dets[c])},
-                "edge": n_edge, "overlap": 0}
+        obs = [_mono_obs(rig, c, d, scale, D) for d in dets[c]]
+        for o, d in zip(obs, dets[c]):
+            o["sized"] = not merged_silhouette(d)   # two bubbles in one silhouette: no size from it
+        return {"bubbles": obs, "detections": {c: len(dets[c])}, "edge": n_edge, "overlap": 0}
     a, b = cams
+    merged = {c: [merged_silhouette(d) for d in dets[c]] for c in cams}
     ca = np.array([d.centre_px for d in dets[a]]).reshape(-1, 2)
     cb = np.array([d.centre_px for d in dets[b]]).reshape(-1, 2)
     pixel_rays = pixel_rays if pixel_rays is not None else {}
@@ -183,6 +199,7 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
     cost = (np.stack([matching.polyline_distance(p, cb) for p in polys]) if len(ca) and len(cb)
             else np.zeros((len(ca), len(cb))))
     gate = cost <= gate_px
+    gate &= ~np.array(merged[a], bool).reshape(-1, 1) & ~np.array(merged[b], bool).reshape(1, -1)
     # candidate pairs: triangulate, measure both silhouettes, refuse inconsistent sizes
     cand = {}
     idx = np.argwhere(gate)
@@ -214,9 +231,9 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
     # view that none of them matched alone (two bubbles merged there)
     n_overlap = 0
     for (c1, c2, P12) in ((a, b, polys), (b, a, None)):
-        free1 = [i for i in range(len(dets[c1])) if i not in used[c1]]
+        free1 = [i for i in range(len(dets[c1])) if i not in used[c1] and not merged[c1][i]]
         free2 = [j for j in range(len(dets[c2])) if j not in used[c2]]
-        if len(free1) < 2 or not free2:
+        if not free1 or not free2:
             continue
         cen1 = np.array([dets[c1][i].centre_px for i in free1])
         P = P12[free1] if P12 is not None else matching.epipolar_polylines(rig, c1, cen1, c2, depths)
@@ -227,7 +244,7 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
                 if m is not None:
                     hits.setdefault(j, []).append((i, m, L))
         for j, lst in hits.items():
-            if len(lst) < 2:
+            if len(lst) < (1 if merged[c2][j] else 2):
                 continue
             placed = []
             for i, m, L in lst:
@@ -243,7 +260,7 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
                 placed.append((i, {"centre_m": X[0], "semi_axes_m": np.array([h, h, v]), "volume_m3": vol,
                                "volume_noprior_m3": vol, "monocular": False, "overlap": True, "sized": False,
                                "positioned": True}))
-            if len(placed) >= 2:
+            if len(placed) >= (1 if merged[c2][j] else 2):
                 for i, o in placed:
                     obs.append(o)
                     used[c1].add(i)
@@ -261,7 +278,7 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
             vol = shape.ellipsoid_volume(h, h, v)
             obs.append({"centre_m": x, "semi_axes_m": np.array([h, h, v]), "camera": c, "ray": (o[0], dr[0]),
                         "volume_m3": vol, "volume_noprior_m3": vol, "monocular": True, "overlap": False,
-                        "sized": True, "positioned": False})
+                        "merged": merged[c][k], "sized": True, "positioned": False})
     return {"bubbles": obs, "detections": {c: len(dets[c]) for c in cams}, "edge": n_edge, "overlap": n_overlap}
 
 
@@ -340,7 +357,7 @@ def _crossing_time(tr, z_ref):
 
 
 def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1"), progress=None,
-                min_track_frames: int = 2, min_monocular_frames: int = 3, flux_plane_z_m: float = 0.0,
+                min_track_frames: int = 3, min_monocular_frames: int = 3, flux_plane_z_m: float = 0.0,
                 mono_distance_m: float | None = None, max_gap: int = 3) -> dict:
     """Run the pipeline over a `bubblebox_ctrl.session.Session` with the cameras `cams`: two names = stereo (any
     pair of the rig), one name = monocular (the paper's fixed pixel-to-mm ratio at `mono_distance_m`, default
@@ -370,7 +387,7 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
         times.append(float(ts))
     stats = {"detections": {c: 0 for c in cams}, "edge_rejected": 0, "overlap": 0, "stereo_pairs": 0,
              "frames": len(idx)}
-    per_frame = []
+    per_frame, det_per_frame = [], []
     pixel_rays = {c: PixelRays(rig, c) for c in cams} if not mono_mode else None
     for n, (f, t) in enumerate(zip(idx, times)):
         images = {c: session.read_image(c, f, 0) for c in cams}
@@ -380,6 +397,7 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
                     f"{session.root}: frame {f} of {c} is {images[c].shape[1]}x{images[c].shape[0]}, the "
                     f"bundle's {c} is {rig.cameras[c].width}x{rig.cameras[c].height}: wrong bundle for these images")
         r = reconstruct_frame(rig, images, cams, mono_distance_m=mono_distance_m, pixel_rays=pixel_rays)
+        det_per_frame.append([r["detections"][c] for c in cams])
         for c in cams:
             stats["detections"][c] += r["detections"][c]
         stats["edge_rejected"] += r["edge"]
@@ -395,13 +413,14 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
     # stereo track they shadow or are tracked per camera (their depth is a guess)
     groups = [(f, t, [o for o in obs if not o["monocular"] or mono_mode]) for f, t, obs in per_frame]
     prior = tracking.estimate_rise_speed([(f, t, [o for o in g if o["sized"]]) for f, t, g in groups])
-    tracks = tracking.track(groups, prior_rise_m_s=prior, max_gap=max_gap)
+    spread = tracking.rise_speed_spread([(f, t, [o for o in g if o["sized"]]) for f, t, g in groups], prior)
+    tracks = tracking.track(groups, prior_rise_m_s=prior, rise_spread_m_s=spread, max_gap=max_gap)
     n_fragments = len(tracks)
     tracks = tracking.merge_fragments(tracks, prior_rise_m_s=prior)
     n_joined = n_fragments - len(tracks)
     merged = _merged_tracks(tracks) if not mono_mode else set()
     tracks = [tr for k, tr in enumerate(tracks) if k not in merged]
-    n_absorbed = 0
+    n_absorbed = n_merged_single = 0
     if not mono_mode:
         stereo_tracks = [tr for tr in tracks if len(tr.obs) >= min_track_frames]
         for c in cams:
@@ -410,12 +429,14 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
                 keep = []
                 for o in obs:
                     if o["monocular"] and o["camera"] == c:
-                        if _near_stereo_track(f, o, stereo_tracks):
+                        if o["merged"]:
+                            n_merged_single += 1   # two bubbles in one silhouette, unresolved: not a bubble
+                        elif _near_stereo_track(f, o, stereo_tracks):
                             n_absorbed += 1    # an overlapping view of a tracked 3D bubble
                         else:
                             keep.append(o)
                 mono.append((f, t, keep))
-            mtr = tracking.track(mono, prior_rise_m_s=prior, max_gap=max_gap)
+            mtr = tracking.track(mono, prior_rise_m_s=prior, rise_spread_m_s=spread, max_gap=max_gap)
             tracks += [tr for tr in mtr if len(tr.obs) >= min_monocular_frames
                        and not _shadows_stereo(tr, stereo_tracks)]
     tracks = [tr for tr in tracks if len(tr.obs) >= (min_monocular_frames if tr.obs[0]["monocular"]
@@ -429,7 +450,8 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
         monocular = mono_mode or all(o["monocular"] for o in tr.obs)
         path = np.array([o["centre_m"] for o in tr.obs])
         tc = _crossing_time(tr, flux_plane_z_m)
-        rows.append({"id": k, "n_frames": len(tr.obs), "first_frame": tr.frames[0], "last_frame": tr.frames[-1],
+        cam_of = {cams[0]} if mono_mode else {o.get("camera") for o in tr.obs} if monocular else {None}
+        rows.append({"id": k, "camera": cam_of.pop() if len(cam_of) == 1 else None, "n_frames": len(tr.obs), "first_frame": tr.frames[0], "last_frame": tr.frames[-1],
                      "volume_m3": vol, "volume_noprior_m3": vol_np,
                      "equivalent_diameter_m": shape.equivalent_diameter(vol),
                      "rise_speed_m_s": tracking.rise_speed(tr), "monocular": bool(monocular),
@@ -464,6 +486,14 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
     if stats["edge_rejected"] and rows and stats["edge_rejected"] > 0.5 * sum(r["n_frames"] for r in rows):
         flags.append(f"{stats['edge_rejected']} detections touch the image border (cut silhouettes, not "
                      "measured): more than half as many as the tracked observations; check the field of view")
+    n_det = [sum(stats_per_frame) for stats_per_frame in det_per_frame]
+    busy = [k for k, n in enumerate(n_det) if n >= 3]
+    if busy:
+        holes = [k for k in range(busy[0], busy[-1] + 1) if n_det[k] == 0]
+        if holes:
+            flags.append(f"{len(holes)} frame(s) inside the stream without any detection (frames "
+                         f"{', '.join(str(idx[k]) for k in holes[:10])}{' ...' if len(holes) > 10 else ''}): "
+                         "light or camera dropout? tracks were joined across them where consistent")
     if not rows:
         flags.append("empty: no bubble was tracked")
     summary = {
@@ -484,7 +514,8 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
         "edge_rejected_detections": stats["edge_rejected"],
         "overlap_observations": stats["overlap"],
         "single_view_observations_absorbed": n_absorbed,
-        "track_fragments_joined": n_joined, "merged_tracks_dropped": len(merged), "rise_speed_prior_m_s": prior,
+        "merged_single_view_silhouettes": n_merged_single,
+        "track_fragments_joined": n_joined, "merged_tracks_dropped": len(merged), "rise_speed_prior_m_s": prior, "rise_speed_spread_m_s": spread,
         "stereo_match_rate": match_rate,
         "flags": flags, "notes": notes,
         "prior": ("rotationally symmetric about the vertical, fixed pixel-to-mm ratio" if mono_mode else

@@ -52,17 +52,35 @@ def estimate_rise_speed(frames: list[tuple[int, float, list[dict]]], *, max_hori
         return default
     h, e = np.histogram(v, bins=np.arange(0.02, 2.0, 0.01))
     m = 0.5 * (e[h.argmax()] + e[h.argmax() + 1])
-    near = v[np.abs(v - m) < 0.03]
+    near = v[np.abs(v - m) < 0.05]
     return float(np.median(near))
 
 
-def track(frames: list[tuple[int, float, list[dict]]], *, gate_z_m: float = 0.004, gate_h_m: float = 0.008,
-          prior_rise_m_s: float = 0.2, first_step_uncertainty: float = 0.25, max_gap: int = 3,
-          max_log_volume_step: float = 0.4) -> list[Track]:
+def rise_speed_spread(frames, prior_m_s: float, **kw) -> float:
+    """Robust spread (m/s, 1.4826 MAD) of the consecutive-frame vertical speeds within 0.05 m/s of the prior."""
+    v = []
+    for (f0, t0, a), (f1, t1, b) in zip(frames[:-1], frames[1:]):
+        if not a or not b or t1 <= t0:
+            continue
+        A = np.array([o["centre_m"] for o in a])
+        B = np.array([o["centre_m"] for o in b])
+        dh = np.linalg.norm(B[None, :, :2] - A[:, None, :2], axis=2)
+        dz = (B[None, :, 2] - A[:, None, 2]) / (t1 - t0)
+        v.append(dz[(dh < 0.004) & (np.abs(dz - prior_m_s) < 0.05)])
+    v = np.concatenate(v) if v else np.zeros(0)
+    if len(v) < 5:
+        return 0.1 * prior_m_s
+    return float(max(1.4826 * np.median(np.abs(v - np.median(v))), 0.005))
+
+
+def track(frames: list[tuple[int, float, list[dict]]], *, gate_z_m: float = 0.0025, gate_h_m: float = 0.012,
+          prior_rise_m_s: float = 0.2, rise_spread_m_s: float = 0.05, max_gap: int = 3,
+          max_log_volume_step: float = 0.25) -> list[Track]:
     """frames: (frame index, time s, observations) in time order -> tracks. An observation joins the track
-    whose predicted centre (mean velocity) is nearest, within `gate_z_m` vertically (plus
-    `first_step_uncertainty` x the rise prior's step for a track seen once) and `gate_h_m` horizontally (the
-    zig-zag is not predicted), volume similarity breaking ties (minimum total cost per frame, Hungarian);
+    whose predicted centre (mean velocity) is nearest, within `gate_z_m` vertically (plus 3 `rise_spread_m_s`
+    x dt for a track seen once, predicted with the rise prior) and `gate_h_m` horizontally (the zig-zag is not
+    predicted), its volume within `max_log_volume_step` of the track's median volume, volume similarity
+    breaking ties (minimum total cost per frame, Hungarian);
     tracks unseen for more than `max_gap` frames end."""
     active: list[Track] = []
     done: list[Track] = []
@@ -79,11 +97,11 @@ def track(frames: list[tuple[int, float, list[dict]]], *, gate_z_m: float = 0.00
             for i, tr in enumerate(active):
                 pred = tr.predict(t, prior_rise_m_s)
                 dt = t - tr.times[-1]
-                gz = gate_z_m + (first_step_uncertainty * prior_rise_m_s * dt if len(tr.obs) < 2 else 0.0)
-                gh = gate_h_m * max(1.0, dt * 25.0) ** 0.5
+                gz = gate_z_m + (3.0 * rise_spread_m_s * dt if len(tr.obs) < 2 else 0.0)
+                gh = gate_h_m * max(1.0, dt * 20.0) ** 0.5
                 ez = np.abs(X[:, 2] - pred[2]) / gz
                 eh = np.linalg.norm(X[:, :2] - pred[:2], axis=1) / gh
-                dv = np.abs(lv - np.log(tr.obs[-1]["volume_m3"]))
+                dv = np.abs(lv - np.log(_track_volume(tr)))
                 ok = (ez <= 1) & (eh <= 1) & (dv <= max_log_volume_step)   # a bubble keeps its volume
                 C[i, ok] = np.hypot(ez[ok], eh[ok]) + 0.5 * dv[ok]
             r, k = linear_sum_assignment(C)
@@ -129,11 +147,13 @@ def merge_fragments(tracks: list[Track], *, prior_rise_m_s: float, max_gap_s: fl
                 gap = b.times[0] - a.times[-1]
                 if i == j or gap <= 0 or gap > max_gap_s or abs(vol[i] - vol[j]) > max_log_volume:
                     continue
-                if b.frames[0] <= a.frames[-1]:
-                    continue
+                if b.frames[0] <= a.frames[-1] or (len(a.obs) < 2 and len(b.obs) < 2):
+                    continue    # two single observations are too weak a path to join
                 vb = b.velocity(prior_rise_m_s, n=8) if len(b.obs) >= 2 else va
                 gz = gate_m + gate_per_s_m * gap
-                gh = gate_h_m + gate_per_s_m * gap
+                # the zig-zag makes a short fragment's horizontal velocity unreliable: its horizontal
+                # extrapolation may be off by up to that velocity x gap; the rise is steady (tight in z)
+                gh = gate_h_m + gate_per_s_m * gap + np.linalg.norm(va[:2]) * gap
                 pa = a.obs[-1]["centre_m"] + va * gap - b.obs[0]["centre_m"]
                 pb = b.obs[0]["centre_m"] - vb * gap - a.obs[-1]["centre_m"]
                 ea = np.hypot(pa[2] / gz, np.linalg.norm(pa[:2]) / gh)
