@@ -68,7 +68,7 @@ def table(truth, results) -> str:
         f"{cols[n]['duplicated']} / {cols[n]['unassociated_rows']}" for n in RUNS) + " |")
     lines.append(f"| flux through z = 0, mL/min | {tc['flux_m3_s'] * 6e7:.3f} | " + " | ".join(
         pct(cols[n]["flux_m3_s"] * 6e7, tc["flux_m3_s"] * 6e7) for n in RUNS) + " |")
-    p = ["", "Paper (Table 1): | Truth | WB | SB | Mono |", "|---|---|---|---|---|"]
+    p = ["", "Paper (Table 1):", "", "| | Truth | WB | SB | Mono |", "|---|---|---|---|---|"]
     for k, lab in enumerate(("total volume, mm^3", "average volume, mm^3", "average velocity, cm/s", "# bubbles")):
         p.append(f"| {lab} | " + " | ".join("-" if PAPER[c][k] is None else f"{PAPER[c][k]:,}" for c in PAPER) + " |")
     return "\n".join(lines + p)

@@ -149,6 +149,12 @@ def test_empty_sequence_and_black_camera_are_flagged(run, tmp_path, capsys):
     s = json.loads((out / "summary.json").read_text())
     assert any("cam1" in f and "monocular" in f for f in s["flags"])
     assert s["count_stereo"] == 0 and s["count"] == s["count_monocular"] > 0
+    # mono mode on the black camera: nothing, said so
+    out = tmp_path / "o3"
+    assert main(["reconstruct", str(run["bundle"]), str(black), "--out", str(out), "--cameras", "cam1",
+                 "--no-progress"]) == 1
+    s = json.loads((out / "summary.json").read_text())
+    assert s["count"] == 0 and any("cam1" in f and "nothing to reconstruct" in f for f in s["flags"])
 
 
 def test_missing_sequence_is_a_clear_input_error(run, tmp_path, capsys):

@@ -87,3 +87,23 @@ def test_mono_is_noted_and_depends_on_the_assumed_distance(scene):
                                                                     truth["bubbles"][k]["volume_m3"] - 1)
     med = sorted(np.median(v) for v in by_plume.values())
     assert med[0] < -0.2 and med[-1] > 0.5, med
+
+
+def test_overlapping_bubbles_keep_identity_and_volume(scene):
+    """Bubbles whose silhouettes overlap another bubble's (simulator truth) in cam0 or cam1 in >= 3 frames: the
+    one-to-many assignment and the tracks must still find each once, with its own volume."""
+    truth, wb = scene["truth"], scene["cols"]["WB"]
+    n_ov = {}
+    for f in truth["per_frame"]:
+        for cam in ("cam0", "cam1"):
+            for a, b in f.get("overlaps", {}).get(cam, []):
+                n_ov[a] = n_ov.get(a, 0) + 1
+                n_ov[b] = n_ov.get(b, 0) + 1
+    hard = [k for k, n in n_ov.items() if n >= 3]
+    assert len(hard) > 50                      # the scene does exercise overlaps
+    found = [k for k in hard if k in wb["found"]]
+    assert len(found) >= 0.97 * len(hard)    # measured 152 of 154
+    assert sum(len(wb["found"][k]) > 1 for k in found) <= 3
+    err = [wb["found"][k][0]["volume_m3"] / truth["bubbles"][k]["volume_m3"] - 1 for k in found]
+    assert np.median(np.abs(err)) < 0.02
+    assert scene["res"]["WB"]["summary"]["overlap_observations"] > 100
