@@ -147,7 +147,7 @@ def paper_table1_bubbles(seed: int = 0, *, n: int = 300, frames: int = 100, fps:
                          diameter_m=PAPER_TABLE1_DIAMETER, sources_m=PAPER_TABLE1_SOURCES,
                          rise_m_s=(0.3594, 0.03), source_z_m: float = -0.14, full_view_z_m: float = -0.075,
                          min_frames: int = 3, plume_sd_m: float = 0.003,
-                         match_paper_means: bool = True) -> list[BubbleSpec]:
+                         match_paper_means: bool | None = None) -> list[BubbleSpec]:
     """The Table 1 scene of Jordt et al. 2015: `n` bubbles in len(`sources_m`) plumes (x, y of each source, m),
     each released at height `source_z_m` (below every camera's view) at its birth time, rising at a normal
     (mean, sd) speed (m/s, truncated at mean +- 2.5 sd).
@@ -158,6 +158,8 @@ def paper_table1_bubbles(seed: int = 0, *, n: int = 300, frames: int = 100, fps:
     seen whole for at least `min_frames` frames (checked from the renders: `frames_visible_all` in the truth).
     `match_paper_means`: scale the drawn diameters and speeds so that the scene's mean volume and mean rise
     speed are exactly the paper's ground truth (42.62 mm^3, 35.94 cm/s); the distributions keep their shapes.
+    None (default): only the quantities left at their defaults (the paper's) are matched; a `diameter_m` or
+    `rise_m_s` mean of your own is used as drawn.
     """
     if n < 0 or frames < 1 or fps <= 0 or not sources_m:
         raise ValueError("paper_table1_bubbles: n >= 0, frames >= 1, fps > 0 and at least one source please")
@@ -166,8 +168,11 @@ def paper_table1_bubbles(seed: int = 0, *, n: int = 300, frames: int = 100, fps:
     diams = sample_diameters(diameter_m, n, rng)
     mean, sd = rise_m_s
     v = np.clip(rng.normal(mean, sd, size=n), mean - 2.5 * sd, mean + 2.5 * sd)
-    if match_paper_means and n:
+    match_d = (diameter_m == PAPER_TABLE1_DIAMETER) if match_paper_means is None else match_paper_means
+    match_v = (mean == PAPER_TABLE1["mean_rise_m_s"]) if match_paper_means is None else match_paper_means
+    if match_d and n:
         diams = diams * (PAPER_TABLE1["mean_volume_m3"] / np.mean(np.pi / 6 * diams ** 3)) ** (1 / 3)
+    if match_v and n:
         v = v * PAPER_TABLE1["mean_rise_m_s"] / v.mean()
     if np.any(v <= 0):
         raise ValueError(f"paper_table1_bubbles: rise_m_s {rise_m_s} gives non-positive speeds")
@@ -335,7 +340,7 @@ def _project_boxes(rig, cam, states, margin_px, W, H):
 
 
 def _render_float(rig, cam, states, *, supersample=2, margin_px=3, cache: RayCache | None = None,
-                  want_info=False):
+                  want_info=False, want_layers=False):
     """Float image (H, W) of `states` (only born ones) and, with `want_info`, per bubble id the silhouette
     (area_px, centroid_px, bbox_px, touches_border) and the overlapping pairs [[id_a, id_b], ...] (a sample ray
     hitting both). Also the per-bubble layers {id: (v0, u0, delta image patch)} for the defocus blur."""
@@ -351,12 +356,19 @@ def _render_float(rig, cam, states, *, supersample=2, margin_px=3, cache: RayCac
     todo = [(st, bx) for st, bx in zip(live, boxes) if bx is not None]
     if not todo:
         return img, info, layers
-    mask = np.zeros((H, W), bool)
+    # work inside the bounding rectangle of the boxes (same row-major pixel order as over the whole image)
+    bu0 = min(b[0] for _, b in todo)
+    bv0 = min(b[1] for _, b in todo)
+    bu1 = max(b[2] for _, b in todo)
+    bv1 = max(b[3] for _, b in todo)
+    mask = np.zeros((bv1 - bv0 + 1, bu1 - bu0 + 1), bool)
     for _, (u0, v0, u1, v1) in todo:
-        mask[v0:v1 + 1, u0:u1 + 1] = True
+        mask[v0 - bv0:v1 - bv0 + 1, u0 - bu0:u1 - bu0 + 1] = True
     vv, uu = np.nonzero(mask)
-    pix_index = np.full((H, W), -1, np.int64)
+    pix_index = np.full(mask.shape, -1, np.int64)
     pix_index[vv, uu] = np.arange(vv.size)
+    vv = vv + bv0
+    uu = uu + bu0
     if cache is None:
         du, dv = _offsets(s)
         pu = (uu[:, None] + du[None, :]).ravel()
@@ -373,7 +385,7 @@ def _render_float(rig, cam, states, *, supersample=2, margin_px=3, cache: RayCac
     kk = np.arange(ss)
     du, dv = _offsets(s)
     for j, (st, (u0, v0, u1, v1)) in enumerate(todo):
-        pidx = pix_index[v0:v1 + 1, u0:u1 + 1].ravel()
+        pidx = pix_index[v0 - bv0:v1 - bv0 + 1, u0 - bu0:u1 - bu0 + 1].ravel()
         sel = (pidx[:, None] * ss + kk[None, :]).ravel()
         t, cosi = _hits(o[sel], d[sel], st)
         hit = np.isfinite(t)
@@ -398,6 +410,10 @@ def _render_float(rig, cam, states, *, supersample=2, margin_px=3, cache: RayCac
                                            or pv_i.max() == H - 1)}
     val[~np.isfinite(o[:, 0])] = 0.0
     img[vv, uu] = val.reshape(-1, ss).mean(1)
+    if want_info:  # the unoccluded part of each silhouette (samples where the bubble is the nearest hit)
+        for j, hs in enumerate(hit_lists):
+            if hs.size:
+                info["silhouettes"][todo[j][0]["id"]]["visible_area_px"] = float((owner[hs] == j).sum() / ss)
     if want_info and len(hit_lists) > 1:
         import scipy.sparse as sp
 
@@ -409,11 +425,13 @@ def _render_float(rig, cam, states, *, supersample=2, margin_px=3, cache: RayCac
             pairs = sorted({(min(todo[a][0]["id"], todo[b][0]["id"]), max(todo[a][0]["id"], todo[b][0]["id"]))
                             for a, b in zip(C.row, C.col) if a < b})
             info["overlaps"] = [list(p) for p in pairs]
+    if not want_layers:
+        return img, info, layers
     # layers: bubble j's contribution (its pixels' value minus background, per pixel mean over samples)
     own = owner.reshape(-1, ss)
     dval = (val - BACKGROUND).reshape(-1, ss)
     for j, (st, (u0, v0, u1, v1)) in enumerate(todo):
-        pidx = pix_index[v0:v1 + 1, u0:u1 + 1]
+        pidx = pix_index[v0 - bv0:v1 - bv0 + 1, u0 - bu0:u1 - bu0 + 1]
         mine = (own[pidx.ravel()] == j)
         patch = np.where(mine, dval[pidx.ravel()], 0.0).mean(1).reshape(pidx.shape)
         layers[st["id"]] = (v0, u0, patch)
@@ -541,7 +559,7 @@ def render_frame(rig, cam: str, bubbles: list[BubbleSpec], t: float, *, supersam
         tk = t if n_mb == 1 else t + ((k + 0.5) / n_mb - 0.5) * blur.exposure_s
         sts = states if (n_mb == 1 and states is not None) else [bubble_state(b, tk) for b in bubbles]
         img, inf, layers = _render_float(rig, cam, sts, supersample=supersample, margin_px=blur_margin,
-                                         cache=cache, want_info=(n_mb == 1))
+                                         cache=cache, want_info=(n_mb == 1), want_layers=blur.defocus)
         if blur.defocus and layers:
             C = np.array([s["centre_m"] for s in sts])
             coc = circle_of_confusion_px(rig, cam, C, blur.focus_m, blur.aperture_m)
@@ -627,16 +645,24 @@ def simulate_sequence(rig, out, bubbles: list[BubbleSpec], *, frames: int, fps: 
                                        "motion_samples": {c: frame_info[c]["motion_samples"] for c in cameras}})
             if progress:
                 progress(f)
+    overlapped = {b.id: set() for b in bubbles}     # frames where the bubble overlaps another in some camera
+    for pf in truth["per_frame"]:
+        for c in cameras:
+            for i, j in pf["overlaps"][c]:
+                overlapped[i].add(pf["frame"])
+                overlapped[j].add(pf["frame"])
     for b in bubbles:
         st = bubble_state(b, 0.0)
         all_cams = sorted(set.intersection(*(set(fully[b.id][c]) for c in cameras))) if cameras else []
+        isolated = [f for f in all_cams if f not in overlapped[b.id]]
         birth_frame = 0 if not math.isfinite(b.birth_s) else max(0, math.ceil(b.birth_s * fps - 1e-9))
         truth["bubbles"].append({"id": b.id, "plume": b.plume, "equivalent_diameter_m": b.diameter_m,
                                  "volume_m3": st["volume_m3"], "rise_speed_m_s": b.rise_m_s,
                                  "zigzag_amplitude_m": b.zigzag_amp_m, "zigzag_hz": b.zigzag_hz,
                                  "birth_s": b.birth_s if math.isfinite(b.birth_s) else None,
                                  "birth_frame": birth_frame, "frames_in_view": inview[b.id],
-                                 "frames_fully_visible": fully[b.id], "frames_visible_all": all_cams})
+                                 "frames_fully_visible": fully[b.id], "frames_visible_all": all_cams,
+                                 "frames_isolated_all": isolated})
     truth["summary"] = truth_summary(truth)
     truth["ray_cache"] = {c: {"tiles": len(caches[c]._tiles), "tile_misses": caches[c].misses,
                               "bytes": caches[c].bytes} for c in cameras} if ray_cache else None
@@ -656,6 +682,10 @@ def truth_summary(truth: dict) -> dict:
         out["total_volume_m3"] = float(np.sum([b["volume_m3"] for b in bs]))
         out["mean_rise_speed_m_s"] = float(np.mean([b["rise_speed_m_s"] for b in bs]))
         out["min_frames_visible_all"] = int(min(len(b["frames_visible_all"]) for b in bs))
+        if all("frames_isolated_all" in b for b in bs):
+            iso = np.array([len(b["frames_isolated_all"]) for b in bs])
+            out["bubbles_isolated_3_frames"] = int((iso >= 3).sum())
+            out["bubbles_never_isolated"] = int((iso == 0).sum())
     ov = {}
     for c in cams:
         n_vis = n_ov = 0
