@@ -171,10 +171,10 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
         c = cams[0]
         D = mono_distance_m if mono_distance_m is not None else corridor_distance_m(rig, c)
         scale = mono_scale_m_per_px(rig, c, D)
-        obs = [_mono_obs(rig, c, d, scale, D) for d in dets[c]]
-        for o, d in zip(obs, dets[c]):
-            o["sized"] = not merged_silhouette(d)   # two bubbles in one silhouette: no size from it
-        return {"bubbles": obs, "detections": {c: len(dets[c])}, "edge": n_edge, "overlap": 0}
+        # a silhouette of two bubbles is neither a size nor a position: the tracks bridge it
+        keep = [d for d in dets[c] if not merged_silhouette(d)]
+        return {"bubbles": [_mono_obs(rig, c, d, scale, D) for d in keep], "detections": {c: len(dets[c])},
+                "edge": n_edge, "overlap": len(dets[c]) - len(keep)}
     a, b = cams
     merged = {c: [merged_silhouette(d) for d in dets[c]] for c in cams}
     ca = np.array([d.centre_px for d in dets[a]]).reshape(-1, 2)
