@@ -8,8 +8,14 @@ DESCRIPTION = """SEQUENCE is a session folder or two folders LEFT_DIR RIGHT_DIR 
 name (give --fps when frames carry no timestamps). DIR receives bubbles.csv, bubbles.json and summary.json
 (docs/reconstruction.md). A bundle not validated is refused unless --allow-unvalidated.
 
-example:
+--cameras picks the pair (any two cameras of the bundle) or one camera for monocular mode (fixed
+pixel-to-mm ratio at --mono-distance-m, default the corridor centre). flux_m3_s counts the bubbles crossing
+the plane z = --flux-plane-z-m (rig frame) upwards, per second.
+
+examples:
   bubblebox-cal reconstruct bundle.json seq --out result
+  bubblebox-cal reconstruct bundle.json seq --cameras cam0,cam2 --out small-baseline
+  bubblebox-cal reconstruct bundle.json seq --cameras cam0 --out mono
 """
 
 
