@@ -311,6 +311,29 @@ def _track_position(st, f, max_extrapolate: int = 2):
     return np.array([np.interp(f, fr, X[:, k]) for k in range(3)])
 
 
+def _trim_ends(tr, *, max_dz_m: float = 0.002, max_trim: int = 3) -> int:
+    """Drop up to `max_trim` observations at either end of a track (>= 5 observations) whose height is off the
+    straight z(t) line of the rest by more than `max_dz_m` (a bubble rises steadily: such an end is a merged
+    silhouette or another bubble picked up while the track was young). Returns the number dropped."""
+    n = 0
+    for _ in range(2 * max_trim):
+        if len(tr.obs) < 5:
+            break
+        t = np.asarray(tr.times)
+        z = np.array([o["centre_m"][2] for o in tr.obs])
+        res = {}
+        for end, keep in ((0, slice(1, None)), (-1, slice(None, -1))):
+            p = np.polyfit(t[keep], z[keep], 1)
+            res[end] = abs(np.polyval(p, t[end]) - z[end])
+        end = max(res, key=res.get)
+        if res[end] <= max_dz_m:
+            break
+        for lst in (tr.frames, tr.times, tr.obs):
+            lst.pop(end)
+        n += 1
+    return n
+
+
 def _merged_tracks(tracks) -> set:
     """Indices of 3D tracks that are two bubbles merged in both views: at most of their frames the centre of
     another, at least as long, track (interpolated, or extrapolated up to 3 frames: a blob that splits into two
@@ -418,6 +441,7 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
     n_fragments = len(tracks)
     tracks = tracking.merge_fragments(tracks, prior_rise_m_s=prior)
     n_joined = n_fragments - len(tracks)
+    n_trimmed = sum(_trim_ends(tr) for tr in tracks) if not mono_mode else 0
     merged = _merged_tracks(tracks) if not mono_mode else set()
     tracks = [tr for k, tr in enumerate(tracks) if k not in merged]
     n_absorbed = n_merged_single = 0
@@ -515,7 +539,8 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
         "overlap_observations": stats["overlap"],
         "single_view_observations_absorbed": n_absorbed,
         "merged_single_view_silhouettes": n_merged_single,
-        "track_fragments_joined": n_joined, "merged_tracks_dropped": len(merged), "rise_speed_prior_m_s": prior, "rise_speed_spread_m_s": spread,
+        "track_fragments_joined": n_joined, "merged_tracks_dropped": len(merged),
+        "track_end_observations_trimmed": n_trimmed, "rise_speed_prior_m_s": prior, "rise_speed_spread_m_s": spread,
         "stereo_match_rate": match_rate,
         "flags": flags, "notes": notes,
         "prior": ("rotationally symmetric about the vertical, fixed pixel-to-mm ratio" if mono_mode else
