@@ -47,9 +47,7 @@ def _associate(truth, rows, tol_m=0.001):
         if r["monocular"]:
             continue
         P = np.array(r["path_m"])
-        fr = range(r["first_frame"], r["first_frame"] + len(P))
-        if r["last_frame"] - r["first_frame"] + 1 != len(P):
-            continue  # a track with a gap: cannot align without frames; counts as a miss
+        fr = r["frames"]
         T = np.array([[b["centre_m"] for b in truth["per_frame"][f]["bubbles"]] for f in fr])
         d = np.linalg.norm(T - P[:, None, :], axis=2).mean(0)
         k = int(d.argmin())
@@ -108,7 +106,16 @@ def test_outputs_and_summary(run):
     assert len(rows) == s["count"] >= 0.85 * N_BUBBLES
     assert {"id", "n_frames", "volume_m3", "equivalent_diameter_m", "rise_speed_m_s", "monocular"} <= set(rows[0])
     assert sum(float(r["volume_m3"]) for r in rows) == pytest.approx(s["total_volume_m3"], rel=1e-9)
-    assert s["flux_m3_s"] == pytest.approx(s["total_volume_m3"] / s["duration_s"])
+    assert s["flux_tracked_m3_s"] == pytest.approx(s["total_volume_m3"] / s["duration_s"])
+    # crossing flux against the truth: the bubbles whose true centre passes z = 0 during the sequence
+    z = np.array([[b["centre_m"][2] for b in f["bubbles"]] for f in run["truth"]["per_frame"]])
+    crossing = [b for b in run["truth"]["bubbles"] if z[0, b["id"]] < 0 <= z[-1, b["id"]]]
+    assert len(crossing) >= 3
+    true_flux = sum(b["volume_m3"] for b in crossing) / s["duration_s"]
+    assert s["flux_m3_s"] == pytest.approx(true_flux, rel=0.1)
+    assert s["flux_ml_s"] == pytest.approx(s["flux_m3_s"] * 1e6) and s["flux_ml_min"] == pytest.approx(
+        s["flux_m3_s"] * 6e7)
+    assert s["flux_crossing_count"] == len(crossing)
     true_total = sum(b["volume_m3"] for b in run["truth"]["bubbles"])
     assert abs(s["total_volume_m3"] / true_total - 1) < 0.25  # includes monocular guesses; see docs
 
@@ -142,6 +149,12 @@ def test_empty_sequence_and_black_camera_are_flagged(run, tmp_path, capsys):
     s = json.loads((out / "summary.json").read_text())
     assert any("cam1" in f and "monocular" in f for f in s["flags"])
     assert s["count_stereo"] == 0 and s["count"] == s["count_monocular"] > 0
+    # mono mode on the black camera: nothing, said so
+    out = tmp_path / "o3"
+    assert main(["reconstruct", str(run["bundle"]), str(black), "--out", str(out), "--cameras", "cam1",
+                 "--no-progress"]) == 1
+    s = json.loads((out / "summary.json").read_text())
+    assert s["count"] == 0 and any("cam1" in f and "nothing to reconstruct" in f for f in s["flags"])
 
 
 def test_missing_sequence_is_a_clear_input_error(run, tmp_path, capsys):
@@ -192,3 +205,56 @@ def test_pipeline_does_not_import_the_calibration_code():
             "'bubblebox_cal.virtual_tank', 'bubblebox_cal.intrinsics'))]; print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_camera_selection_and_mono_mode(run, tmp_path, capsys):
+    out = tmp_path / "mono"
+    assert main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(out), "--cameras", "cam1",
+                 "--no-progress"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["mode"] == "mono" and s["cameras"] == ["cam1"] and s["count"] == s["count_monocular"] > 0
+    assert any("fixed pixel-to-mm" in n for n in s["notes"]) and not s["flags"]
+    assert "NOTE: monocular mode" in capsys.readouterr().out
+    with open(out / "bubbles.csv", newline="") as f:
+        assert all(r["monocular"] == "true" for r in csv.DictReader(f))
+    # an assumed distance 10 % larger scales every length by ~10 %: volumes by ~1.33
+    out2 = tmp_path / "mono2"
+    d = 1.1 * 0.206
+    assert main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(out2), "--cameras", "cam1",
+                 "--mono-distance-m", str(d), "--no-progress"]) == 0
+    s2 = json.loads((out2 / "summary.json").read_text())
+    assert s2["count"] == s["count"]
+    assert 1.2 < s2["mean_volume_m3"] / s["mean_volume_m3"] < 1.45
+    # the pair order does not matter for what is measured
+    out3 = tmp_path / "swap"
+    assert main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(out3), "--cameras", "cam1,cam0",
+                 "--no-progress"]) == 0
+    s3 = json.loads((out3 / "summary.json").read_text())
+    assert s3["count"] == run["summary"]["count"]
+    assert s3["total_volume_m3"] == pytest.approx(run["summary"]["total_volume_m3"], rel=0.01)
+    capsys.readouterr()
+    for bad in ("cam2", "cam0,cam0", "cam0,cam1,cam2"):
+        assert main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(tmp_path / "x"),
+                     "--cameras", bad, "--no-progress"]) == 2
+        assert "--cameras" in capsys.readouterr().err
+    assert main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(tmp_path / "x"),
+                 "--mono-distance-m", "0.2", "--no-progress"]) == 2
+    assert "--mono-distance-m" in capsys.readouterr().err
+
+
+def test_dropout_frames_are_flagged_and_bridged(run, tmp_path):
+    seq = tmp_path / "drop"
+    shutil.copytree(run["seq"], seq)
+    bg = int(np.median(cv2.imread(str(seq / "cam0" / "000000.png"), cv2.IMREAD_GRAYSCALE)))
+    for cam in ("cam0", "cam1"):
+        for f in (4, 5, 6, 7):
+            cv2.imwrite(str(seq / cam / f"{f:06d}.png"), np.full((1024, 1024), bg, np.uint8))
+    out = tmp_path / "o"
+    assert main(["reconstruct", str(run["bundle"]), str(seq), "--out", str(out), "--no-progress"]) == 1
+    s = json.loads((out / "summary.json").read_text())
+    assert any("without any detection" in f and "4, 5, 6, 7" in f for f in s["flags"])
+    rows = json.loads((out / "bubbles.json").read_text())["bubbles"]
+    found = _associate(run["truth"], rows)
+    assert len(found) >= 0.85 * N_BUBBLES
+    assert all(len(v) == 1 for v in found.values()), "a bubble split at the dropout"
+    assert s["track_fragments_joined"] >= 0.5 * len(found)
