@@ -3,7 +3,7 @@ three-camera rig; wide baseline (cam0+cam1, 90 deg), small baseline (cam0+cam2, 
 pixel-to-mm ratio at the corridor centre), each with and without the prior. Prints the table (markdown) and the
 CPU time of each stage.
 
-    .venv/bin/python benchmarks/table1_reconstruction.py [--supersample 2] [--keep DIR]
+    .venv/bin/python benchmarks/table1_reconstruction.py [--supersample 2] [--keep DIR] [--shape cone|moments]
 """
 import argparse
 import sys
@@ -23,12 +23,12 @@ PAPER = {"Truth": (12785.72, 42.62, 35.94, 300), "WB": (11391.93, 39.83, 36.00, 
 RUNS = {"WB": ("cam0", "cam1"), "SB": ("cam0", "cam2"), "Mono": ("cam0",)}
 
 
-def run_all(seq: Path, rig):
+def run_all(seq: Path, rig, shape_method="cone"):
     s = open_session(seq)
     out, cpu = {}, {}
     for name, cams in RUNS.items():
         t = time.process_time()
-        out[name] = pipeline.reconstruct(rig, s, cams=cams)
+        out[name] = pipeline.reconstruct(rig, s, cams=cams, shape_method=shape_method)
         cpu[name] = time.process_time() - t
     return out, cpu
 
@@ -78,6 +78,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--supersample", type=int, default=2)
     ap.add_argument("--keep", default=None, help="render into / reuse this folder")
+    ap.add_argument("--shape", choices=pipeline.SHAPE_METHODS, default="cone",
+                    help="3D size method of the stereo runs (pipeline.reconstruct shape_method)")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         seq = Path(a.keep or tmp) / "seq"
@@ -89,7 +91,7 @@ def main():
         else:
             rig, truth = T.render_table1(seq, supersample=a.supersample)
         t_render = time.process_time() - t
-        results, cpu = run_all(seq, rig)
+        results, cpu = run_all(seq, rig, a.shape)
         for r in results.values():
             r["rig"] = rig
         print(table(truth, results))

@@ -101,6 +101,7 @@ def test_outputs_and_summary(run):
     for k in ("count", "total_volume_m3", "mean_volume_m3", "mean_rise_speed_m_s", "flux_m3_s"):
         assert k in s
     assert s["unvalidated_bundle"] is False and s["bundle"]["verdict"] == "PASS"
+    assert s["shape_method"] == "cone" and s["shape_fits_failed"] <= 0.1 * s["count"] * N_FRAMES
     with open(run["out"] / "bubbles.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == s["count"] >= 0.85 * N_BUBBLES
@@ -258,3 +259,41 @@ def test_dropout_frames_are_flagged_and_bridged(run, tmp_path):
     assert len(found) >= 0.85 * N_BUBBLES
     assert all(len(v) == 1 for v in found.values()), "a bubble split at the dropout"
     assert s["track_fragments_joined"] >= 0.5 * len(found)
+
+
+def test_auto_roi_moments_shape_and_plots_against_ground_truth(run):
+    """The preprocessing stage (motion-heat-map ROI) and the second-moment size (the default, `run`, is the
+    cone fit) through the CLI: sizes against the simulator's truth, ROI holding every true bubble, PNGs."""
+    out = run["dir"] / "out-roi-cone"
+    rc = main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(out), "--roi", "auto",
+               "--shape", "moments", "--no-progress"])
+    assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["shape_method"] == "moments" and s["shape_fits_failed"] == 0
+    x, y, w, h = s["preprocessing"]["cameras"]["cam0"]["roi_xywh"]
+    assert w < 1024 and s["preprocessing"]["cameras"]["cam0"]["roi_auto"]
+    # every true bubble centre lies inside the automatic ROI of cam0
+    rig = load_rig("bubblebox-flatport").rig("water")
+    C = np.array([b["centre_m"] for f in run["truth"]["per_frame"] for b in f["bubbles"]])
+    px = rig.project("cam0", C)
+    px = px[np.all(np.isfinite(px), 1)]
+    assert np.all((px[:, 0] >= x) & (px[:, 0] < x + w) & (px[:, 1] >= y) & (px[:, 1] < y + h))
+    rows = json.loads((out / "bubbles.json").read_text())["bubbles"]
+    found = _associate(run["truth"], rows)
+    assert len(found) / N_BUBBLES >= 0.85
+    V = np.array([run["truth"]["bubbles"][k]["volume_m3"] for k in found])
+    Vest = np.array([found[k][0]["volume_m3"] for k in found])
+    assert np.median(np.abs(Vest / V - 1)) < 0.04
+    assert abs(Vest.mean() / V.mean() - 1) < 0.04
+    for name in ("size_distribution.png", "rise_speed.png", "tracks_3d.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert list(out.glob("*heat*.png")), "the ROI heat map picture"
+    assert s["flux_ml_min"] == pytest.approx(s["flux_m3_s"] * 6e7)
+    assert sum(s["diameter_histogram"]["counts"]) + s["diameter_histogram"].get("outside_bins", 0) == s["count"]
+
+
+def test_bad_roi_is_a_usage_error(run, capsys):
+    out = run["dir"] / "out-badroi"
+    assert main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(out), "--roi", "1,2,3",
+                 "--no-progress"]) == 2
+    assert "--roi" in capsys.readouterr().err and not out.exists()

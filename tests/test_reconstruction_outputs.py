@@ -322,7 +322,11 @@ def test_empty_result_still_writes_every_file(tmp_path):
     res = {"rows": [], "summary": {"count": 0, "flux_m3_s": 0.0, "duration_s": 0.05, "flags": ["empty"]},
            "tracks": []}
     written = outputs.write_outputs(res, tmp_path / "o")
-    assert (tmp_path / "o" / "bubbles.csv").read_text().splitlines() == [",".join(outputs.CSV_FIELDS)]
+    lines = (tmp_path / "o" / "bubbles.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    from bubblebox_cal.reconstruction import pipeline
+    assert len(lines) == 1 and header[:len(outputs.CSV_FIELDS)] == list(outputs.CSV_FIELDS)
+    assert set(pipeline.CSV_FIELDS) <= set(header)
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert s["count"] == 0 and s["mean_volume_m3"] is None and s["flux_ml_min"] == 0.0
     assert sum(s["diameter_histogram"]["counts"]) == 0 and s["flags"] == ["empty"]

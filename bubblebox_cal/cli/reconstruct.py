@@ -35,6 +35,17 @@ def add_arguments(p):
     p.add_argument("--flux-plane-z-m", type=float, default=0.0,
                    help="height (rig frame, m) of the horizontal plane whose crossings give the flux (default 0, "
                         "the corridor centre)")
+    p.add_argument("--roi", default="none", metavar="auto|none|X,Y,W,H",
+                   help="region of interest per camera: 'auto' (motion heat map, paper §3.1; heat-map PNGs in "
+                        "DIR), 'none' (whole image, default) or one rectangle in pixels for every camera")
+    p.add_argument("--deblur", choices=("off", "auto", "on"), default="off",
+                   help="hybrid deblurring (paper §3.2): PSF estimated blind once, then Wiener deconvolution of "
+                        "every frame; 'auto' only where the PSF shows blur (default off)")
+    p.add_argument("--shape", choices=("cone", "moments"), default="cone",
+                   help="3D size: 'cone' (default: the vertical spheroid tangent to the rays of both contours, the "
+                        "intersection of the two viewing cones, sub-pixel edges) or 'moments' (second moments of "
+                        "the back-projected silhouettes, ~15 %% faster per sequence)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -44,7 +55,8 @@ def run(args) -> int:
 
     from bubblebox_cal.bundle.errors import BundleError
     from bubblebox_cal.bundle.loader import load_bundle
-    from bubblebox_cal.reconstruction.pipeline import ReconstructionError, reconstruct, write_outputs
+    from bubblebox_cal.reconstruction.outputs import merged_summary, write_outputs
+    from bubblebox_cal.reconstruction.pipeline import ReconstructionError, reconstruct
 
     if args.fps is not None and args.fps <= 0:
         raise InputError(f"--fps {args.fps}: give a positive frame rate in Hz")
@@ -65,6 +77,15 @@ def run(args) -> int:
         raise InputError(f"--cameras: {', '.join(bad)} not in the bundle (its cameras: {', '.join(rig.names)})")
     if args.mono_distance_m is not None and (len(cams) != 1 or not args.mono_distance_m > 0):
         raise InputError("--mono-distance-m: give a positive distance (m), with one camera in --cameras")
+    roi = None if args.roi == "none" else "auto" if args.roi == "auto" else None
+    if args.roi not in ("none", "auto"):
+        try:
+            x, y, w, h = (int(v) for v in args.roi.split(","))
+            assert x >= 0 and y >= 0 and w > 0 and h > 0
+        except (ValueError, AssertionError):
+            raise InputError(f"--roi {args.roi!r}: give auto, none or X,Y,W,H in pixels (W, H > 0)") from None
+        roi = {c: (x, y, w, h) for c in cams}
+    deblur = {"off": False, "auto": "auto", "on": True}[args.deblur]
     try:
         session = open_session(args.sequence)
         n = len(session.synchronized_frames(list(cams)))
@@ -74,7 +95,8 @@ def run(args) -> int:
             bar = tqdm(total=n, desc="reconstructing", unit="frame")
         try:
             result = reconstruct(rig, session, fps=args.fps, cams=cams, mono_distance_m=args.mono_distance_m,
-                                 flux_plane_z_m=args.flux_plane_z_m,
+                                 flux_plane_z_m=args.flux_plane_z_m, roi=roi, deblur=deblur,
+                                 shape_method=args.shape,
                                  progress=(lambda i: bar.update(1)) if bar else None)
         finally:
             if bar:
@@ -88,7 +110,10 @@ def run(args) -> int:
     data_flags = list(s["flags"])
     if unvalidated:
         s["flags"].append("bundle NOT_VALIDATED: reconstructed with --allow-unvalidated")
-    write_outputs(result, args.out)
+    write_outputs(result, args.out, plots=not args.no_plots)
+    if result.get("preprocessor") is not None and not args.no_plots:
+        result["preprocessor"].save_pngs(args.out)
+    s = merged_summary(result)
     flags = "".join(f"\n  FLAG: {f}" for f in s["flags"]) + "".join(f"\n  NOTE: {f}" for f in s.get("notes", []))
     mv = s["mean_volume_m3"]
     emit(args, s, f"{args.out}: {s['count']} bubbles ({s['count_stereo']} stereo, {s['count_monocular']} "

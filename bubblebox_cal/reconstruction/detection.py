@@ -9,6 +9,9 @@ import cv2
 import numpy as np
 
 
+DARK_LEVEL = 26.0   # 8-bit level of a back-lit bubble's rim (the silhouette threshold is halfway to the back-light)
+
+
 @dataclasses.dataclass
 class Detection:
     """One bubble silhouette in one image (pixels, x right / y down)."""
@@ -45,13 +48,14 @@ def dark_mask(img: np.ndarray, thr: float) -> np.ndarray:
 
 
 def detect(img: np.ndarray, *, min_area_px: int = 12, threshold: float | None = None,
-           dark_level: float = 26.0) -> list[Detection]:
+           dark_level: float | None = None) -> list[Detection]:
     """Bubbles in an 8-bit grey back-lit image. `threshold` defaults to halfway between the background and
     the bubble rim level `dark_level` (an unbiased silhouette edge for anti-aliased edges)."""
     img = np.asarray(img)
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
     bg = background_level(img)
+    dark_level = DARK_LEVEL if dark_level is None else dark_level
     thr = threshold if threshold is not None else 0.5 * (bg + dark_level)
     mask = dark_mask(img, thr)
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)

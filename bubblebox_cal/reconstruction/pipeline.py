@@ -14,6 +14,8 @@ import numpy as np
 
 from ..triangulation import triangulate_midpoint
 from . import detection, matching, shape, tracking
+from . import roi as _roi
+from .ray_cache import CachedRig
 
 
 class ReconstructionError(ValueError):
@@ -25,6 +27,16 @@ def _depths(rig, cam_a) -> np.ndarray:
     return np.linspace(0.005, 0.40, 80)
 
 
+SHAPE_METHODS = ("moments", "cone")
+
+
+def _bbox(det) -> tuple:
+    """(x, y, w, h) of a detection's silhouette pixels."""
+    x0, y0 = det.pixels.min(0)
+    x1, y1 = det.pixels.max(0)
+    return int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1)
+
+
 def monocular_centre(rig, cam: str, px: np.ndarray) -> np.ndarray:
     """Single-view position: the point of the pixel's ray nearest the corridor axis (rig z axis)."""
     o, d = rig.backproject(cam, px.reshape(1, 2))
@@ -32,31 +44,6 @@ def monocular_centre(rig, cam: str, px: np.ndarray) -> np.ndarray:
     dh = d[:2]
     s = -float(o[:2] @ dh) / max(float(dh @ dh), 1e-12)
     return o + max(s, 0.0) * d
-
-
-class PixelRays:
-    """Lazily filled per-pixel ray map of one camera (rig frame, rays in water): silhouette pixels are
-    integer pixel centres, so each pixel is back-projected through the refractive camera once per sequence."""
-
-    def __init__(self, rig, cam: str):
-        self.rig, self.cam = rig, cam
-        W, H = rig.cameras[cam].width, rig.cameras[cam].height
-        self.o = np.full((H, W, 3), np.nan)
-        self.d = np.full((H, W, 3), np.nan)
-        self.done = np.zeros((H, W), bool)
-
-    def rays(self, pixels: np.ndarray):
-        """Integer pixels (M,2) (u, v) -> (origins (M,3), unit directions (M,3)); NaN where invalid."""
-        u = pixels[:, 0].astype(int)
-        v = pixels[:, 1].astype(int)
-        new = ~self.done[v, u]
-        if new.any():
-            uv = np.unique(np.c_[u[new], v[new]], axis=0)
-            o, d = self.rig.backproject(self.cam, uv.astype(float))
-            self.o[uv[:, 1], uv[:, 0]] = o
-            self.d[uv[:, 1], uv[:, 0]] = d
-            self.done[uv[:, 1], uv[:, 0]] = True
-        return self.o[v, u], self.d[v, u]
 
 
 def mono_scale_m_per_px(rig, cam: str, distance_m: float) -> float:
@@ -154,19 +141,28 @@ def merged_silhouette(det, *, min_solidity: float = 0.93, min_ellipse_ratio: flo
 
 def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: float = 4.0,
                       max_size_ratio: float = 1.35, max_ray_gap_m: float = 0.003,
-                      mono_distance_m: float | None = None, pixel_rays: dict | None = None) -> dict:
+                      mono_distance_m: float | None = None, rois: dict | None = None,
+                      shape_method: str = "cone") -> dict:
     """One frame -> {"bubbles": [observation dicts], "detections": {cam: n}, "edge": n, "overlap": n}.
 
     Observation dicts: centre_m (rig, m), semi_axes_m, volume_m3 (with the prior), volume_noprior_m3,
     monocular, overlap (one silhouette of a merged pair: position from the clean view's ray and the merged
     view's silhouette, size from the clean view with the prior), sized (its size may enter the bubble's
     volume), positioned (its centre is a 3D measurement). Detections touching the image border are counted
-    and excluded (their silhouettes are cut)."""
+    and excluded (their silhouettes are cut), and so are those touching the camera's region of interest
+    `rois[cam]` (x, y, w, h) when given. `rig` is best a `ray_cache.CachedRig` (silhouette pixels are
+    back-projected once per sequence). `shape_method`: "moments" (second moments of each back-projected
+    silhouette, the prior) or "cone" (`shape.ellipsoids_from_silhouettes`: a vertical spheroid tangent to the
+    rays of both contours, sub-pixel edges from the images)."""
+    if shape_method not in SHAPE_METHODS:
+        raise ValueError(f"shape_method {shape_method!r}: use one of {SHAPE_METHODS}")
     dets, n_edge = {}, 0
     for c in cams:
         ds = detection.detect(images[c])
-        n_edge += sum(d.touches_edge for d in ds)
-        dets[c] = [d for d in ds if not d.touches_edge]
+        cut = [d.touches_edge or (rois is not None and rois.get(c) is not None
+                                  and _roi.touches_roi_border(_bbox(d), rois[c])) for d in ds]
+        n_edge += sum(cut)
+        dets[c] = [d for d, k in zip(ds, cut) if not k]
     if len(cams) == 1:
         c = cams[0]
         D = mono_distance_m if mono_distance_m is not None else corridor_distance_m(rig, c)
@@ -179,20 +175,16 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
     merged = {c: [merged_silhouette(d) for d in dets[c]] for c in cams}
     ca = np.array([d.centre_px for d in dets[a]]).reshape(-1, 2)
     cb = np.array([d.centre_px for d in dets[b]]).reshape(-1, 2)
-    pixel_rays = pixel_rays if pixel_rays is not None else {}
-    for c in cams:
-        if c not in pixel_rays:
-            pixel_rays[c] = PixelRays(rig, c)
     ray_cache = {}
 
     def rays(c, k):
         if (c, k) not in ray_cache:
-            ray_cache[(c, k)] = pixel_rays[c].rays(dets[c][k].pixels)
+            ray_cache[(c, k)] = rig.backproject(c, dets[c][k].pixels)
         return ray_cache[(c, k)]
 
-    for c in cams:   # one batch per camera for the pixels not yet in the map
+    for c in cams:   # one batch per camera: a CachedRig fills the tiles not yet cached in one call
         if dets[c]:
-            pixel_rays[c].rays(np.concatenate([d.pixels for d in dets[c]]))
+            rig.backproject(c, np.concatenate([d.pixels for d in dets[c]]))
 
     depths = _depths(rig, a)
     polys = (matching.epipolar_polylines(rig, a, ca, b, depths) if len(ca) else np.zeros((0, len(depths), 2)))
@@ -221,10 +213,24 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
     pairs = matching.assign(cost, gate)
     obs = []
     used = {a: set(), b: set()}
-    for i, j in pairs:
+    fits = [None] * len(pairs)
+    if shape_method == "cone" and pairs:
+        thr = {c: 0.5 * (detection.background_level(images[c]) + detection.DARK_LEVEL) for c in cams}
+        fits = shape.ellipsoids_from_silhouettes(
+            rig, [([(a, dets[a][i].contour, images[a], thr[a]), (b, dets[b][j].contour, images[b], thr[b])],
+                   cand[(i, j)][0]) for i, j in pairs], prior="vertical-axis", ambiguity=False)
+    for (i, j), fit in zip(pairs, fits):
         x, axes, vol, vol_np = cand[(i, j)]
-        obs.append({"centre_m": x, "semi_axes_m": axes, "volume_m3": vol, "volume_noprior_m3": vol_np,
-                    "monocular": False, "overlap": False, "sized": True, "positioned": True})
+        o = {"centre_m": x, "semi_axes_m": axes, "volume_m3": vol, "volume_noprior_m3": vol_np,
+             "monocular": False, "overlap": False, "sized": True, "positioned": True}
+        if fit is not None:
+            o["volume_moments_m3"] = vol
+            if fit.success:   # the cone fit's spheroid; its centre is a 3D measurement too
+                o.update(centre_m=fit.centre_m, semi_axes_m=fit.semi_axes_m, volume_m3=fit.volume_m3,
+                         volume_noprior_m3=fit.volume_m3 * vol_np / vol)
+            else:             # no size from this pair (NaN + flag upstream, never the other method silently)
+                o.update(sized=False, shape_failed=True)
+        obs.append(o)
         used[a].add(i)
         used[b].add(j)
     # one-to-many: clean silhouettes of one view whose epipolar curves run through ONE silhouette of the other
@@ -381,10 +387,18 @@ def _crossing_time(tr, z_ref):
 
 def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1"), progress=None,
                 min_track_frames: int = 3, min_monocular_frames: int = 3, flux_plane_z_m: float = 0.0,
-                mono_distance_m: float | None = None, max_gap: int = 3) -> dict:
+                mono_distance_m: float | None = None, max_gap: int = 3, roi=None, deblur=False,
+                preprocess_frames: int = 40, shape_method: str = "cone") -> dict:
     """Run the pipeline over a `bubblebox_ctrl.session.Session` with the cameras `cams`: two names = stereo (any
     pair of the rig), one name = monocular (the paper's fixed pixel-to-mm ratio at `mono_distance_m`, default
-    the camera's distance to the corridor centre). Returns {"tracks", "rows", "summary"}."""
+    the camera's distance to the corridor centre). `roi` ("auto", None or {cam: (x, y, w, h)}) and `deblur`
+    (False, True, "auto"): the preprocessing stage (`preprocess.Preprocessor`, fitted on up to
+    `preprocess_frames` frames spread over the sequence). `shape_method`: see `reconstruct_frame`.
+    Returns {"tracks", "rows", "summary", "preprocessor"}."""
+    if shape_method not in SHAPE_METHODS:
+        raise ReconstructionError(f"shape method {shape_method!r}: use one of {', '.join(SHAPE_METHODS)}")
+    if not isinstance(rig, CachedRig):
+        rig = CachedRig(rig)
     cams = tuple(cams)
     if len(cams) not in (1, 2) or len(set(cams)) != len(cams):
         raise ReconstructionError(f"cameras {list(cams)}: give two different cameras (stereo) or one (mono)")
@@ -411,15 +425,33 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
     stats = {"detections": {c: 0 for c in cams}, "edge_rejected": 0, "overlap": 0, "stereo_pairs": 0,
              "frames": len(idx)}
     per_frame, det_per_frame = [], []
-    pixel_rays = {c: PixelRays(rig, c) for c in cams} if not mono_mode else None
-    for n, (f, t) in enumerate(zip(idx, times)):
+
+    def read(f):
         images = {c: session.read_image(c, f, 0) for c in cams}
         for c in cams:
             if images[c].shape[::-1][:2] != (rig.cameras[c].width, rig.cameras[c].height):
                 raise ReconstructionError(
                     f"{session.root}: frame {f} of {c} is {images[c].shape[1]}x{images[c].shape[0]}, the "
                     f"bundle's {c} is {rig.cameras[c].width}x{rig.cameras[c].height}: wrong bundle for these images")
-        r = reconstruct_frame(rig, images, cams, mono_distance_m=mono_distance_m, pixel_rays=pixel_rays)
+        return images
+
+    pre = None
+    if roi is not None or deblur:
+        from .preprocess import Preprocessor
+        sample = [idx[k] for k in np.unique(np.linspace(0, len(idx) - 1, min(preprocess_frames, len(idx))).astype(int))]
+        frames = [read(f) for f in sample]
+        try:
+            pre = Preprocessor.fit({c: [im[c] for im in frames] for c in cams}, roi=roi, deblur=deblur)
+        except ValueError as e:
+            raise ReconstructionError(f"{session.root}: preprocessing: {e}") from None
+        del frames
+    rois = {c: pre.roi(c) for c in cams} if pre is not None and roi is not None else None
+    for n, (f, t) in enumerate(zip(idx, times)):
+        images = read(f)
+        if pre is not None:
+            images = {c: pre.apply(c, images[c])[0] for c in cams}
+        r = reconstruct_frame(rig, images, cams, mono_distance_m=mono_distance_m, rois=rois,
+                              shape_method=shape_method)
         det_per_frame.append([r["detections"][c] for c in cams])
         for c in cams:
             stats["detections"][c] += r["detections"][c]
@@ -501,6 +533,8 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
     flags += [f"no bubble detected in {c} in any frame (camera black, covered or wrong exposure?): "
               + ("nothing to reconstruct" if mono_mode else "every result is monocular") for c in blank]
     notes = []
+    if pre is not None:
+        notes += [f"{c}: {m}" for c, doc in pre.to_json()["cameras"].items() for m in doc["notes"]]
     if mono_mode and rows:
         notes.append(f"monocular mode ({cams[0]}): sizes from a fixed pixel-to-mm ratio at "
                      f"{(mono_distance_m or corridor_distance_m(rig, cams[0])):.3f} m, rotationally symmetric "
@@ -518,6 +552,10 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
             flags.append(f"{len(holes)} frame(s) inside the stream without any detection (frames "
                          f"{', '.join(str(idx[k]) for k in holes[:10])}{' ...' if len(holes) > 10 else ''}): "
                          "light or camera dropout? tracks were joined across them where consistent")
+    n_failed = sum(o.get("shape_failed", False) for _, _, obs in per_frame for o in obs)
+    if n_failed and n_failed > 0.1 * max(stats["stereo_pairs"], 1):
+        flags.append(f"the cone-intersection ellipsoid fit failed on {n_failed} of {stats['stereo_pairs']} stereo "
+                     "pairs (their sizes are not used): tilted or merged bubbles, or a wrong bundle")
     if not rows:
         flags.append("empty: no bubble was tracked")
     summary = {
@@ -542,11 +580,13 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
         "track_fragments_joined": n_joined, "merged_tracks_dropped": len(merged),
         "track_end_observations_trimmed": n_trimmed, "rise_speed_prior_m_s": prior, "rise_speed_spread_m_s": spread,
         "stereo_match_rate": match_rate,
-        "flags": flags, "notes": notes,
+        "flags": flags, "notes": notes, "shape_method": shape_method,
+        "shape_fits_failed": int(sum(o.get("shape_failed", False) for _, _, obs in per_frame for o in obs)),
+        "preprocessing": pre.to_json() if pre is not None else None,
         "prior": ("rotationally symmetric about the vertical, fixed pixel-to-mm ratio" if mono_mode else
                   "ellipsoid with a vertical axis and horizontal axes across the two viewing directions"),
     }
-    return {"tracks": tracks, "rows": rows, "summary": summary}
+    return {"tracks": tracks, "rows": rows, "summary": summary, "preprocessor": pre}
 
 
 CSV_FIELDS = ("id", "n_frames", "first_frame", "last_frame", "volume_m3", "equivalent_diameter_m",
