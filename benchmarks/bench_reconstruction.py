@@ -279,7 +279,9 @@ def main():
         variants = [Variant("before: detection as in 9a5fca8, Rig", rig, reference_detect),
                     Variant("detection (this branch), Rig", rig, new_detect),
                     Variant("detection (this branch), CachedRig (whole-pixel rays cached per 32 px tile)",
-                            CachedRig(rig), new_detect)]
+                            CachedRig(rig), new_detect),
+                    Variant("CachedRig, sub-pixel rays bilinear from the cached ones (what reconstruct uses)",
+                            CachedRig(rig, subpixel="bilinear"), new_detect)]
         m = measure(variants, session, images, cams, a.repeat)
         imgs = [im[c] for im in images for c in cams]
         t_det = {f.__name__: np.inf for f in (reference_detect, new_detect)}
@@ -297,7 +299,7 @@ def main():
           f"before ({t_det['reference_detect'] / t_det['detect']:.1f}x)")
     for v in variants:
         report(v.label, n, m[v.label])
-    b, c = m[variants[0].label], m[variants[2].label]
+    b, c = m[variants[0].label], m[variants[-1].label]
     print(f"after / before (reconstruct_frame): {c['frame'] / b['frame']:.2f}x; "
           f"whole reconstruct: {c['full'] / b['full']:.2f}x")
 

@@ -176,3 +176,35 @@ def test_cached_rig_memo_of_sub_pixel_positions():
     big = np.random.default_rng(0).uniform(0, 1000, (300, 2))   # large sub-pixel batches bypass the memo
     np.testing.assert_allclose(cached.backproject("cam1", big)[1], rig.backproject("cam1", big)[1], atol=1e-13)
     assert cached.memo_misses == 3
+
+
+@pytest.mark.parametrize("rig_name", ["bubblebox-flatport", "bubblebox-deepsea"])
+def test_bilinear_sub_pixel_rays_against_the_exact_camera_model(rig_name):
+    """CachedRig(subpixel="bilinear"): a sub-pixel ray from the four cached whole-pixel rays. Against the exact
+    refractive back-projection (flat port + wall; thick decentred dome) over the whole image: points along the
+    ray up to 0.4 m within 0.5 um (measured ~0.07 um, i.e. < 1e-3 px at the corridor), the same NaN pattern
+    near the invalid border, and exact whole-pixel rays unchanged."""
+    from bubblebox_cal.reconstruction.ray_cache import CachedRig
+    from bubblebox_cal.virtual_tank.rig_file import load_rig
+
+    rig = load_rig(rig_name).rig("water")
+    cached = CachedRig(rig, subpixel="bilinear")
+    rng = np.random.default_rng(3)
+    for cam in rig.names[:2]:
+        W, H = rig.cameras[cam].width, rig.cameras[cam].height
+        px = np.c_[rng.uniform(-2, W + 1, 2000), rng.uniform(-2, H + 1, 2000)]
+        o_ref, d_ref = rig.backproject(cam, px)
+        o, d = cached.backproject(cam, px)
+        assert np.array_equal(np.isnan(o[:, 0]), np.isnan(o_ref[:, 0]))
+        ok = np.isfinite(o_ref[:, 0])
+        assert ok.mean() > 0.9
+        for s in (0.0, 0.1, 0.2, 0.4):
+            err = np.linalg.norm((o + s * d)[ok] - (o_ref + s * d_ref)[ok], axis=1)
+            assert err.max() < 5e-7, (cam, s, err.max())
+        np.testing.assert_allclose(np.linalg.norm(d[ok], axis=1), 1.0, atol=1e-12)
+    assert cached.bilinear_served > 3000
+    whole = np.c_[rng.integers(0, 1024, 50), rng.integers(0, 1024, 50)].astype(float)
+    np.testing.assert_allclose(cached.backproject("cam0", whole)[1], rig.backproject("cam0", whole)[1],
+                               rtol=0, atol=1e-13)
+    with pytest.raises(ValueError, match="subpixel"):
+        CachedRig(rig, subpixel="nearest")

@@ -398,7 +398,9 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
     if shape_method not in SHAPE_METHODS:
         raise ReconstructionError(f"shape method {shape_method!r}: use one of {', '.join(SHAPE_METHODS)}")
     if not isinstance(rig, CachedRig):
-        rig = CachedRig(rig)
+        # sub-pixel rays (centres, contour samples) from the cached whole-pixel rays: < 0.5 um at 0.4 m
+        # against the exact model (tests/test_reconstruction_speed.py), saves a refractive call per stage
+        rig = CachedRig(rig, subpixel="bilinear")
     cams = tuple(cams)
     if len(cams) not in (1, 2) or len(set(cams)) != len(cams):
         raise ReconstructionError(f"cameras {list(cams)}: give two different cameras (stereo) or one (mono)")

@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 
+SUBPIXEL_MODES = ("exact", "bilinear")
 MEMO_MAX_BATCH = 256      # sub-pixel batches up to this size go through the memo
 MEMO_MAX_ENTRIES = 65536  # the memo is cleared when it grows past this
 
@@ -33,14 +34,18 @@ class _CameraRays:
 class CachedRig:
     """A rig whose `backproject` serves whole-pixel positions from per-tile caches (see module doc)."""
 
-    def __init__(self, rig, *, tile: int = 32):
+    def __init__(self, rig, *, tile: int = 32, subpixel: str = "exact"):
         if tile < 1:
             raise ValueError(f"CachedRig: tile must be a positive number of pixels, got {tile}")
+        if subpixel not in SUBPIXEL_MODES:
+            raise ValueError(f"CachedRig: subpixel={subpixel!r}: use one of {SUBPIXEL_MODES}")
         self.rig = rig
         self.tile = int(tile)
+        self.subpixel = subpixel
         self._cams: dict[str, _CameraRays] = {}
         self.tiles_computed = 0
         self.memo_misses = 0
+        self.bilinear_served = 0
 
     def __getattr__(self, name):  # everything else is the rig's
         return getattr(self.__dict__["rig"], name)
@@ -99,6 +104,9 @@ class CachedRig:
                 self._fill(name, t, np.unique(np.c_[ty[need], tx[need]], axis=0))
             o[whole] = t.o[iv, iu]
             d[whole] = t.d[iv, iu]
+        if self.subpixel == "bilinear" and not whole.all():
+            done = self._bilinear(name, t, px, ~whole, o, d)
+            whole = whole | done
         if not whole.all():
             rest = np.flatnonzero(~whole)
             if len(rest) > MEMO_MAX_BATCH:
@@ -106,6 +114,36 @@ class CachedRig:
             else:
                 self._memo_rays(name, t, px, rest, o, d)
         return o, d
+
+    def _bilinear(self, name, t, px, want, o, d) -> np.ndarray:
+        """Rays of the sub-pixel positions `want` (mask) from the four surrounding whole-pixel rays (origins and
+        directions interpolated bilinearly, directions renormalized), written into o, d; returns the mask of the
+        positions served (all four neighbours cached and valid; the rest go to the exact path)."""
+        with np.errstate(invalid="ignore"):
+            inside = want & (px[:, 0] >= 0) & (px[:, 0] <= t.w - 1) & (px[:, 1] >= 0) & (px[:, 1] <= t.h - 1)
+        k = np.flatnonzero(inside)
+        if not len(k):
+            return np.zeros(len(px), bool)
+        u0 = np.minimum(np.floor(px[k, 0]).astype(int), t.w - 2)
+        v0 = np.minimum(np.floor(px[k, 1]).astype(int), t.h - 2)
+        fu, fv = px[k, 0] - u0, px[k, 1] - v0
+        cu = np.concatenate([u0, u0 + 1, u0, u0 + 1])
+        cv = np.concatenate([v0, v0, v0 + 1, v0 + 1])
+        ty, tx = cv // t.tile, cu // t.tile
+        need = ~t.filled[ty, tx]
+        if need.any():
+            self._fill(name, t, np.unique(np.c_[ty[need], tx[need]], axis=0))
+        n = len(k)
+        w = np.concatenate([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv])[:, None]
+        O = (w * t.o[cv, cu]).reshape(4, n, 3).sum(0)
+        D = (w * t.d[cv, cu]).reshape(4, n, 3).sum(0)
+        D /= np.linalg.norm(D, axis=1, keepdims=True)
+        ok = np.all(np.isfinite(O), 1) & np.all(np.isfinite(D), 1)
+        o[k[ok]], d[k[ok]] = O[ok], D[ok]
+        served = np.zeros(len(px), bool)
+        served[k[ok]] = True
+        self.bilinear_served += int(ok.sum())
+        return served
 
     def _memo_rays(self, name, t, px, rest, o, d):
         keys = [px[k].tobytes() for k in rest]
