@@ -175,12 +175,11 @@ def reference_detect(img, *, min_area_px=12, threshold=None, dark_level=26.0):
 
 
 class Variant:
-    """A pipeline configuration: which rig object and which detect function. Where reconstruct_frame takes
-    a `pixel_rays` map (kept across frames by reconstruct), the variant keeps one across frames too."""
+    """A pipeline configuration: which rig object, which detect function and which pipeline keywords (e.g.
+    the size method) for reconstruct_frame and reconstruct."""
 
-    def __init__(self, label, rig, detect):
-        self.label, self.rig, self.detect = label, rig, detect
-        self.kw = {"pixel_rays": {}} if "pixel_rays" in inspect.signature(pipeline.reconstruct_frame).parameters else {}
+    def __init__(self, label, rig, detect, **kw):
+        self.label, self.rig, self.detect, self.kw = label, rig, detect, kw
 
     def __enter__(self):
         self._old = pipeline.detection.detect
@@ -214,7 +213,7 @@ def measure(variants, session, images, cams, repeat):
         for v in variants:
             with v:
                 t0 = time.perf_counter()
-                res = pipeline.reconstruct(v.rig, session, cams=cams)
+                res = pipeline.reconstruct(v.rig, session, cams=cams, **v.kw)
                 full[v.label] = min(full[v.label], time.perf_counter() - t0)
     out = {}
     for v in variants:
@@ -222,7 +221,7 @@ def measure(variants, session, images, cams, repeat):
             timer = instrument(v.rig)
             try:
                 t0 = time.perf_counter()
-                pipeline.reconstruct(v.rig, session, cams=cams)
+                pipeline.reconstruct(v.rig, session, cams=cams, **v.kw)
                 total = time.perf_counter() - t0
             finally:
                 timer.restore()
@@ -280,7 +279,9 @@ def main():
                     Variant("detection (this branch), Rig", rig, new_detect),
                     Variant("detection (this branch), CachedRig (whole-pixel rays cached per 32 px tile)",
                             CachedRig(rig), new_detect),
-                    Variant("CachedRig, sub-pixel rays bilinear from the cached ones (what reconstruct uses)",
+                    Variant("CachedRig, sub-pixel rays bilinear, --shape moments",
+                            CachedRig(rig, subpixel="bilinear"), new_detect, shape_method="moments"),
+                    Variant("CachedRig, sub-pixel rays bilinear, --shape cone (what reconstruct uses by default)",
                             CachedRig(rig, subpixel="bilinear"), new_detect)]
         m = measure(variants, session, images, cams, a.repeat)
         imgs = [im[c] for im in images for c in cams]

@@ -297,3 +297,25 @@ def test_bad_roi_is_a_usage_error(run, capsys):
     assert main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(out), "--roi", "1,2,3",
                  "--no-progress"]) == 2
     assert "--roi" in capsys.readouterr().err and not out.exists()
+
+
+def test_bubbles_cut_by_a_given_roi_are_counted_not_measured(run):
+    """A region of interest that cuts through the plumes (the left half of cam0's image): silhouettes touching
+    its border are counted as cut and never sized, so the bubbles still measured keep true volumes."""
+    out = run["dir"] / "out-roi-cut"
+    x_cut = 512
+    rc = main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(out), "--roi",
+               f"0,0,{x_cut},1024", "--no-progress", "--no-plots"])
+    assert rc in (0, 1)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["preprocessing"]["cameras"]["cam0"]["roi_xywh"] == [0, 0, x_cut, 1024]
+    assert s["edge_rejected_detections"] > run["summary"]["edge_rejected_detections"]
+    rows = json.loads((out / "bubbles.json").read_text())["bubbles"]
+    found = _associate(run["truth"], rows)
+    assert found, "bubbles left of the cut are still reconstructed"
+    rig = load_rig("bubblebox-flatport").rig("water")
+    for k, rs in found.items():
+        # every stereo bubble found lies in the ROI of both cameras in the truth, and its volume is right
+        C = np.array([f["bubbles"][k]["centre_m"] for f in run["truth"]["per_frame"]])
+        assert np.median(rig.project("cam0", C)[:, 0]) < x_cut
+        assert rs[0]["volume_m3"] == pytest.approx(run["truth"]["bubbles"][k]["volume_m3"], rel=0.06)
