@@ -319,3 +319,27 @@ def test_bubbles_cut_by_a_given_roi_are_counted_not_measured(run):
         C = np.array([f["bubbles"][k]["centre_m"] for f in run["truth"]["per_frame"]])
         assert np.median(rig.project("cam0", C)[:, 0]) < x_cut
         assert rs[0]["volume_m3"] == pytest.approx(run["truth"]["bubbles"][k]["volume_m3"], rel=0.06)
+
+
+def test_two_worker_processes_give_the_same_result(run):
+    """--workers 2: the per-frame work in two forked processes (each with its own ray cache) gives exactly the
+    one-process result (the `run` fixture's), frame order and tracks included."""
+    import subprocess
+    import sys
+
+    out = run["dir"] / "out-workers"
+    # in a fresh process, as a user runs it: forking this (multi-threaded) pytest-xdist worker is not the
+    # case to test
+    code = "import sys; from bubblebox_cal.cli import main; sys.exit(main(sys.argv[1:]))"
+    p = subprocess.run([sys.executable, "-c", code, "reconstruct", str(run["bundle"]), str(run["seq"]), "--out",
+                        str(out), "--workers", "2", "--no-progress", "--no-plots"], capture_output=True,
+                       text=True, timeout=600)
+    assert p.returncode == run["rc"], p.stderr
+    rows = json.loads((out / "bubbles.json").read_text())["bubbles"]
+    assert len(rows) == len(run["rows"]) and len(rows) > 0
+    for a, b in zip(rows, run["rows"]):
+        assert a["frames"] == b["frames"] and a["monocular"] == b["monocular"]
+        np.testing.assert_allclose(a["path_m"], b["path_m"], rtol=0, atol=1e-12)
+        assert a["volume_m3"] == pytest.approx(b["volume_m3"], rel=1e-12)
+    assert main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(out / "bad"), "--workers", "0",
+                 "--no-progress"]) == 2

@@ -45,6 +45,9 @@ def add_arguments(p):
                    help="3D size: 'cone' (default: the vertical spheroid tangent to the rays of both contours, the "
                         "intersection of the two viewing cones, sub-pixel edges) or 'moments' (second moments of "
                         "the back-projected silhouettes, ~15 %% faster per sequence)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes for the per-frame work (default 1; frames are independent up to tracking, "
+                        "so N cores give ~N times the frames per second, docs/benchmarks.md)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -86,6 +89,8 @@ def run(args) -> int:
             raise InputError(f"--roi {args.roi!r}: give auto, none or X,Y,W,H in pixels (W, H > 0)") from None
         roi = {c: (x, y, w, h) for c in cams}
     deblur = {"off": False, "auto": "auto", "on": True}[args.deblur]
+    if args.workers < 1:
+        raise InputError(f"--workers {args.workers}: give a number of processes >= 1")
     try:
         session = open_session(args.sequence)
         n = len(session.synchronized_frames(list(cams)))
@@ -96,7 +101,7 @@ def run(args) -> int:
         try:
             result = reconstruct(rig, session, fps=args.fps, cams=cams, mono_distance_m=args.mono_distance_m,
                                  flux_plane_z_m=args.flux_plane_z_m, roi=roi, deblur=deblur,
-                                 shape_method=args.shape,
+                                 shape_method=args.shape, workers=args.workers,
                                  progress=(lambda i: bar.update(1)) if bar else None)
         finally:
             if bar:

@@ -288,6 +288,37 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
     return {"bubbles": obs, "detections": {c: len(dets[c]) for c in cams}, "edge": n_edge, "overlap": n_overlap}
 
 
+_WORK = None   # the per-frame function, inherited by forked workers
+
+
+def _work(f):
+    return _WORK(f)
+
+
+def _frame_results(one, idx, times, workers):
+    """(frame, time, one(frame)) in frame order, computed here or by `workers` forked processes."""
+    global _WORK
+    if workers == 1 or len(idx) < 2:
+        for f, t in zip(idx, times):
+            yield f, t, one(f)
+        return
+    import multiprocessing as mp
+
+    import cv2
+    # OpenCV's worker threads do not survive fork (a child's first parallel call would wait on them forever):
+    # run OpenCV single-threaded while the workers exist (one process per core anyway)
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    _WORK = one
+    try:
+        with mp.get_context("fork").Pool(min(workers, len(idx))) as pool:
+            for f, t, r in zip(idx, times, pool.imap(_work, idx, chunksize=2)):
+                yield f, t, r
+    finally:
+        _WORK = None
+        cv2.setNumThreads(threads)
+
+
 def _shadows_stereo(mono, stereo_tracks) -> bool:
     """True when most rays of a single-view track pass through a stereo track at the same frames: the
     silhouette is a stereo bubble overlapping another in that view, not a separate bubble."""
@@ -388,15 +419,19 @@ def _crossing_time(tr, z_ref):
 def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1"), progress=None,
                 min_track_frames: int = 3, min_monocular_frames: int = 3, flux_plane_z_m: float = 0.0,
                 mono_distance_m: float | None = None, max_gap: int = 3, roi=None, deblur=False,
-                preprocess_frames: int = 40, shape_method: str = "cone") -> dict:
+                preprocess_frames: int = 40, shape_method: str = "cone", workers: int = 1) -> dict:
     """Run the pipeline over a `bubblebox_ctrl.session.Session` with the cameras `cams`: two names = stereo (any
     pair of the rig), one name = monocular (the paper's fixed pixel-to-mm ratio at `mono_distance_m`, default
     the camera's distance to the corridor centre). `roi` ("auto", None or {cam: (x, y, w, h)}) and `deblur`
     (False, True, "auto"): the preprocessing stage (`preprocess.Preprocessor`, fitted on up to
-    `preprocess_frames` frames spread over the sequence). `shape_method`: see `reconstruct_frame`.
+    `preprocess_frames` frames spread over the sequence). `shape_method`: see `reconstruct_frame`. `workers`:
+    processes for the per-frame work (frames are independent up to tracking; POSIX fork, each worker with its
+    own ray cache); the result does not depend on it.
     Returns {"tracks", "rows", "summary", "preprocessor"}."""
     if shape_method not in SHAPE_METHODS:
         raise ReconstructionError(f"shape method {shape_method!r}: use one of {', '.join(SHAPE_METHODS)}")
+    if not (isinstance(workers, int) and workers >= 1):
+        raise ReconstructionError(f"workers {workers!r}: give a whole number of processes >= 1")
     if not isinstance(rig, CachedRig):
         # sub-pixel rays (centres, contour samples) from the cached whole-pixel rays: < 0.5 um at 0.4 m
         # against the exact model (tests/test_reconstruction_speed.py), saves a refractive call per stage
@@ -448,12 +483,14 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
             raise ReconstructionError(f"{session.root}: preprocessing: {e}") from None
         del frames
     rois = {c: pre.roi(c) for c in cams} if pre is not None and roi is not None else None
-    for n, (f, t) in enumerate(zip(idx, times)):
+    def one(f):
         images = read(f)
         if pre is not None:
             images = {c: pre.apply(c, images[c])[0] for c in cams}
-        r = reconstruct_frame(rig, images, cams, mono_distance_m=mono_distance_m, rois=rois,
-                              shape_method=shape_method)
+        return reconstruct_frame(rig, images, cams, mono_distance_m=mono_distance_m, rois=rois,
+                                 shape_method=shape_method)
+
+    for n, (f, t, r) in enumerate(_frame_results(one, idx, times, workers)):
         det_per_frame.append([r["detections"][c] for c in cams])
         for c in cams:
             stats["detections"][c] += r["detections"][c]
