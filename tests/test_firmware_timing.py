@@ -23,6 +23,10 @@ def test_120hz_period_pattern_and_average_over_1200_frames(bbsim):
     sim.ok("LED:STAT ON")
     sim.ok("TRIG:STAR")
     sim.fast_forward(10.3)
+    # stop the train and wait for the last frame to finish: otherwise the capture can end inside the last
+    # LED pulse (1 ms, longer than the 0.5 ms trigger) and count one LED pulse fewer than triggers
+    sim.ok("TRIG:STOP")
+    assert sim.query("*OPC?") == "1"
     edges = sim.stop()
     r, f = edges.pulses("PB1")
     assert len(r) >= 1201
