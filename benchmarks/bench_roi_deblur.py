@@ -8,7 +8,9 @@ same kernel, OpenCV's own convolution) is printed alongside as the reference for
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -16,22 +18,8 @@ import numpy as np
 from bubblebox_cal.reconstruction import deblur, roi, simulator
 from bubblebox_cal.virtual_tank.rig_file import load_rig
 
-
-def truth_disc(r, size=15, ss=8):
-    c = np.zeros((size * ss, size * ss), np.uint8)
-    cv2.circle(c, ((size * ss) // 2, (size * ss) // 2), int(round(r * ss)), 255, -1)
-    k = cv2.resize(c.astype(float), (size, size), interpolation=cv2.INTER_AREA)
-    return k / k.sum()
-
-
-def truth_line(length, ang, size=15, ss=8):
-    c = np.zeros((size * ss, size * ss))
-    cc = (size * ss) / 2
-    dx, dy = np.cos(ang) * length * ss / 2, np.sin(ang) * length * ss / 2
-    cv2.line(c, (int(round(cc - dx)), int(round(cc - dy))), (int(round(cc + dx)), int(round(cc + dy))), 1.0,
-             thickness=ss // 2)
-    k = cv2.resize(c, (size, size), interpolation=cv2.INTER_AREA)
-    return k / k.sum()
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from psf_truth import truth_disc, truth_line  # noqa: E402
 
 
 def cpu_ms(fn, n):

@@ -8,26 +8,10 @@ import pytest
 
 from bubblebox_cal.reconstruction import deblur, detection, simulator
 from bubblebox_cal.virtual_tank.rig_file import load_rig
+from psf_truth import truth_disc, truth_line
 
 pytestmark = pytest.mark.xdist_group("deblur")  # one worker renders the shared images once
 NOISE_DN = 1.5  # read noise (DN); the estimate tests also run at 1.0 and 2.0
-
-
-def truth_disc(r_px, size=15, ss=8):
-    c = np.zeros((size * ss, size * ss), np.uint8)
-    cv2.circle(c, ((size * ss) // 2, (size * ss) // 2), int(round(r_px * ss)), 255, -1)
-    k = cv2.resize(c.astype(float), (size, size), interpolation=cv2.INTER_AREA)
-    return k / k.sum()
-
-
-def truth_line(length_px, angle_rad, size=15, ss=8):
-    c = np.zeros((size * ss, size * ss))
-    cc = (size * ss) / 2
-    dx, dy = np.cos(angle_rad) * length_px * ss / 2, np.sin(angle_rad) * length_px * ss / 2
-    cv2.line(c, (int(round(cc - dx)), int(round(cc - dy))), (int(round(cc + dx)), int(round(cc + dy))), 1.0,
-             thickness=ss // 2)
-    k = cv2.resize(c, (size, size), interpolation=cv2.INTER_AREA)
-    return k / k.sum()
 
 
 @pytest.fixture(scope="module")

@@ -8,16 +8,9 @@ import pytest
 from bubblebox_cal.reconstruction import pipeline, simulator
 from bubblebox_cal.reconstruction.preprocess import Preprocessor
 from bubblebox_cal.virtual_tank.rig_file import load_rig
+from psf_truth import truth_line
 
 pytestmark = pytest.mark.xdist_group("deblur")
-
-
-def _line_kernel(length, size=15, ss=8):
-    c = np.zeros((size * ss, size * ss))
-    cc = size * ss // 2
-    cv2.line(c, (cc, int(round(cc - length * ss / 2))), (cc, int(round(cc + length * ss / 2))), 1.0, ss // 2)
-    k = cv2.resize(c, (size, size), interpolation=cv2.INTER_AREA)
-    return k / k.sum()
 
 
 def _volume_errors(obs, states, tol_m=0.0015):
@@ -38,7 +31,7 @@ def test_preprocessor_restores_stereo_volumes_under_motion_blur():
     rig = load_rig("bubblebox-flatport").rig("water")
     bs = simulator.random_bubbles(6, seed=4, frames=4)
     rng = np.random.default_rng(7)
-    k = _line_kernel(9.0)
+    k = truth_line(9.0, np.pi / 2)
     cams = ("cam0", "cam1")
     sharp = {c: [] for c in cams}
     blurred = {c: [] for c in cams}

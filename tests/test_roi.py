@@ -6,6 +6,7 @@ import pytest
 
 from bubblebox_cal.reconstruction import detection, roi, simulator
 from bubblebox_cal.virtual_tank.rig_file import load_rig
+from psf_truth import truth_line
 
 pytestmark = pytest.mark.xdist_group("roi")  # one worker renders the shared sequence once
 MARGIN = 16
@@ -146,15 +147,6 @@ def test_bad_input():
 
 # ---------------------------------------------------------------- the pipeline's interface: Preprocessor
 
-def _line_kernel(length, size=15, ss=8):
-    """Vertical motion kernel drawn with OpenCV (independent of deblur.motion_psf)."""
-    c = np.zeros((size * ss, size * ss))
-    cc = size * ss // 2
-    cv2.line(c, (cc, int(round(cc - length * ss / 2))), (cc, int(round(cc + length * ss / 2))), 1.0, ss // 2)
-    k = cv2.resize(c, (size, size), interpolation=cv2.INTER_AREA)
-    return k / k.sum()
-
-
 def roi_only(img, r):
     x, y, w, h = r
     out = np.full_like(img, int(np.median(img)))
@@ -169,7 +161,7 @@ def test_preprocessor_roi_and_hybrid_deblur(seq, tmp_path):
     from bubblebox_cal.reconstruction.preprocess import Preprocessor
 
     frames, truth = seq
-    k = _line_kernel(9.0)
+    k = truth_line(9.0, np.pi / 2)
     blurred = [cv2.filter2D(f, -1, k, borderType=cv2.BORDER_REPLICATE) for f in frames]
     pre = Preprocessor.fit({"cam0": frames, "cam1": blurred}, roi="auto", deblur="auto")
     j = json.loads(json.dumps(pre.to_json()))
