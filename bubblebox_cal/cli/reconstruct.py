@@ -80,7 +80,7 @@ def run(args) -> int:
         raise InputError(f"--cameras: {', '.join(bad)} not in the bundle (its cameras: {', '.join(rig.names)})")
     if args.mono_distance_m is not None and (len(cams) != 1 or not args.mono_distance_m > 0):
         raise InputError("--mono-distance-m: give a positive distance (m), with one camera in --cameras")
-    roi = None if args.roi == "none" else "auto" if args.roi == "auto" else None
+    roi = {"none": None, "auto": "auto"}.get(args.roi)
     if args.roi not in ("none", "auto"):
         try:
             x, y, w, h = (int(v) for v in args.roi.split(","))

@@ -506,8 +506,9 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
     # 3D observations (stereo pairs and one-to-many overlaps) are tracked together; single-view ones join a
     # stereo track they shadow or are tracked per camera (their depth is a guess)
     groups = [(f, t, [o for o in obs if not o["monocular"] or mono_mode]) for f, t, obs in per_frame]
-    prior = tracking.estimate_rise_speed([(f, t, [o for o in g if o["sized"]]) for f, t, g in groups])
-    spread = tracking.rise_speed_spread([(f, t, [o for o in g if o["sized"]]) for f, t, g in groups], prior)
+    sized_groups = [(f, t, [o for o in g if o["sized"]]) for f, t, g in groups]
+    prior = tracking.estimate_rise_speed(sized_groups)
+    spread = tracking.rise_speed_spread(sized_groups, prior)
     tracks = tracking.track(groups, prior_rise_m_s=prior, rise_spread_m_s=spread, max_gap=max_gap)
     n_fragments = len(tracks)
     tracks = tracking.merge_fragments(tracks, prior_rise_m_s=prior)

@@ -30,24 +30,32 @@ class Track:
         return self.obs[-1]["centre_m"] + self.velocity(prior_rise_m_s) * (t - self.times[-1])
 
 
-def estimate_rise_speed(frames: list[tuple[int, float, list[dict]]], *, max_horizontal_m: float = 0.004,
-                        max_log_volume: float = 0.3, default: float = 0.2) -> float:
-    """The stream's typical rise speed (m/s) from the observations themselves: the mode of dz/dt over pairs of
-    observations in consecutive frames that are nearly above each other and of similar volume. `default` when
-    there are too few pairs. Used as the first-step prediction of a new track."""
+def _vertical_speeds(frames, max_horizontal_m: float, max_log_volume: float | None, keep) -> np.ndarray:
+    """dz/dt (m/s) of the observation pairs in consecutive frames that are within `max_horizontal_m` of each
+    other horizontally (and within `max_log_volume` in log volume when given) and pass `keep(dz)`."""
     v = []
     for (f0, t0, a), (f1, t1, b) in zip(frames[:-1], frames[1:]):
         if not a or not b or t1 <= t0:
             continue
         A = np.array([o["centre_m"] for o in a])
         B = np.array([o["centre_m"] for o in b])
-        va = np.log([o["volume_m3"] for o in a])
-        vb = np.log([o["volume_m3"] for o in b])
         dh = np.linalg.norm(B[None, :, :2] - A[:, None, :2], axis=2)
         dz = (B[None, :, 2] - A[:, None, 2]) / (t1 - t0)
-        ok = (dh < max_horizontal_m) & (np.abs(vb[None] - va[:, None]) < max_log_volume) & (dz > 0.02) & (dz < 2.0)
+        ok = (dh < max_horizontal_m) & keep(dz)
+        if max_log_volume is not None:
+            va = np.log([o["volume_m3"] for o in a])
+            vb = np.log([o["volume_m3"] for o in b])
+            ok &= np.abs(vb[None] - va[:, None]) < max_log_volume
         v.append(dz[ok])
-    v = np.concatenate(v) if v else np.zeros(0)
+    return np.concatenate(v) if v else np.zeros(0)
+
+
+def estimate_rise_speed(frames: list[tuple[int, float, list[dict]]], *, max_horizontal_m: float = 0.004,
+                        max_log_volume: float = 0.3, default: float = 0.2) -> float:
+    """The stream's typical rise speed (m/s) from the observations themselves: the mode of dz/dt over pairs of
+    observations in consecutive frames that are nearly above each other and of similar volume. `default` when
+    there are too few pairs. Used as the first-step prediction of a new track."""
+    v = _vertical_speeds(frames, max_horizontal_m, max_log_volume, lambda dz: (dz > 0.02) & (dz < 2.0))
     if len(v) < 5:
         return default
     h, e = np.histogram(v, bins=np.arange(0.02, 2.0, 0.01))
@@ -56,18 +64,9 @@ def estimate_rise_speed(frames: list[tuple[int, float, list[dict]]], *, max_hori
     return float(np.median(near))
 
 
-def rise_speed_spread(frames, prior_m_s: float, **kw) -> float:
+def rise_speed_spread(frames, prior_m_s: float, *, max_horizontal_m: float = 0.004) -> float:
     """Robust spread (m/s, 1.4826 MAD) of the consecutive-frame vertical speeds within 0.05 m/s of the prior."""
-    v = []
-    for (f0, t0, a), (f1, t1, b) in zip(frames[:-1], frames[1:]):
-        if not a or not b or t1 <= t0:
-            continue
-        A = np.array([o["centre_m"] for o in a])
-        B = np.array([o["centre_m"] for o in b])
-        dh = np.linalg.norm(B[None, :, :2] - A[:, None, :2], axis=2)
-        dz = (B[None, :, 2] - A[:, None, 2]) / (t1 - t0)
-        v.append(dz[(dh < 0.004) & (np.abs(dz - prior_m_s) < 0.05)])
-    v = np.concatenate(v) if v else np.zeros(0)
+    v = _vertical_speeds(frames, max_horizontal_m, None, lambda dz: np.abs(dz - prior_m_s) < 0.05)
     if len(v) < 5:
         return 0.1 * prior_m_s
     return float(max(1.4826 * np.median(np.abs(v - np.median(v))), 0.005))
