@@ -58,7 +58,7 @@ def main():
     def one_deploy():
         i[0] += 1
         d = write_bundle(with_validation(doc, dict(doc["validation"], reason=f"bench {i[0]}")), tmp / "d.json")
-        deploy(d, parse_target(str(box)))
+        deploy(d, parse_target(str(box)), init=True)
     t_dep = best(one_deploy, n=10)
     t_w = best(lambda: atomic_write_bytes(tmp / "w.json", data), n=10)
     print(f"deploy to a directory {t_dep * 1e3:.1f} ms vs one atomic write {t_w * 1e3:.2f} ms: ratio "

@@ -149,7 +149,7 @@ def test_validate_cli_writes_the_verdict(tmp_path):
     assert read_bundle(bad)[0]["validation"]["verdict"] == "FAIL"
     r = cli("deploy", bad, "--to", tmp_path / "box", check=1)
     assert "FAILED validation" in r.stderr
-    cli("deploy", good, "--to", tmp_path / "box", check=0)
+    cli("deploy", good, "--to", tmp_path / "box", "--init", check=0)
     assert load_bundle(tmp_path / "box" / "active").info.sha256 == read_bundle(good)[0]["checksum"]["sha256"]
 
 

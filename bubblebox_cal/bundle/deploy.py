@@ -1,10 +1,11 @@
 """Deploying a bundle to the box: over OpenSSH (`user@host:/path`) or to a mounted directory.
 
 The work on the target is done by store.py. For an ssh target, canonical.py + store.py + one request are
-piped to `python3 -` on the box through the user's own `ssh` (argument list, no local shell; host keys are
-checked exactly as the user's ssh checks them — we never weaken StrictHostKeyChecking; `-i`, `-o`, `-F` and
-~/.ssh/config apply). The remote command is a constant; paths travel inside the request as data, never
-through a shell.
+piped to `python3 -` on the box through the user's own `ssh` (argument list, no local shell; `-i`, `-o`,
+`-F` and ~/.ssh/config apply). Before connecting, `ssh -G` with the very same arguments tells what ssh will
+do; anything but a verified host key (StrictHostKeyChecking yes or ssh's default ask, which the real
+command turns into yes; no /dev/null known_hosts) is refused, however the option was spelled or wherever it came from (-o, -F, Include, Match). The
+remote command is a constant; paths travel inside the request as data, never through a shell.
 """
 from __future__ import annotations
 
@@ -33,9 +34,8 @@ class DeployRefused(DeployError):
     """The bundle's verdict does not allow deploying it (FAIL, NOT_VALIDATED, WARN without force)."""
 
 
-# options that would make ssh accept an unknown or changed host key: never allowed
-_UNSAFE = re.compile(r"^\s*(stricthostkeychecking\s*[= ]\s*(no|off|false|accept-new)"
-                     r"|userknownhostsfile\s*[= ]\s*/dev/null)\s*$", re.I)
+_VERIFY_HINT = ("Add the box's host key to known_hosts (ssh-keyscan, then compare its fingerprint with the "
+                "box's) or point -o UserKnownHostsFile=FILE at one")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,47 +80,111 @@ class SshOptions:
     batch: bool = True
     timeout_s: float = 120.0
 
-    def command(self, t: Target) -> list[str]:
-        for o in self.options:
-            if _UNSAFE.match(o):
-                raise DeployError(f"ssh option {o!r} would accept unverified host keys; bubblebox never deploys "
-                                  "that way. Add the box's host key to known_hosts (ssh-keyscan, then compare "
-                                  "its fingerprint with the box's) or point -o UserKnownHostsFile=FILE at one")
-        cmd = ["ssh"]
+    def _args(self, t: Target, *, strict: bool) -> list[str]:
+        """ssh's arguments up to the host. `strict` puts StrictHostKeyChecking=yes first (ssh keeps the first
+        value it obtains, so nothing later can relax it)."""
+        args = []
         if self.config:
-            cmd += ["-F", self.config]
+            args += ["-F", self.config]
         if self.identity:
-            cmd += ["-i", self.identity]
+            args += ["-i", self.identity]
+        if strict:
+            args += ["-o", "StrictHostKeyChecking=yes"]
         if self.batch:
-            cmd += ["-o", "BatchMode=yes"]
+            args += ["-o", "BatchMode=yes"]
         for o in self.options:
-            cmd += ["-o", o]
+            args += ["-o", o]
         if t.port:
-            cmd += ["-p", str(t.port)]
+            args += ["-p", str(t.port)]
         if t.user:
-            cmd += ["-l", t.user]
+            args += ["-l", t.user]
+        return args
+
+    def effective(self, t: Target, *, strict: bool = False) -> dict[str, list[str]]:
+        """What ssh will use for this target: `ssh -G` with the same arguments, {keyword: [values]}."""
+        cmd = ["ssh", "-G"] + self._args(t, strict=strict) + ["--", t.host]
+        try:
+            p = subprocess.run(cmd, stdin=subprocess.DEVNULL, capture_output=True, timeout=30)
+        except FileNotFoundError:
+            raise DeployError("the OpenSSH client `ssh` is not installed (Debian: apt-get install openssh-client)")
+        except subprocess.TimeoutExpired:
+            raise DeployError(f"`ssh -G` did not answer within 30 s for {t}; check your ssh configuration "
+                              "(a Match exec that hangs?)")
+        if p.returncode != 0:
+            msg = p.stderr.decode("utf-8", "replace").strip()
+            raise DeployError(f"ssh rejects these options for {t} (nothing was sent): {msg[-800:] or '(no message)'}"
+                              "; check -o/-F/-i and your ~/.ssh/config")
+        out: dict[str, list[str]] = {}
+        for line in p.stdout.decode("utf-8", "replace").splitlines():
+            key, _, value = line.partition(" ")
+            out.setdefault(key.lower(), []).append(value)
+        return out
+
+    def check_host_keys(self, t: Target) -> None:
+        """Raise DeployError unless ssh, with these arguments, accepts only host keys it already knows."""
+        for strict in (False, True):
+            eff = self.effective(t, strict=strict)
+            shkc = (eff.get("stricthostkeychecking") or ["ask"])[0].lower()
+            # "ask" (ssh's default) is fine: the real command puts StrictHostKeyChecking=yes first
+            if shkc != "true" and (strict or shkc != "ask"):
+                shown = {"false": "no", "true": "yes"}.get(shkc, shkc)
+                raise DeployError(f"ssh would run with StrictHostKeyChecking {shown} for {t} (from your -o/-F "
+                                  "options or ssh configuration), which accepts unverified host keys; bubblebox "
+                                  f"never deploys that way. {_VERIFY_HINT}")
+            files = " ".join(eff.get("userknownhostsfile", [])).split()
+            if "/dev/null" in files:
+                raise DeployError(f"ssh would run with UserKnownHostsFile /dev/null for {t}, which hides the "
+                                  f"known host keys; bubblebox never deploys that way. {_VERIFY_HINT}")
+
+    def command(self, t: Target) -> list[str]:
+        """The ssh command for a request; refuses (DeployError) anything that would not verify the host key."""
+        self.check_host_keys(t)
         # the remote command is constant; ssh hands it to the remote shell, so quote the interpreter name
-        cmd += ["--", t.host, shlex.quote(self.remote_python) + " -"]
-        return cmd
+        return ["ssh"] + self._args(t, strict=True) + ["--", t.host, shlex.quote(self.remote_python) + " -"]
+
+
+_STARTED = "BUBBLEBOX-STARTED"
+_RESULT = "BUBBLEBOX-RESULT "
 
 
 def _remote_program(req: dict) -> bytes:
     here = Path(__file__).parent
+    head = f"import sys as _s\n_s.stdout.write({_STARTED!r} + '\\n')\n_s.stdout.flush()\n"
     src = (here / "canonical.py").read_text() + "\n" + (here / "store.py").read_text()
     tail = ("\nimport json as _json, sys as _sys\n"
             f"_REQUEST = _json.loads({json.dumps(req)!r})\n"
             "_result = run_request(_REQUEST)\n"
-            "_sys.stdout.write('\\nBUBBLEBOX-RESULT ' + _json.dumps(_result) + '\\n')\n"
+            f"_sys.stdout.write('\\n' + {_RESULT!r} + _json.dumps(_result) + '\\n')\n"
             "_sys.exit(0 if _result.get('ok') else 3)\n")
-    return (src + tail).encode("utf-8")
+    return (head + src + tail).encode("utf-8")
+
+
+def _die_with_parent():
+    """A preexec_fn that makes the child get SIGKILL when this process dies (Linux PR_SET_PDEATHSIG), so a
+    killed deploy never leaves an ssh client finishing the job unseen. None where prctl is unavailable."""
+    try:
+        import ctypes
+        import signal
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError, ImportError):
+        return None
+    parent = os.getpid()
+
+    def preexec():
+        prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        if os.getppid() != parent:  # the parent died before prctl took effect
+            os._exit(1)
+    return preexec
 
 
 def _pause_hook(req: dict) -> dict:
     """Test hook: BUBBLEBOX_DEPLOY_PAUSE_AT=STAGE and BUBBLEBOX_DEPLOY_PAUSE_FILE=FILE make the process that
-    reaches STAGE write its pid to FILE and sleep, so a test can kill it exactly there."""
+    reaches STAGE write its pid to FILE and sleep (BUBBLEBOX_DEPLOY_PAUSE_SECONDS, default 120), so a test can
+    kill it exactly there."""
     stage = os.environ.get("BUBBLEBOX_DEPLOY_PAUSE_AT")
     if stage:
-        req["pause_at"] = {"stage": stage, "file": os.environ["BUBBLEBOX_DEPLOY_PAUSE_FILE"]}
+        req["pause_at"] = {"stage": stage, "file": os.environ["BUBBLEBOX_DEPLOY_PAUSE_FILE"],
+                           "seconds": float(os.environ.get("BUBBLEBOX_DEPLOY_PAUSE_SECONDS", 120))}
     return req
 
 
@@ -137,11 +201,13 @@ def request(t: Target, req: dict, ssh: SshOptions | None = None) -> dict:
 
 
 def _ssh_request(t: Target, req: dict, ssh: SshOptions) -> dict:
+    # the box aborts before switching if this side is gone (it cannot tell anyone otherwise)
+    req = dict(req, orphan_check=True)
     program = _remote_program(req)
     cmd = ssh.command(t)
     try:
         p = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                             close_fds=True)
+                             close_fds=True, preexec_fn=_die_with_parent())
     except FileNotFoundError:
         raise DeployError("the OpenSSH client `ssh` is not installed (Debian: apt-get install openssh-client)")
     pause = req.get("pause_at") or {}
@@ -155,21 +221,36 @@ def _ssh_request(t: Target, req: dict, ssh: SshOptions) -> dict:
         p.kill()
         p.communicate()
         raise DeployError(f"{t}: no answer from the box within {ssh.timeout_s:.0f} s; nothing was switched "
-                          "unless `bubblebox-cal deployed --on` says so")
+                          f"unless `bubblebox-cal deployed --on {t}` says so")
     text = out.decode("utf-8", "replace")
     for line in reversed(text.splitlines()):
-        if line.startswith("BUBBLEBOX-RESULT "):
-            return json.loads(line[len("BUBBLEBOX-RESULT "):])
+        if line.startswith(_RESULT):
+            try:
+                return json.loads(line[len(_RESULT):])
+            except ValueError:
+                break
     msg = err.decode("utf-8", "replace").strip()
-    hint = ""
-    if "host key" in msg.lower() or "identification has changed" in msg.lower():
+    low = msg.lower()
+    said = f" ssh said: {msg[-800:]}" if msg else ""
+    if _STARTED in text:
+        raise DeployError(f"{t}: the bubblebox process on the box stopped before reporting a result (killed, out "
+                          f"of memory, or the box rebooted; ssh exited with {p.returncode}).{said} The previous "
+                          "bundle stays active unless the switch had already happened: check with "
+                          f"`bubblebox-cal deployed --on {t}`, then deploy again")
+    if "identification has changed" in low or "host key for" in low and "has changed" in low:
         hint = (" — the box's host key is not the one in your known_hosts: if the box was reinstalled, verify "
                 "its new fingerprint out of band and update known_hosts; otherwise do not deploy")
+    elif "host key is known" in low or "host key verification failed" in low:
+        hint = (" — your known_hosts has no key for this host (never connected from here?). Get it with "
+                "`ssh-keyscan HOST`, compare its fingerprint with the box's own (`ssh-keygen -lf "
+                "/etc/ssh/ssh_host_ed25519_key.pub` on the box's console), then add it to known_hosts")
     elif p.returncode == 255:
         hint = " — ssh could not connect or log in (check the host, port, user, key and known_hosts)"
-    elif "not found" in msg:
+    elif "not found" in low or "no such file" in low:
         hint = f" — is {ssh.remote_python!r} installed on the box? (--remote-python PATH)"
-    raise DeployError(f"{t}: ssh exited with {p.returncode}{hint}. ssh said: {msg[-800:] or '(nothing)'}")
+    else:
+        hint = ""
+    raise DeployError(f"{t}: ssh exited with {p.returncode}{hint}.{said or ' ssh said nothing.'}")
 
 
 def check_deployable(doc: dict, *, force: bool = False) -> None:
@@ -188,8 +269,9 @@ def check_deployable(doc: dict, *, force: bool = False) -> None:
 
 
 def deploy(bundle_path, target: Target, *, force: bool = False, keep: int = 5,
-           ssh: SshOptions | None = None) -> dict:
-    """Check the bundle here (schema, checksum, verdict), then upload, verify and activate it on the target."""
+           ssh: SshOptions | None = None, init: bool = False) -> dict:
+    """Check the bundle here (schema, checksum, verdict), then upload, verify and activate it on the target.
+    The target must already be a store (a directory with bundles/) unless `init` creates it."""
     if keep < 1:
         raise DeployError("--keep must be at least 1")
     doc, f = read_bundle(bundle_path)
@@ -201,7 +283,7 @@ def deploy(bundle_path, target: Target, *, force: bool = False, keep: int = 5,
         user = None
     req = {"action": "deploy", "data_b64": base64.b64encode(data).decode("ascii"),
            "sha256": hashlib.sha256(data).hexdigest(), "keep": keep, "force": force, "deployed_by": user,
-           "deployed_from": socket.gethostname(), "source_path": str(f.resolve())}
+           "deployed_from": socket.gethostname(), "source_path": str(f.resolve()), "init": init}
     return request(target, req, ssh)
 
 

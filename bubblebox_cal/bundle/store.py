@@ -28,6 +28,7 @@ import os
 import re
 import shutil
 import socket
+import sys
 import time
 
 try:
@@ -190,16 +191,36 @@ def _prune(target, keep):
     return removed
 
 
-def _prepare(target):
+def _prepare(target, init=False):
+    """The store's absolute path. Only `init` creates it: a mistyped path or an unmounted medium must not
+    quietly receive the bundle instead of the box."""
     target = os.path.abspath(os.path.expanduser(target))
     if os.path.exists(target) and not os.path.isdir(target):
         raise StoreError("%s is not a directory; give the deploy target directory" % target)
-    os.makedirs(os.path.join(target, BUNDLES), exist_ok=True)
+    if not os.path.isdir(os.path.join(target, BUNDLES)):
+        if not init:
+            what = "is not a bundle store (no %s/ inside)" % BUNDLES if os.path.isdir(target) else "does not exist"
+            raise StoreError("%s %s; nothing was written. Check the path (is the medium mounted?), or pass "
+                             "--init to create a new store there" % (target, what))
+        os.makedirs(os.path.join(target, BUNDLES), exist_ok=True)
     return target
 
 
+def _client_present(req):
+    """Over ssh: write a line the deploying side would read; if it is gone (killed), stop before switching
+    rather than change the box with nobody told."""
+    if not req.get("orphan_check"):
+        return
+    try:
+        sys.stdout.write("BUBBLEBOX-SWITCHING\n")
+        sys.stdout.flush()
+    except (OSError, ValueError):
+        raise StoreError("the deploying computer went away before the switch; the new bundle is stored but "
+                         "not active, nothing changed")
+
+
 def deploy(req):
-    target = _prepare(req["target"])
+    target = _prepare(req["target"], bool(req.get("init")))
     bundles = os.path.join(target, BUNDLES)
     data = base64.b64decode(req["data_b64"])
     with _Lock(target):
@@ -243,6 +264,7 @@ def deploy(req):
         os.rename(incoming, os.path.join(bundles, name))
         _fsync_dir(bundles)
         _fault(req, "stored")
+        _client_present(req)
         _switch(target, name, req)
         _fault(req, "switched")
         pruned = _prune(target, int(req.get("keep", 5)))
@@ -260,6 +282,7 @@ def rollback(req):
         if not prev:
             raise StoreError("the active bundle %s was the first one deployed on %s; there is nothing to "
                              "roll back to" % (active, target))
+        _client_present(req)
         f = os.path.join(target, BUNDLES, prev, BUNDLE_FILE)
         try:
             with open(f, "rb") as fh:

@@ -161,7 +161,7 @@ def _bundle_step(ctx) -> str:
     v = doc["validation"]
     line = f"bundle {path}: {v['verdict']} ({v.get('reason', '')})"
     if v["verdict"] == "PASS":
-        st = deploy_mod.deploy(path, deploy_mod.parse_target(str(out / "box")))
+        st = deploy_mod.deploy(path, deploy_mod.parse_target(str(out / "box")), init=True)
         active = st.get('active') or {}
         line += f"; deployed to {out / 'box'} (active: bundles/{active.get('name', '?')})"
     ctx["verdict"] = v["verdict"]

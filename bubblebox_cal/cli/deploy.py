@@ -10,8 +10,13 @@ Refuses FAIL and NOT_VALIDATED bundles, and WARN bundles without --force. Keeps 
   bubblebox-cal deploy demo-output/bundle --to root@box:/opt/bubblebox/calibration
   bubblebox-cal deploy --rollback --to root@box:/opt/bubblebox/calibration
   bubblebox-cal deploy BUNDLE --to /media/usb/calibration
+  bubblebox-cal deploy BUNDLE --to root@newbox:/opt/bubblebox/calibration --init   (first deploy)
 
-ssh runs with your configuration (~/.ssh/config, known_hosts); host keys are always verified.
+TARGET must already be a store (made by a first deploy with --init): a mistyped path or an unmounted medium
+is refused instead of quietly receiving the bundle.
+ssh runs with your configuration (~/.ssh/config, known_hosts); host keys are always verified: what ssh will
+actually do (`ssh -G` with the same options) is checked first, and an option or configuration that would
+accept an unknown or changed host key is refused.
 Exit codes: 0 deployed, 1 refused or failed (nothing changed on the box), 2 bad input."""
 
 
@@ -40,6 +45,9 @@ def add_arguments(p):
     p.add_argument("--force", action="store_true", help="deploy a WARN bundle (never FAIL or NOT_VALIDATED)")
     p.add_argument("--keep", type=int, default=5, help="bundles kept on the box (default 5)")
     p.add_argument("--rollback", action="store_true", help="re-activate the bundle active before the current one")
+    p.add_argument("--init", action="store_true",
+                   help="create the store at TARGET if it does not exist yet (first deploy to a new box); "
+                        "without it a missing TARGET is refused")
     add_ssh_arguments(p)
 
 
@@ -79,14 +87,18 @@ def run(args) -> int:
     try:
         target = parse_target(args.to)
         ssh = ssh_options(args)
+        if args.keep < 1:
+            raise InputError(f"--keep {args.keep}: keep at least 1 bundle on the box (default 5)")
         if args.rollback:
+            if args.init:
+                raise InputError("--rollback needs an existing store on --to; --init is for a first deploy")
             if args.bundle:
                 raise InputError("--rollback takes no BUNDLE; it re-activates the previous bundle on --to")
             res = rollback(target, ssh)
         else:
             if not args.bundle:
                 raise InputError("give the BUNDLE to deploy (or --rollback)")
-            res = deploy(args.bundle, target, force=args.force, keep=args.keep, ssh=ssh)
+            res = deploy(args.bundle, target, force=args.force, keep=args.keep, ssh=ssh, init=args.init)
     except BundleError as e:
         raise InputError(str(e)) from None
     except DeployRefused as e:
