@@ -40,6 +40,8 @@ def _load_yaml_text(text: str, source: str):
         return yaml.safe_load("\n".join(lines))
     except yaml.YAMLError as e:
         raise CameraFileError(f"{source}: not valid YAML ({e})") from None
+    except RecursionError:
+        raise CameraFileError(f"{source}: YAML nested too deeply to be a camera file") from None
 
 
 def _numbers(d: dict, key: str, source: str, count: int | None = None) -> np.ndarray:
@@ -61,7 +63,7 @@ def _int(d: dict, key: str, source: str) -> int:
     if key not in d:
         raise CameraFileError(f"{source}: missing field {key!r} (image size in pixels)")
     v = d[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or v != int(v) or v <= 0:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v != int(v) or v <= 0:
         raise CameraFileError(f"{source}: field {key!r} must be a positive integer (pixels), got {v!r}")
     return int(v)
 

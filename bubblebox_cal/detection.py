@@ -432,6 +432,7 @@ class Detections:
         self.settings = settings
         self.path = path
         self.meta = meta or {}
+        self.missing: list[str] = []  # the session's files that were written but are not on disk
 
     # -- access
     @property
@@ -467,6 +468,17 @@ class Detections:
         """(frame, status, reason) of every image that is not `found`."""
         return [(k, r["status"], r.get("reason", "")) for k, r in sorted(self._cam(camera)["images"].items())
                 if r.get("status") != "found"]
+
+    def unusable_images(self, camera: str | None = None) -> list[dict]:
+        """Images that could not be used at all (unreadable, truncated, or another size than the session's
+        camera), each {camera, frame, file, status, reason}; a not-found board is not listed here."""
+        out = []
+        for c in ([camera] if camera else self.camera_names):
+            for k, r in sorted(self._cam(c)["images"].items()):
+                if r.get("status") == "unreadable" or r.get("wrong_size"):
+                    out.append({"camera": c, "frame": int(k), "file": r.get("file"), "status": r.get("status"),
+                                "reason": r.get("reason", "")})
+        return out
 
     def _cam(self, camera: str) -> dict:
         if camera not in self.cameras:
@@ -578,6 +590,7 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
     for c in cams:
         info = sess.camera_info(c)
         cam = det.cameras.setdefault(c, {"width": info.width, "height": info.height, "images": {}})
+        cam["width"], cam["height"] = info.width, info.height
         for rec in sess.frames(c):
             done = cam["images"].get(rec.frame)
             if done is not None and done.get("status") in FINISHED and done.get("file") == rec.path.name:
@@ -596,9 +609,13 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
     def record(c, f, res):
         nonlocal last
         res = {"file": file_of[(c, f)], **res}
+        want = (det.cameras[c]["width"], det.cameras[c]["height"])
+        if res.get("width") and (res["width"], res["height"]) != want:
+            # a stray image from another camera or a resized copy: its corners would calibrate the wrong lens
+            res = {k: v for k, v in res.items() if k not in ("ids", "pixels")}
+            res.update(status="rejected", wrong_size=True, reason=f"image is {res['width']}x{res['height']} but the session's "
+                                                 f"{c} is {want[0]}x{want[1]}; remove or replace the image")
         det.cameras[c]["images"][int(f)] = res
-        if res.get("width"):
-            det.cameras[c]["width"], det.cameras[c]["height"] = res["width"], res["height"]
         if bar is not None:
             bar.update(1)
         if time.monotonic() - last > save_interval_s:
@@ -616,4 +633,5 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
         if bar is not None:
             bar.close()
         det.save(out)
+    det.missing = list(sess.missing)
     return det

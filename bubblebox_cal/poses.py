@@ -49,9 +49,14 @@ def rotate(T, vectors) -> np.ndarray:
 
 def check_pose(T, name: str = "pose") -> np.ndarray:
     """Return T as a 4x4 float64 rigid transform or raise ValueError naming `name`."""
-    T = np.asarray(T, dtype=float)
+    try:
+        T = np.asarray(T, dtype=float)
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError(f"{name}: expected a 4x4 matrix of numbers") from None
     if T.shape != (4, 4):
         raise ValueError(f"{name}: expected a 4x4 matrix, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise ValueError(f"{name}: has non-finite values (NaN or infinity); every entry must be a number")
     if not np.allclose(T[3], [0, 0, 0, 1]):
         raise ValueError(f"{name}: last row must be [0, 0, 0, 1]")
     R = T[:3, :3]

@@ -53,6 +53,9 @@ class Rig:
         cams, T = {}, {}
         for i, c in enumerate(d.get("cameras", [])):
             name = c.get("name", f"cam{i}")
+            if name in cams:
+                raise ValueError(f"{source}: cameras[{i}].name {name!r} is used twice; each camera needs its "
+                                 "own name (rebuild the bundle, or fix the names and re-seal it)")
             cams[name] = Camera.from_dict(c, source=f"{source}: cameras[{i}]")
             T[name] = np.asarray(c["rig_from_camera"], float)
         if not cams:

@@ -220,10 +220,13 @@ def _jsonable(meta: dict) -> dict:
 class Session:
     """A session read from disk (or assembled from plain image folders). Read-only."""
 
-    def __init__(self, root: Path, manifest: dict, frames: dict[str, list[FrameRecord]]):
+    def __init__(self, root: Path, manifest: dict, frames: dict[str, list[FrameRecord]],
+                 missing: list[str] | None = None):
         self.root = root
         self.manifest = manifest
         self._frames = frames
+        # what the manifest and frames.jsonl say was written but is not on disk, one readable line each
+        self.missing = list(missing or [])
         self._by_index = {cam: {r.frame: r for r in recs} for cam, recs in frames.items()}
 
     @property
@@ -301,8 +304,16 @@ def _read_session_dir(root: Path) -> Session:
     mpath = root / MANIFEST
     try:
         manifest = json.loads(mpath.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise SessionError(f"{mpath}: cannot read the session manifest ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise SessionError(f"{mpath}: not UTF-8 text; the session manifest is damaged") from None
     except json.JSONDecodeError as e:
         raise SessionError(f"{mpath}: not valid JSON ({e}); the session manifest is damaged") from None
+    except RecursionError:
+        raise SessionError(f"{mpath}: JSON nested too deeply; the session manifest is damaged") from None
+    if not isinstance(manifest, dict):
+        raise SessionError(f"{mpath}: a session manifest is a JSON object, got {type(manifest).__name__}")
     if manifest.get("format") != FORMAT:
         raise SessionError(f"{mpath}: field 'format' is {manifest.get('format')!r}, expected {FORMAT!r}")
     if manifest.get("version") != VERSION:
@@ -311,33 +322,67 @@ def _read_session_dir(root: Path) -> Session:
     cams = manifest.get("cameras")
     if not isinstance(cams, list) or not cams or not all(isinstance(c, dict) and "name" in c for c in cams):
         raise SessionError(f"{mpath}: field 'cameras' must be a non-empty list of objects with 'name'")
-    frames: dict[str, list[FrameRecord]] = {}
-    for c in cams:
+    names = []
+    for i, c in enumerate(cams):
         name = c["name"]
-        frames[name] = _read_frames_jsonl(root / name, name)
-    return Session(root, manifest, frames)
+        if not isinstance(name, str) or not name or name.startswith(".") or "/" in name or "\\" in name:
+            raise SessionError(f"{mpath}: cameras[{i}].name must be a folder name like 'cam0', got {name!r}")
+        for k in ("width", "height"):
+            v = c.get(k)
+            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+                raise SessionError(f"{mpath}: cameras[{i}].{k} must be a positive integer (pixels), got {v!r}")
+        names.append(name)
+    if len(set(names)) != len(names):
+        raise SessionError(f"{mpath}: field 'cameras' names a camera twice ({names})")
+    if not isinstance(manifest.get("meta", {}), dict):
+        raise SessionError(f"{mpath}: field 'meta' must be an object")
+    if manifest.get("state", "complete") not in STATES:
+        raise SessionError(f"{mpath}: field 'state' is {manifest.get('state')!r}; expected one of {STATES}")
+    written = manifest.get("frames_written")
+    written = written if isinstance(written, dict) else {}
+    frames: dict[str, list[FrameRecord]] = {}
+    missing: list[str] = []
+    for name in names:
+        frames[name] = _read_frames_jsonl(root / name, name, missing)
+        n = written.get(name)
+        if not (root / name).is_dir():
+            missing.append(f"{name}/: the camera folder is missing (the manifest lists camera {name}"
+                           f"{f' with {n} frames written' if isinstance(n, int) and n else ''})")
+        elif isinstance(n, int) and not isinstance(n, bool) and n > len(frames[name]):
+            missing.append(f"{name}: the manifest says {n} frames were written, {len(frames[name])} are on disk")
+    return Session(root, manifest, frames, missing)
 
 
-def _read_frames_jsonl(cam_dir: Path, camera: str) -> list[FrameRecord]:
+def _read_frames_jsonl(cam_dir: Path, camera: str, missing: list[str] | None = None) -> list[FrameRecord]:
     path = cam_dir / FRAMES
     records: dict[int, FrameRecord] = {}
     if not path.exists():
         return []
-    with open(path, encoding="utf-8", errors="replace") as f:
-        lines = f.read().split("\n")
+    try:
+        with open(path, encoding="utf-8", errors="replace") as f:
+            lines = f.read().split("\n")
+    except OSError as e:
+        raise SessionError(f"{path}: cannot read ({e.strerror})") from None
     for lineno, line in enumerate(lines, 1):
         if not line.strip():
             continue
         try:
             d = json.loads(line)
-            idx = int(d["frame"])
-            img = cam_dir / str(d["file"])
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            frame, file = d["frame"], d["file"]
+            if isinstance(frame, bool) or not isinstance(frame, int) or frame < 0:
+                raise ValueError("frame")
+            if not isinstance(file, str) or not file or "/" in file or "\\" in file or file.startswith("."):
+                raise ValueError("file")
+            idx, img = frame, cam_dir / file
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError, RecursionError):
             if lineno >= len(lines) - 1:  # torn last line after a crash: the frame was never reported written
                 continue
-            raise SessionError(f"{path}:{lineno}: malformed frame record; expected JSON with 'frame' and 'file'")
+            raise SessionError(f"{path}:{lineno}: malformed frame record; expected JSON with 'frame' (a "
+                               "non-negative integer) and 'file' (an image name in this folder)") from None
         if img.exists():
             records[idx] = FrameRecord(camera, idx, img, d)
+        elif missing is not None:
+            missing.append(f"{camera}/{file}: listed in {FRAMES} (frame {idx}) but the image is missing")
     return [records[k] for k in sorted(records)]
 
 

@@ -165,6 +165,14 @@ def parse_bundle(data: bytes, source: str = "bundle") -> dict:
     """Bytes of a bundle file -> the current-version document, checked: JSON, version (migrating older
     versions), schema, checksum. Raises BundleError subclasses naming `source`."""
     try:
+        return _parse_bundle(data, source)
+    except RecursionError:
+        raise BundleError(f"{source}: JSON nested too deeply to be a bundle (a bundle is a few levels deep); "
+                          "the file is damaged or not a bundle") from None
+
+
+def _parse_bundle(data: bytes, source: str) -> dict:
+    try:
         doc = json.loads(data.decode("utf-8"))
     except UnicodeDecodeError as e:
         raise BundleCorruptError(f"{source}: not UTF-8 text ({e}); the file is damaged — redeploy or re-export it")

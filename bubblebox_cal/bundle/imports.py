@@ -29,8 +29,12 @@ def read_rig_json(path, names: list[str]) -> dict:
         d = json.loads(p.read_text(encoding="utf-8"))
     except OSError as e:
         raise BundleError(f"{p}: cannot read the rig file ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise BundleError(f"{p}: not a text file (expected RIG.json with 'rig_from_camera')") from None
     except json.JSONDecodeError as e:
         raise BundleError(f"{p}: not valid JSON (line {e.lineno}: {e.msg})") from None
+    except RecursionError:
+        raise BundleError(f"{p}: JSON nested too deeply to be a rig file") from None
     if not isinstance(d, dict) or "rig_from_camera" not in d:
         raise BundleError(f"{p}: missing field 'rig_from_camera' (expected {{\"rig_from_camera\": "
                           "{\"cam0\": 4x4, \"cam1\": 4x4}} or a list of 4x4 matrices in camera order)")
@@ -41,18 +45,18 @@ def read_rig_json(path, names: list[str]) -> dict:
         T = dict(zip(names, T))
     elif isinstance(T, dict):
         missing = [n for n in names if n not in T]
-        if missing:
-            if len(T) == len(names) and all(n.startswith("cam") for n in names):
-                T = dict(zip(names, T.values()))  # unnamed --camera files: take the file's order
-            else:
-                raise BundleError(f"{p}: rig_from_camera has no pose for {missing} (it has {list(T)}); name the "
-                                  "cameras with --camera NAME=FILE")
+        unknown = [k for k in T if k not in names]
+        if missing or unknown:
+            raise BundleError(f"{p}: rig_from_camera names {list(T)} but the cameras are {names}"
+                              f"{f'; no pose for {missing}' if missing else ''}"
+                              f"{f'; unknown {unknown}' if unknown else ''}. Poses are matched by name: fix "
+                              "the names in the file, or name the cameras with --camera NAME=FILE")
     else:
         raise BundleError(f"{p}: rig_from_camera must be a mapping or a list, got {type(T).__name__}")
     out = {}
     for n in names:
         try:
-            out[n] = check_pose(np.asarray(T[n], float), f"{p}: rig_from_camera[{n}]")
+            out[n] = check_pose(T[n], f"{p}: rig_from_camera[{n}]")
         except ValueError as e:
             raise BundleError(str(e)) from None
     return out

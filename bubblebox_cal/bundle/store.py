@@ -107,8 +107,9 @@ def _active_name(target):
 def _meta(target, name):
     try:
         with open(os.path.join(target, BUNDLES, name, META_FILE), "rb") as f:
-            return json.loads(f.read().decode("utf-8"))
-    except (OSError, ValueError):
+            meta = json.loads(f.read().decode("utf-8"))
+        return meta if isinstance(meta, dict) else {}
+    except (OSError, ValueError, RecursionError):
         return {}
 
 
@@ -116,11 +117,14 @@ def _check_bundle_bytes(data, where):
     """(doc, None) or (None, problem) for the bytes of a bundle file."""
     try:
         doc = json.loads(data.decode("utf-8"))
-    except (UnicodeDecodeError, ValueError) as e:
+    except (UnicodeDecodeError, ValueError, RecursionError) as e:
         return None, "%s is not valid JSON (%s)" % (where, e)
     if not isinstance(doc, dict) or doc.get("format") != "bubblebox-calibration-bundle":
         return None, "%s is not a bubblebox calibration bundle" % where
-    problem = checksum_problem(doc)
+    try:
+        problem = checksum_problem(doc)
+    except RecursionError:
+        problem = "nested too deeply to be a bundle"
     if problem:
         return None, "%s: %s" % (where, problem)
     v = doc.get("validation")

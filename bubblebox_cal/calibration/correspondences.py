@@ -38,8 +38,17 @@ def load_correspondences(path) -> tuple[dict[str, Camera], list[View]]:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise CorrespondenceError(f"{path}: no such file") from None
+    except OSError as e:
+        raise CorrespondenceError(f"{path}: cannot read ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise CorrespondenceError(f"{path}: not a text file (expected {FORMAT} JSON)") from None
     except json.JSONDecodeError as e:
         raise CorrespondenceError(f"{path}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise CorrespondenceError(f"{path}: JSON nested too deeply to be a correspondence file") from None
+    if not isinstance(doc, dict):
+        raise CorrespondenceError(f"{path}: expected a JSON object with 'format': {FORMAT!r}, got "
+                                  f"{type(doc).__name__}")
     if doc.get("format") != FORMAT:
         raise CorrespondenceError(f"{path}: field 'format' must be {FORMAT!r}, got {doc.get('format')!r}")
     if doc.get("version") != 1:
@@ -49,6 +58,9 @@ def load_correspondences(path) -> tuple[dict[str, Camera], list[View]]:
         raise CorrespondenceError(f"{path}: field 'cameras' must map camera names to camera files or objects")
     cameras = {}
     for name, c in cams_doc.items():
+        if not isinstance(c, (str, dict)):
+            raise CorrespondenceError(f"{path}: cameras.{name} must be a camera file path or a camera object, "
+                                      f"got {type(c).__name__}")
         try:
             if isinstance(c, str):
                 from .. import load_camera
@@ -66,21 +78,28 @@ def load_correspondences(path) -> tuple[dict[str, Camera], list[View]]:
         raise CorrespondenceError(f"{path}: field 'images' must be a non-empty list")
     for i, im in enumerate(images):
         where = f"{path}: images[{i}]"
+        if not isinstance(im, dict):
+            raise CorrespondenceError(f"{where} must be an object {{\"camera\", \"frame\", \"pixels\", "
+                                      f"\"points\"}}, got {type(im).__name__}")
         for k in ("camera", "frame", "pixels", "points"):
             if k not in im:
                 raise CorrespondenceError(f"{where}: missing field {k!r}")
-        if im["camera"] not in cameras:
+        if not isinstance(im["camera"], str) or im["camera"] not in cameras:
             raise CorrespondenceError(f"{where}: camera {im['camera']!r} is not in 'cameras' ({list(cameras)})")
         try:
             px = np.asarray(im["pixels"], float).reshape(-1, 2)
             X = np.asarray(im["points"], float).reshape(-1, 3)
-        except ValueError:
+        except (TypeError, ValueError, OverflowError):
             raise CorrespondenceError(f"{where}: 'pixels' must be [[u, v], ...] and 'points' [[x, y, z], ...]") from None
         if len(px) != len(X):
             raise CorrespondenceError(f"{where}: {len(px)} pixels but {len(X)} points")
         if not (np.all(np.isfinite(px)) and np.all(np.isfinite(X))):
             raise CorrespondenceError(f"{where}: non-finite pixels or points")
-        views.append(View(str(im["camera"]), int(im["frame"]), X, px))
+        frame = im["frame"]
+        if isinstance(frame, bool) or not isinstance(frame, int):
+            raise CorrespondenceError(f"{where}: field 'frame' must be an integer (images of different "
+                                      f"cameras with the same frame were taken together), got {frame!r}")
+        views.append(View(im["camera"], frame, X, px))
     return cameras, views
 
 

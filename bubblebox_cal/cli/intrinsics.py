@@ -44,7 +44,10 @@ def run(args) -> int:
                              workers=args.workers, progress=not args.no_progress, cameras=args.camera)
     except (DetectionError, TargetSpecError, CalibrationError) as e:
         raise InputError(str(e)) from None
-    doc, lines = {"detections": str(det.path), "cameras": {}}, []
+    bad = det.unusable_images()
+    doc = {"detections": str(det.path), "cameras": {}, "unusable_images": bad, "missing_files": det.missing}
+    lines = [f"skipped {b['camera']} frame {b['frame']} ({b['file']}): {b['reason']}" for b in bad]
+    lines += [f"missing: {m}" for m in det.missing]
     for cam in (args.camera or det.camera_names):
         obs = det.observations(cam)
         counts = det.counts(cam)
@@ -61,7 +64,8 @@ def run(args) -> int:
         except CalibrationError as e:
             raise InputError(str(e)) from None
         files = write_outputs(res, out / cam, name=cam, source=src, plots=not args.no_plots)
-        doc["cameras"][cam] = res.summary() | {"files": files, "detections": counts}
+        doc["cameras"][cam] = res.summary() | {"files": files, "detections": counts,
+                                               "unusable_images": det.unusable_images(cam)}
         lines.append(f"{cam}: {res.backend} {res.model}, {len(res.frames)} views, RMS {res.rms_px:.3f} px, "
                      f"{len(res.outliers)} outliers -> {out / cam}")
         if res.lens is not None:

@@ -24,7 +24,13 @@ def add_arguments(p):
     p.add_argument("--out", help="write the validated bundle here instead of in place")
 
 
+_OBS_SHAPE = "{\"observations\": {\"cam0\": {\"0\": {\"ids\": [...], \"pixels\": [[u, v], ...]}}}}"
+
+
 def _observations_file(path):
+    """-> (observations {camera: {frame: (ids, pixels)}}, target spec or None, warnings). Corners with a
+    non-finite pixel are dropped, each named in a warning; anything else malformed is an InputError naming
+    the field."""
     import json
 
     import numpy as np
@@ -32,13 +38,67 @@ def _observations_file(path):
     from bubblebox_ctrl.cli_common import InputError
 
     try:
-        d = json.loads(open(path, encoding="utf-8").read())
-        obs = {cam: {int(fr): (np.asarray(v["ids"], int), np.asarray(v["pixels"], float).reshape(-1, 2))
-                     for fr, v in frames.items()} for cam, frames in d["observations"].items()}
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise InputError(f"{path}: cannot read observations ({e}); expected "
-                         "{\"observations\": {\"cam0\": {\"0\": {\"ids\": [...], \"pixels\": [[u, v], ...]}}}}")
-    return obs, d.get("target")
+        with open(path, encoding="utf-8") as fh:
+            d = json.load(fh)
+    except OSError as e:
+        raise InputError(f"{path}: cannot read observations ({e.strerror})") from None
+    except (UnicodeDecodeError, ValueError) as e:
+        raise InputError(f"{path}: not valid JSON ({e}); expected {_OBS_SHAPE}") from None
+    except RecursionError:
+        raise InputError(f"{path}: JSON nested too deeply; expected {_OBS_SHAPE}") from None
+    if not isinstance(d, dict) or not isinstance(d.get("observations"), dict):
+        raise InputError(f"{path}: field 'observations' must be an object of cameras; expected {_OBS_SHAPE}")
+    spec = d.get("target")
+    if spec is not None and not isinstance(spec, str):
+        raise InputError(f"{path}: field 'target' must be a board spec string (e.g. checkerboard:9x6:0.025), "
+                         f"got {type(spec).__name__}")
+    obs, warnings = {}, []
+    for cam, frames in d["observations"].items():
+        if not isinstance(frames, dict):
+            raise InputError(f"{path}: observations.{cam} must be an object {{frame: {{ids, pixels}}}}, got "
+                             f"{type(frames).__name__}")
+        obs[cam] = {}
+        for fr, v in frames.items():
+            where = f"{path}: observations.{cam}.{fr}"
+            try:
+                frame = int(fr)
+            except ValueError:
+                raise InputError(f"{where}: the frame key must be an integer, got {fr!r}") from None
+            if not isinstance(v, dict) or "ids" not in v or "pixels" not in v:
+                raise InputError(f"{where}: must be an object with 'ids' and 'pixels'")
+            try:
+                ids = np.asarray(v["ids"], dtype=float).reshape(-1)
+                px = np.asarray(v["pixels"], dtype=float)
+            except (TypeError, ValueError, OverflowError):
+                raise InputError(f"{where}: 'ids' must be a list of integers and 'pixels' [[u, v], ...]") from None
+            if ids.size and (not np.all(np.isfinite(ids)) or np.any(ids != np.round(ids)) or ids.min() < 0):
+                raise InputError(f"{where}: 'ids' must be non-negative integers (corner ids), got {v['ids']!r}")
+            if px.size == 0:
+                px = px.reshape(0, 2)
+            if px.ndim != 2 or px.shape[1] != 2:
+                raise InputError(f"{where}: 'pixels' must be [[u, v], ...], got shape {list(px.shape)}")
+            if len(px) != ids.size:
+                raise InputError(f"{where}: {ids.size} ids but {len(px)} pixels; give one [u, v] per id")
+            ids = ids.astype(np.int64)
+            if len(np.unique(ids)) != ids.size:
+                raise InputError(f"{where}: 'ids' repeats a corner id; each corner appears once per frame")
+            bad = ~np.all(np.isfinite(px), axis=1)
+            if bad.any():
+                warnings.append(f"{where}: dropped corner id(s) {ids[bad].tolist()} with non-finite pixels")
+                ids, px = ids[~bad], px[~bad]
+            obs[cam][frame] = (ids, px)
+    return obs, spec, warnings
+
+
+def _check_ids(path, obs, board):
+    from bubblebox_ctrl.cli_common import InputError
+
+    n = len(board.corner_points())
+    for cam, frames in obs.items():
+        for fr, (ids, _) in frames.items():
+            if ids.size and ids.max() >= n:
+                raise InputError(f"{path}: observations.{cam}.{fr}: corner id {int(ids.max())} does not exist on "
+                                 f"{board.spec} (ids 0..{n - 1}); is --target the board that was filmed?")
 
 
 def _print(args, v, f, written):
@@ -47,6 +107,8 @@ def _print(args, v, f, written):
     lines = [f"{f}: {v['verdict']}", f"  {v['reason']}"]
     for c in v.get("checks", []):
         lines.append(f"  {c['status']:8s} {c['reason']}")
+    for w in (v.get("session") or {}).get("warnings", []):
+        lines.append(f"  warning: {w}")
     if written:
         lines.append(f"verdict written to {written}")
     emit(args, dict(v, bundle=str(f), written=str(written) if written else None), "\n".join(lines))
@@ -82,9 +144,9 @@ def run(args) -> int:
             profile["kfold_folds"] = args.kfold
     except ProfileError as e:
         raise InputError(str(e)) from None
-    session_info = {}
+    session_info, warnings = {}, []
     if args.observations:
-        obs, spec = _observations_file(args.observations)
+        obs, spec, warnings = _observations_file(args.observations)
         spec = args.target or spec
         session_info = {"observations": args.observations,
                         "sha256": hashlib.sha256(open(args.observations, "rb").read()).hexdigest()}
@@ -96,6 +158,8 @@ def run(args) -> int:
         board = load_target(spec)
     except (TargetSpecError, ValueError, OSError) as e:
         raise InputError(str(e)) from None
+    if args.observations:
+        _check_ids(args.observations, obs, board)
     if args.session:
         from ..detection import DetectionError, detect_session
 
@@ -105,13 +169,19 @@ def run(args) -> int:
             raise InputError(str(e)) from None
         obs = {c: det.observations(c) for c in det.camera_names}
         session_info = {"session": str(args.session), "detections": str(det.path) if det.path else None,
-                        "counts": det.counts()}
+                        "counts": det.counts(), "unusable_images": det.unusable_images(),
+                        "missing_files": det.missing}
+        warnings += [f"skipped {b['camera']} frame {b['frame']} ({b['file']}): {b['reason']}"
+                     for b in det.unusable_images()]
+        warnings += [f"missing: {m}" for m in det.missing]
     rig = rig_of(doc, str(f))
     try:
         v = validate_observations(rig, obs, board, profile, tuple(args.cameras) if args.cameras else None)
     except ValueError as e:
         raise InputError(f"{f}: {e}") from None
     v["session"] = session_info
+    if warnings:
+        v["session"]["warnings"] = warnings
     written = None
     if not args.no_write:
         new = with_validation(doc, v)
