@@ -21,8 +21,28 @@ COMMANDS: list[tuple[str, str]] = [
 
 
 def main(argv=None) -> int:
-    return run_cli("bubblebox-ctrl", "Bubble Box instrument control: trigger/LED box, GigE cameras, capture.",
-                   COMMANDS, __version__, argv)
+    return quiet_on_closed_pipe(lambda: run_cli(
+        "bubblebox-ctrl", "Bubble Box instrument control: trigger/LED box, GigE cameras, capture.",
+        COMMANDS, __version__, argv))
+
+
+def quiet_on_closed_pipe(fn) -> int:
+    """Run fn(); if the reader of stdout went away (`| head -1`), stop quietly with 141 (128 + SIGPIPE) as
+    Unix tools do, instead of a BrokenPipeError traceback."""
+    import os
+    import sys
+
+    try:
+        rc = fn()
+        sys.stdout.flush()
+        return rc
+    except BrokenPipeError:
+        # stdout is gone: point it at /dev/null so the interpreter's final flush does not complain again
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return 141
 
 
 if __name__ == "__main__":

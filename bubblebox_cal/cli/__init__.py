@@ -28,4 +28,7 @@ COMMANDS: list[tuple[str, str]] = [
 
 
 def main(argv=None) -> int:
-    return run_cli("bubblebox-cal", "Bubble Box calibration workbench.", COMMANDS, __version__, argv)
+    from bubblebox_ctrl.cli import quiet_on_closed_pipe
+
+    return quiet_on_closed_pipe(
+        lambda: run_cli("bubblebox-cal", "Bubble Box calibration workbench.", COMMANDS, __version__, argv))

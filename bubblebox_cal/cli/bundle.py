@@ -71,6 +71,7 @@ def run(args) -> int:
             emit(args, {"bundle": str(f), "format": args.format, "files": [str(x) for x in files]},
                  "\n".join(f"wrote {x}" for x in files))
             return 0
+        rig_of(doc, str(f))  # what a loader would refuse (e.g. two cameras with one name), show refuses too
         v = doc["validation"]
         lines = [f"{f}: bundle {doc['bundle_id']} (format v{doc['version']}, sha256 {doc['checksum']['sha256']})",
                  f"created {doc['created_utc']} by {doc['provenance'].get('operator')} with "

@@ -63,11 +63,23 @@ def run(args) -> int:
 
     if args.fps is not None and args.fps <= 0:
         raise InputError(f"--fps {args.fps}: give a positive frame rate in Hz")
+    from bubblebox_cal.bundle.errors import BundleNotValidatedError
+    from bubblebox_cal.bundle.format import read_bundle
+
     try:
         rig = load_bundle(args.bundle, allow_unvalidated=args.allow_unvalidated)
-    except BundleError as e:
-        raise InputError(f"{e}" + ("" if args.allow_unvalidated else
-                                   " (or pass --allow-unvalidated to reconstruct anyway, flagged)")) from None
+    except BundleNotValidatedError:
+        doc, f = read_bundle(args.bundle)
+        v = doc["validation"]
+        if v["verdict"] == "FAIL":
+            raise InputError(f"{f}: bundle {doc['bundle_id']} FAILED validation ({v['reason']}); it is never used "
+                             "for reconstruction (--allow-unvalidated does not apply). Recalibrate, or validate "
+                             "it again against a better session") from None
+        raise InputError(f"{f}: bundle {doc['bundle_id']} is NOT_VALIDATED ({v['reason']}); validate it with "
+                         "`bubblebox-cal validate BUNDLE --session SESSION --target SPEC`, or pass "
+                         "--allow-unvalidated to reconstruct anyway (results flagged)") from None
+    except BundleError as e:  # unreadable, corrupt, schema: no option makes such a bundle usable
+        raise InputError(str(e)) from None
     unvalidated = rig.verdict == "NOT_VALIDATED"
     if unvalidated:
         print(f"WARNING: bundle {rig.info.bundle_id} is NOT VALIDATED; results are flagged as unvalidated",
