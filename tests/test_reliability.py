@@ -12,6 +12,8 @@ from bubblebox_cal.bundle.errors import BundleError
 from bubblebox_cal.bundle.format import make_bundle, read_bundle, seal, with_validation, write_bundle
 from bubblebox_cal.calibmar_io import CameraFileError, read_calibmar, write_calibmar
 from bundle_helpers import stereo_rig
+from fakecam import fake_cameras  # noqa: F401  (fixture)
+from firmware_sim import bbsim  # noqa: F401  (fixture)
 
 CAL = [sys.executable, "-m", "bubblebox_cal"]
 CTRL = [sys.executable, "-m", "bubblebox_ctrl"]
@@ -242,3 +244,16 @@ def test_closed_stdout_is_a_quiet_exit(tmp_path):
     for cmd in (CTRL + ["session-info", str(s), "--json"], CAL + ["bundle", "show", str(tmp_path / "b.json"), "--json"]):
         p = _closed_stdout(cmd)
         assert p.returncode == 141 and p.stderr == "", (p.returncode, p.stderr)
+
+
+@pytest.mark.xdist_group("fakecam")
+@pytest.mark.cameras
+def test_closed_stdout_cameras_settings(fake_cameras):
+    p = _closed_stdout(CTRL + ["cameras", "--settings", "--json"])
+    assert p.returncode == 141 and p.stderr == "", (p.returncode, p.stderr)
+
+
+def test_closed_stdout_trigger_status(bbsim):
+    sim = bbsim(connect=False)
+    p = _closed_stdout(CTRL + ["status", "--port", sim.port, "--boot-wait", "0.2"])
+    assert p.returncode == 141 and p.stderr == "", (p.returncode, p.stderr)
