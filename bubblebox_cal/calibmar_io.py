@@ -119,6 +119,8 @@ def read_calibmar_with_pose(path: str | os.PathLike):
         text = path.read_text(encoding="utf-8")
     except OSError as e:
         raise CameraFileError(f"{path}: cannot read ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise CameraFileError(f"{path}: not a text file (expected a calibmar calibration.yaml)") from None
     d = _load_yaml_text(text, str(path))
     cam = camera_from_calibmar_dict(d, str(path))
     pose = None

@@ -197,6 +197,10 @@ def load_camera(path) -> Camera:
             d = json.loads(text)
         except json.JSONDecodeError as e:
             raise CameraFileError(f"{path}: not valid JSON (line {e.lineno}: {e.msg})") from None
+        except RecursionError:
+            raise CameraFileError(f"{path}: JSON nested too deeply to be a camera file") from None
+        if not isinstance(d, dict):
+            raise CameraFileError(f"{path}: a camera file is a JSON object, got {type(d).__name__}")
         fmt = d.get("format")
         if fmt != CAMERA_FILE_FORMAT:
             raise CameraFileError(f"{path}: field 'format' is {fmt!r}, expected {CAMERA_FILE_FORMAT!r} "

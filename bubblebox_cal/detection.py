@@ -512,23 +512,80 @@ class Detections:
             d = json.loads(path.read_text(encoding="utf-8"))
         except FileNotFoundError:
             raise DetectionError(f"{path}: detections file not found; run `bubblebox-cal detect` first") from None
+        except OSError as e:
+            raise DetectionError(f"{path}: cannot read ({e.strerror})") from None
+        except UnicodeDecodeError:
+            raise DetectionError(f"{path}: not a text file; a detections file is JSON") from None
         except json.JSONDecodeError as e:
             raise DetectionError(f"{path}: not valid JSON ({e})") from None
+        except RecursionError:
+            raise DetectionError(f"{path}: JSON nested too deeply to be a detections file") from None
+        if not isinstance(d, dict):
+            raise DetectionError(f"{path}: a detections file is a JSON object, got {type(d).__name__}")
         if d.get("format") != FORMAT:
             raise DetectionError(f"{path}: field 'format' is {d.get('format')!r}, expected {FORMAT!r}")
         if d.get("version") != VERSION:
             raise DetectionError(f"{path}: field 'version' is {d.get('version')!r}; this bubblebox reads "
                                  f"version {VERSION}")
         try:
-            board = board_from_dict(d["board"], source=f"{path}: board")
-            cams = {name: {"width": int(c["width"]), "height": int(c["height"]),
-                           "images": {int(k): v for k, v in c["images"].items()}}
-                    for name, c in d["cameras"].items()}
-        except (KeyError, TypeError, ValueError) as e:
-            raise DetectionError(f"{path}: malformed detections file ({type(e).__name__}: {e})") from None
-        settings = DetectorSettings(**{k: v for k, v in d.get("settings", {}).items()
-                                       if k in DetectorSettings.__dataclass_fields__})
-        return cls(board, d.get("session", ""), cams, settings, path=path, meta=d.get("meta", {}))
+            board = board_from_dict(d.get("board"), source=f"{path}: board")
+        except ValueError as e:
+            raise DetectionError(str(e)) from None
+        if not isinstance(d.get("cameras"), dict):
+            raise DetectionError(f"{path}: field 'cameras' must be an object {{camera: {{width, height, images}}}}")
+        cams = {name: _camera_detections(c, f"{path}: cameras.{name}", board) for name, c in d["cameras"].items()}
+        raw = d.get("settings", {})
+        if not isinstance(raw, dict):
+            raise DetectionError(f"{path}: field 'settings' must be an object")
+        settings = {}
+        for k, default in DetectorSettings().to_dict().items():
+            v = raw.get(k, default)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or \
+                    (isinstance(default, int) and v != int(v)):
+                raise DetectionError(f"{path}: settings.{k} must be a number like {default!r}, got {v!r}")
+            settings[k] = type(default)(v)
+        meta = d.get("meta", {})
+        return cls(board, str(d.get("session", "")), cams, DetectorSettings(**settings), path=path,
+                   meta=meta if isinstance(meta, dict) else {})
+
+
+def _positive_int(v) -> bool:
+    return not isinstance(v, bool) and isinstance(v, int) and v > 0
+
+
+def _camera_detections(c, where: str, board) -> dict:
+    """One camera's entry of a detections file, checked: sizes, and for each found image its corners."""
+    if not isinstance(c, dict) or not _positive_int(c.get("width")) or not _positive_int(c.get("height")):
+        raise DetectionError(f"{where}: must have positive integer 'width' and 'height' (pixels) and 'images'")
+    images = c.get("images")
+    if not isinstance(images, dict):
+        raise DetectionError(f"{where}.images must be an object {{frame: result}}")
+    n_corners = len(board.corner_points())
+    out = {}
+    for k, r in images.items():
+        at = f"{where}.images.{k}"
+        try:
+            frame = int(k)
+        except ValueError:
+            raise DetectionError(f"{at}: the frame key must be an integer") from None
+        if not isinstance(r, dict) or r.get("status") not in STATUSES:
+            raise DetectionError(f"{at}: must be an object with 'status' one of {STATUSES}")
+        if r["status"] in ("found", "rejected") and ("ids" in r or r["status"] == "found"):
+            try:
+                ids = np.asarray(r.get("ids"), dtype=float).reshape(-1)
+                px = np.asarray(r.get("pixels"), dtype=float)
+            except (TypeError, ValueError, OverflowError):
+                raise DetectionError(f"{at}: 'ids' must be corner ids and 'pixels' [[u, v], ...]") from None
+            if px.size == 0:
+                px = px.reshape(0, 2)
+            if (px.ndim != 2 or px.shape[1] != 2 or len(px) != ids.size or not np.all(np.isfinite(px))
+                    or not np.all(np.isfinite(ids)) or np.any(ids != np.round(ids)) or
+                    (ids.size and (ids.min() < 0 or ids.max() >= n_corners)) or len(np.unique(ids)) != ids.size):
+                raise DetectionError(f"{at}: 'ids' and 'pixels' must be one finite [u, v] per distinct corner id "
+                                     f"0..{n_corners - 1}; the file is damaged: run `bubblebox-cal detect "
+                                     "--no-resume`")
+        out[frame] = r
+    return {"width": c["width"], "height": c["height"], "images": out}
 
 
 def _as_session(session) -> Session:

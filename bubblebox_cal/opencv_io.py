@@ -176,6 +176,22 @@ def _lens_from(r: _Reader, K, D, size, model, fisheye_flag, field: str) -> LensM
 
 def read_opencv_camera(path) -> LensModel:
     """Read one camera from an OpenCV FileStorage file -> LensModel (the named model if `model` is set)."""
+    return _opencv_errors(path, _read_opencv_camera, path)
+
+
+def _opencv_errors(path, fn, *args):
+    """fn(*args), with OpenCV's own exceptions (a node of the wrong kind, a malformed matrix) reported as
+    OpenCVIOError naming the file."""
+    cv2 = _cv2()
+    try:
+        return fn(*args)
+    except (cv2.error, SystemError) as e:
+        cause = e.__cause__ or e
+        lines = str(cause).strip().splitlines() or [type(cause).__name__]
+        raise OpenCVIOError(f"{path}: not a readable OpenCV camera file ({lines[-1]})") from None
+
+
+def _read_opencv_camera(path) -> LensModel:
     r = _Reader(path)
     K = r.mat("camera_matrix", "K", "cameraMatrix", "M", shape=(3, 3))
     D = r.mat("distortion_coefficients", "D", "dist_coeffs", "distCoeffs", "distortion")
@@ -218,6 +234,10 @@ def write_opencv_stereo(path, lens1: LensModel, lens2: LensModel, camera2_from_c
 
 def read_opencv_stereo(path) -> tuple[LensModel, LensModel, np.ndarray]:
     """Read a stereo pair -> (lens1, lens2, camera2_from_camera1 4x4, metres)."""
+    return _opencv_errors(path, _read_opencv_stereo, path)
+
+
+def _read_opencv_stereo(path) -> tuple[LensModel, LensModel, np.ndarray]:
     r = _Reader(path)
     K1 = r.mat("K1", "M1", "cameraMatrix1", shape=(3, 3))
     D1 = r.mat("D1", "dist_coeffs1", "distCoeffs1")

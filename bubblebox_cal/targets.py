@@ -42,6 +42,9 @@ class Board:
             raise TargetSpecError(f"board kind {self.kind!r} unknown; use one of {KINDS}")
         if self.squares_x < 3 or self.squares_y < 3:
             raise TargetSpecError(f"board needs at least 3 x 3 squares, got {self.squares_x} x {self.squares_y}")
+        if self.squares_x > 500 or self.squares_y > 500:
+            raise TargetSpecError(f"board of {self.squares_x} x {self.squares_y} squares: at most 500 x 500 "
+                                  "(is a number mistyped?)")
         if not (0 < self.square_size < 10):
             raise TargetSpecError(f"square size must be in metres (0 < s < 10), got {self.square_size}")
         if self.kind == "charuco":
@@ -146,12 +149,26 @@ def board_from_dict(d: dict, source: str = "board") -> Board:
         raise TargetSpecError(f"{source}: expected a mapping with 'spec' or 'kind', 'squares_x', ...")
     fields = ("kind", "squares_x", "squares_y", "square_size")
     if all(k in d for k in fields):
+        for k in ("squares_x", "squares_y"):
+            if isinstance(d[k], bool) or not isinstance(d[k], int):
+                raise TargetSpecError(f"{source}: field {k!r} must be an integer (squares), got {d[k]!r}")
+        for k in ("square_size", "marker_size"):
+            v = d.get(k)
+            if (k == "square_size" or v is not None) and (isinstance(v, bool) or not isinstance(v, (int, float))):
+                raise TargetSpecError(f"{source}: field {k!r} must be a number (metres), got {v!r}")
+        if d.get("dictionary") is not None and not isinstance(d["dictionary"], str):
+            raise TargetSpecError(f"{source}: field 'dictionary' must be an ArUco dictionary name like DICT_5X5_100")
         try:
             b = Board(str(d["kind"]), int(d["squares_x"]), int(d["squares_y"]), float(d["square_size"]),
                       None if d.get("marker_size") is None else float(d["marker_size"]), d.get("dictionary"))
         except (TypeError, ValueError) as e:
-            raise TargetSpecError(f"{source}: {e}") from None
-        if "spec" in d and parse_target(str(d["spec"])) != b:
+            msg = str(e)
+            raise TargetSpecError(msg if msg.startswith(source) else f"{source}: {msg}") from None
+        try:
+            same = "spec" not in d or parse_target(str(d["spec"])) == b
+        except TargetSpecError as e:
+            raise TargetSpecError(f"{source}: field 'spec': {e}") from None
+        if not same:
             raise TargetSpecError(f"{source}: field 'spec' ({d['spec']}) disagrees with the other fields "
                                   f"({b.spec}); fix or remove one of them")
         return b
@@ -176,7 +193,10 @@ def load_target(spec_or_path) -> Board:
     if p.suffix.lower() in (".json", ".yaml", ".yml"):
         if not p.is_file():
             raise TargetSpecError(f"{p}: board file not found")
-        text = p.read_text(encoding="utf-8")
+        try:
+            text = p.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as e:
+            raise TargetSpecError(f"{p}: cannot read the board file ({e})") from None
         try:
             if p.suffix.lower() == ".json":
                 import json

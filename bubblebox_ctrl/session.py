@@ -379,7 +379,12 @@ def _read_frames_jsonl(cam_dir: Path, camera: str, missing: list[str] | None = N
                 continue
             raise SessionError(f"{path}:{lineno}: malformed frame record; expected JSON with 'frame' (a "
                                "non-negative integer) and 'file' (an image name in this folder)") from None
-        if img.exists():
+        try:
+            exists = img.exists()
+        except OSError as e:  # e.g. a file name longer than the filesystem allows
+            raise SessionError(f"{path}:{lineno}: field 'file' {file[:40]!r}... is not a usable image name "
+                               f"({e.strerror})") from None
+        if exists:
             records[idx] = FrameRecord(camera, idx, img, d)
         elif missing is not None:
             missing.append(f"{camera}/{file}: listed in {FRAMES} (frame {idx}) but the image is missing")

@@ -97,7 +97,10 @@ def checksum_problem(doc):
         return "it has no checksum.sha256 field"
     if c.get("canonicalization", CANONICALIZATION) != CANONICALIZATION:
         return f"checksum.canonicalization is {c.get('canonicalization')!r}; only {CANONICALIZATION} is known"
-    actual = content_sha256(doc)
+    try:
+        actual = content_sha256(doc)
+    except (ValueError, TypeError) as e:  # NaN/Infinity or a value JSON cannot hold: never sealed like this
+        return "its content cannot be canonicalized (%s): the file was corrupted or edited" % e
     if actual != c["sha256"].lower():
         return (f"its content SHA-256 is {actual} but checksum.sha256 says {c['sha256']}: the file was "
                 "corrupted or edited after it was written")

@@ -60,6 +60,8 @@ def load_profile(path=None, overrides: dict | None = None) -> dict:
             text = p.read_text(encoding="utf-8")
         except OSError as e:
             raise ProfileError(f"{p}: cannot read the validation profile ({e.strerror})") from None
+        except UnicodeDecodeError:
+            raise ProfileError(f"{p}: not a text file; a validation profile is JSON or TOML") from None
         try:
             if p.suffix.lower() == ".toml":
                 import tomllib
@@ -77,22 +79,53 @@ def load_profile(path=None, overrides: dict | None = None) -> dict:
             raise ProfileError(f"{src}: a profile is a mapping")
         for k, v in d.items():
             if k == "thresholds":
+                if not isinstance(v, dict):
+                    raise ProfileError(f"{src}: field 'thresholds' must be a table of checks")
                 for name, t in v.items():
                     if name not in prof["thresholds"]:
                         raise ProfileError(f"{src}: thresholds.{name} is unknown; known: "
                                            f"{', '.join(prof['thresholds'])}")
+                    if not isinstance(t, dict):
+                        raise ProfileError(f"{src}: thresholds.{name} must be a table like "
+                                           f"{prof['thresholds'][name]}")
                     for bound, x in t.items():
                         if bound not in prof["thresholds"][name]:
                             raise ProfileError(f"{src}: thresholds.{name}.{bound} is unknown; use "
                                                f"{', '.join(prof['thresholds'][name])}")
+                        if isinstance(x, bool) or not isinstance(x, (int, float)) or x != x:
+                            raise ProfileError(f"{src}: thresholds.{name}.{bound} must be a number, got {x!r}")
                         prof["thresholds"][name][bound] = float(x)
             elif k in prof:
-                prof[k] = v
+                prof[k] = _profile_value(src, k, v)
             else:
                 raise ProfileError(f"{src}: field {k!r} is unknown; known: {', '.join(prof)}")
     if not float(prof["pixel_sigma_px"]) > 0:
         raise ProfileError("profile: pixel_sigma_px must be > 0")
     return prof
+
+
+def _profile_value(src, k, v):
+    """A top-level profile value checked against the kind of its default."""
+    import math
+
+    def number(x):
+        return not isinstance(x, bool) and isinstance(x, (int, float)) and math.isfinite(x)
+    if k == "name":
+        ok = isinstance(v, str)
+    elif k == "pixel_sigma_px":
+        ok = number(v) and v > 0
+    elif k in ("min_points", "kfold_folds"):
+        ok = number(v) and v == int(v) and v >= 0
+        v = int(v) if ok else v
+    elif k == "coverage_grid":
+        ok = isinstance(v, list) and len(v) == 2 and all(number(x) and x == int(x) and 1 <= x <= 1000 for x in v)
+    elif k == "corridor_centre_rig_m":
+        ok = v is None or (isinstance(v, list) and len(v) == 3 and all(number(x) for x in v))
+    else:
+        ok = True
+    if not ok:
+        raise ProfileError(f"{src}: field {k!r} = {v!r} is not valid (default: {DEFAULT_PROFILE[k]!r})")
+    return v
 
 
 # ---------------------------------------------------------------------------------------- geometry

@@ -164,6 +164,8 @@ def load_rig(spec: str | Path) -> VirtualRig:
         raise RigFileError(f"{p}: not valid TOML ({e})") from None
     except UnicodeDecodeError:
         raise RigFileError(f"{p}: not a UTF-8 text file; a rig description is TOML") from None
+    except RecursionError:
+        raise RigFileError(f"{p}: nested too deeply to be a rig description") from None
     return parse_rig(data, source=str(p))
 
 
@@ -384,6 +386,8 @@ def _side_geometry(side: str, width: float, where: str):
 
 def parse_rig(d: dict, source: str = "rig") -> VirtualRig:
     """A rig description from its parsed TOML table (see docs/rig-format.md)."""
+    if not isinstance(d, dict):
+        raise RigFileError(f"{source}: a rig description is a TOML table, got {type(d).__name__}")
     if d.get("format", FORMAT) != FORMAT:
         raise RigFileError(f"{source}: field 'format' is {d.get('format')!r}, expected {FORMAT!r}")
     if d.get("version", VERSION) != VERSION:
