@@ -50,7 +50,7 @@ def _numbers(d: dict, key: str, source: str, count: int | None = None) -> np.nda
     v = d[key]
     try:
         a = np.asarray(v, dtype=float).reshape(-1)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise CameraFileError(f"{source}: field {key!r} must be a list of numbers, got {v!r}") from None
     if count is not None and a.size != count:
         raise CameraFileError(f"{source}: field {key!r} must have {count} numbers, got {a.size}")
@@ -63,7 +63,8 @@ def _int(d: dict, key: str, source: str) -> int:
     if key not in d:
         raise CameraFileError(f"{source}: missing field {key!r} (image size in pixels)")
     v = d[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v != int(v) or v <= 0:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or (isinstance(v, float) and not np.isfinite(v)) \
+            or v != int(v) or not 0 < v <= 1_000_000:
         raise CameraFileError(f"{source}: field {key!r} must be a positive integer (pixels), got {v!r}")
     return int(v)
 

@@ -99,7 +99,7 @@ class LensModel(FrozenLens):
             raise LensModelError(f"lens model {name!r} unknown{hint}; use one of {', '.join(MODEL_NAMES)}")
         try:
             p = np.array(params, dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError) as e:
+        except (TypeError, ValueError, OverflowError) as e:
             raise LensModelError(f"lens model {name}: parameters must be numbers, got {params!r}") from e
         names = PARAM_NAMES[name]
         if p.size != len(names):
@@ -422,10 +422,10 @@ def _image_size(width, height, name) -> tuple[int, int]:
     for label, v in (("width", width), ("height", height)):
         try:
             f = float(v)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise LensModelError(f"lens model {name}: image {label} must be a positive integer, got {v!r}") \
                 from None
-        if not np.isfinite(f) or f != int(f) or f <= 0:
+        if isinstance(v, bool) or not np.isfinite(f) or f != int(f) or f <= 0 or f > 1_000_000:
             raise LensModelError(f"lens model {name}: image {label} must be a positive integer (pixels), "
                                  f"got {v!r}")
         out.append(int(f))

@@ -185,7 +185,7 @@ def _opencv_errors(path, fn, *args):
     cv2 = _cv2()
     try:
         return fn(*args)
-    except (cv2.error, SystemError) as e:
+    except (cv2.error, SystemError, UnicodeDecodeError) as e:
         cause = e.__cause__ or e
         lines = str(cause).strip().splitlines() or [type(cause).__name__]
         raise OpenCVIOError(f"{path}: not a readable OpenCV camera file ({lines[-1]})") from None

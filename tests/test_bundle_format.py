@@ -220,8 +220,9 @@ def test_deploy_target_parsing_and_ssh_argv():
     assert parse_target("ssh://pi@10.0.0.7:2222/opt/cal dir") == Target("/opt/cal dir", "10.0.0.7", "pi", 2222)
     assert parse_target("/mnt/usb/cal").host is None and parse_target("./a:b").host is None
     argv = SshOptions(identity="k", options=("UserKnownHostsFile=kh",)).command(parse_target("ssh://u@h:22/x"))
-    assert argv == ["ssh", "-i", "k", "-o", "BatchMode=yes", "-o", "UserKnownHostsFile=kh", "-p", "22", "-l", "u",
-                    "--", "h", "python3 -"]  # the path never appears on the command line
+    # StrictHostKeyChecking=yes first: ssh keeps the first value, so nothing after it can relax it
+    assert argv == ["ssh", "-i", "k", "-o", "StrictHostKeyChecking=yes", "-o", "BatchMode=yes", "-o",
+                    "UserKnownHostsFile=kh", "-p", "22", "-l", "u", "--", "h", "python3 -"]  # no path on it
     with pytest.raises(DeployError, match="unverified host keys"):
         SshOptions(options=("StrictHostKeyChecking accept-new",)).command(parse_target("h:/x"))
 

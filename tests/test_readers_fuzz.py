@@ -27,7 +27,7 @@ from hypothesis import strategies as st
 from bundle_helpers import stereo_rig
 
 EXAMPLES = int(os.environ.get("BUBBLEBOX_FUZZ_EXAMPLES", "60"))
-FUZZ = settings(max_examples=EXAMPLES, deadline=None, database=None,
+FUZZ = settings(max_examples=EXAMPLES, deadline=None, database=None, print_blob=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow,
                                        HealthCheck.data_too_large])
 DEEP = "__bubblebox_deep__"  # replaced in the text by a nesting far deeper than any parser's recursion limit
