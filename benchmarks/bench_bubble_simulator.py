@@ -14,8 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from bubblebox_cal.reconstruction import simulator as S
-from bubblebox_cal.virtual_tank.rig_file import load_rig
+from bubblebox_cal.simulation import bubbles as S
+from bubblebox_cal.simulation.rig_file import load_rig
 
 
 def main():

@@ -21,9 +21,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bubblebox_ctrl.cameras import CameraSettings, open_camera  # noqa: E402
+from bubblebox_ctrl.cameras.aravis import CameraSettings, open_camera  # noqa: E402
 from bubblebox_ctrl.capture import CaptureOptions, StereoCapture  # noqa: E402
-from bubblebox_ctrl.fakecam import ADDRESSES, FakeCamera, ensure_loopback_addresses  # noqa: E402
+from bubblebox_ctrl.cameras.fake import ADDRESSES, FakeCamera, ensure_loopback_addresses  # noqa: E402
 
 
 def single_camera_ceiling(size, rate, seconds):
@@ -43,7 +43,7 @@ def disk_only(out, size, n, fmt):
     """Durable group-commit writes of n synthetic size x size Mono8 frames per camera, no cameras: MB/s, fps."""
     import numpy as np
 
-    from bubblebox_ctrl.session import CameraInfo, SessionWriter
+    from bubblebox_core.session import CameraInfo, SessionWriter
 
     y, x = np.mgrid[:size, :size]
     imgs = [((x + y + k) % 255).astype(np.uint8) for k in range(8)]

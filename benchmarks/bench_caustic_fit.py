@@ -15,8 +15,8 @@ import time
 import cv2
 import numpy as np
 
-from bubblebox_cal import caustic as C
-from bubblebox_cal.default_cameras import bubblebox_flatport_camera
+from bubblebox_cal.analysis import caustic as C
+from bubblebox_cal.simulation.default_cameras import bubblebox_flatport_camera
 
 
 def main(argv=None):

@@ -16,9 +16,9 @@ import time
 
 import numpy as np
 
-from bubblebox_cal.camera import Camera
-from bubblebox_cal.flat_port import FlatPort, tangent_basis
-from bubblebox_cal.lens_models import LensModel
+from bubblebox_cal.geometry.camera import Camera
+from bubblebox_cal.geometry.housings.flat import FlatPort, tangent_basis
+from bubblebox_cal.geometry.lenses.models import LensModel
 
 BLOCK = 1 << 15  # the block size FlatPort.solve_in uses; the reference gets the same blocking
 

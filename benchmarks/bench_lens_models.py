@@ -10,7 +10,7 @@ import time
 import cv2
 import numpy as np
 
-from bubblebox_cal.lens_models import LensModel
+from bubblebox_cal.geometry.lenses.models import LensModel
 
 MODELS = {
     "OPENCV": [1400.0, 1401.0, 968.0, 608.0, -0.11, 0.03, 1e-3, -2e-4],

@@ -36,11 +36,11 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bubblebox_ctrl.session import open_session  # noqa: E402
+from bubblebox_core.session import open_session  # noqa: E402
 
 from bubblebox_cal.reconstruction import pipeline  # noqa: E402
-from bubblebox_cal.reconstruction.simulator import random_bubbles, simulate_sequence  # noqa: E402
-from bubblebox_cal.virtual_tank.rig_file import load_rig  # noqa: E402
+from bubblebox_cal.simulation.bubbles import random_bubbles, simulate_sequence  # noqa: E402
+from bubblebox_cal.simulation.rig_file import load_rig  # noqa: E402
 
 CAMERA_MODEL = "camera model (rig.backproject / rig.project)"
 
@@ -260,7 +260,7 @@ def main():
     cpu = pin_one_core() if a.pin else "not pinned"
     rig = load_rig("bubblebox-flatport").rig("water")
     cams = ("cam0", "cam1")
-    from bubblebox_cal.reconstruction.ray_cache import CachedRig
+    from bubblebox_cal.geometry.ray_cache import CachedRig
 
     with tempfile.TemporaryDirectory() as d:
         seq = Path(d) / "seq"

@@ -20,12 +20,12 @@ import time
 
 import numpy as np
 
-from bubblebox_cal import poses
-from bubblebox_cal.camera import Camera
-from bubblebox_cal.default_cameras import bubblebox_flatport_camera
-from bubblebox_cal.lens_models import LensModel
-from bubblebox_cal.targets import parse_target
-from bubblebox_cal.virtual_tank.render import camera_rays, render_board_view
+from bubblebox_cal.geometry import poses
+from bubblebox_cal.geometry.camera import Camera
+from bubblebox_cal.simulation.default_cameras import bubblebox_flatport_camera
+from bubblebox_cal.geometry.lenses.models import LensModel
+from bubblebox_cal.calibration.targets import parse_target
+from bubblebox_cal.simulation.render import camera_rays, render_board_view
 
 
 def bench(camera: Camera, s: int, repeat: int) -> dict:

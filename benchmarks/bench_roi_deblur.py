@@ -15,8 +15,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from bubblebox_cal.reconstruction import deblur, roi, simulator
-from bubblebox_cal.virtual_tank.rig_file import load_rig
+from bubblebox_cal.reconstruction import deblur, roi
+from bubblebox_cal.simulation import bubbles as simulator
+from bubblebox_cal.simulation.rig_file import load_rig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from psf_truth import truth_disc, truth_line  # noqa: E402

@@ -26,8 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import calib_scenes as S  # noqa: E402
 
 from bubblebox_cal.calibration import workflows as W  # noqa: E402
-from bubblebox_cal.camera import Camera  # noqa: E402
-from bubblebox_cal.default_cameras import bubblebox_dome_camera, bubblebox_flatport_camera  # noqa: E402
+from bubblebox_cal.geometry.camera import Camera  # noqa: E402
+from bubblebox_cal.simulation.default_cameras import bubblebox_dome_camera, bubblebox_flatport_camera  # noqa: E402
 
 
 def run(rig_kind, seed, poses_kind, board):

@@ -19,9 +19,9 @@ from bubblebox_cal.bundle import load_bundle  # noqa: E402
 from bubblebox_cal.bundle.deploy import deploy, parse_target  # noqa: E402
 from bubblebox_cal.bundle.format import make_bundle, with_validation, write_bundle  # noqa: E402
 from bubblebox_cal.bundle.validation import validate_observations  # noqa: E402
-from bubblebox_cal.rig import Rig  # noqa: E402
-from bubblebox_cal.targets import parse_target as board_spec  # noqa: E402
-from bubblebox_ctrl.atomic import atomic_write_bytes  # noqa: E402
+from bubblebox_cal.geometry.rig import Rig  # noqa: E402
+from bubblebox_cal.calibration.targets import parse_target as board_spec  # noqa: E402
+from bubblebox_core.atomic import atomic_write_bytes  # noqa: E402
 
 
 def best(f, n=20):

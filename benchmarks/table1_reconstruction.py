@@ -13,7 +13,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from bubblebox_ctrl.session import open_session  # noqa: E402
+from bubblebox_core.session import open_session  # noqa: E402
 
 import recon_table1_scene as T  # noqa: E402
 from bubblebox_cal.reconstruction import pipeline  # noqa: E402

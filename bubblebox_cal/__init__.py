@@ -1,11 +1,11 @@
 """bubblebox_cal — the geometry side of bubblebox: camera and housing models, calibration, bundle, pipeline."""
-__version__ = "0.1.0"
+from bubblebox_core import __version__
 
 # lazy exports: keep `import bubblebox_cal` light (the box imports only the bundle loader)
 _LAZY = {
     "load_bundle": "bubblebox_cal.bundle.loader",
-    "load_camera": "bubblebox_cal.camera",
-    "save_camera": "bubblebox_cal.camera",
+    "load_camera": "bubblebox_cal.io.camera_files",
+    "save_camera": "bubblebox_cal.io.camera_files",
 }
 
 

@@ -1,6 +1,7 @@
 """bubblebox_ctrl — the hardware side of bubblebox: trigger/LED box client, GigE cameras, capture sessions.
 
-Knows nothing about geometry. `bubblebox_cal` may import from here (session layout, atomic writes);
-this package never imports `bubblebox_cal`.
+Knows nothing about geometry and never imports `bubblebox_cal`; what both sides share is in `bubblebox_core`.
 """
-__version__ = "0.1.0"
+from bubblebox_core import __version__
+
+__all__ = ["__version__"]

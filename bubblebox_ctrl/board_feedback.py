@@ -2,7 +2,7 @@
 
 bubblebox_ctrl knows nothing about geometry; this only answers "is a board visible, and where in the image",
 with OpenCV's fast checks. The real detection is bubblebox_cal's job. Target spec strings (same syntax as
-bubblebox_cal.targets, parsed minimally here):
+bubblebox_cal.calibration.targets, parsed minimally here):
 
 - ``checkerboard:9x6:0.025``  inner corners (columns x rows), square size in metres
 - ``charuco:10x7:0.030:0.022:DICT_5X5_100``  squares, square and marker size in metres, ArUco dictionary

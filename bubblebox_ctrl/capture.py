@@ -26,13 +26,14 @@ from typing import Callable
 
 import numpy as np
 
-from .cameras import CameraError, CameraLost, CameraSettings, FrameIdUnwrapper, GigECamera, discover, open_camera
-from .session import CameraInfo, SessionWriter
+from bubblebox_ctrl.cameras.aravis import CameraError, CameraLost, CameraSettings, FrameIdUnwrapper, GigECamera, discover, open_camera
+from bubblebox_core.session import CameraInfo, SessionWriter
+from bubblebox_core.errors import HardwareError
 
 FIRST_FRAME_TIMEOUT_S = 5.0
 
 
-class CaptureError(Exception):
+class CaptureError(HardwareError):
     """Capture could not start (bad options, cameras disagree); nothing was recorded beyond what is reported."""
 
 
@@ -141,7 +142,7 @@ class StereoCapture:
             box_cls = _trigger_box_class()  # raises CaptureError before any camera is touched
         finder = None
         if o.target:
-            from .board_feedback import BoardFinder
+            from bubblebox_ctrl.board_feedback import BoardFinder
             finder = BoardFinder(o.target)
         if (Path(o.out) / "session.json").exists():
             raise CaptureError(f"{Path(o.out) / 'session.json'}: a session already exists here; choose another "
@@ -450,7 +451,7 @@ class StereoCapture:
                             self._latest.pop(key, None)
 
     def _board_loop(self, finder, applied) -> None:
-        from .board_feedback import Coverage
+        from bubblebox_ctrl.board_feedback import Coverage
 
         cov = {st.name: Coverage(applied[i]["width"], applied[i]["height"]) for i, st in enumerate(self.states)}
         self.board_results = {}
@@ -523,13 +524,13 @@ class StereoCapture:
 
 # ---------------------------------------------------------------- hardware trigger box
 def _trigger_box_class():
-    from .trigger_box import TriggerBox
+    from bubblebox_ctrl.trigger.box import TriggerBox
 
     return TriggerBox
 
 
 def _open_trigger_box(cls, url):
-    from .trigger_box import TriggerBoxError
+    from bubblebox_ctrl.trigger.box import TriggerBoxError
 
     try:
         return cls(url)

@@ -22,13 +22,14 @@ import math
 from pathlib import Path
 
 import numpy as np
+from bubblebox_core.errors import CheckFailed, InputError
 
 
-class VideoSyncError(Exception):
+class VideoSyncError(CheckFailed):
     """The flash could not be found, or was ambiguous; the message says which video and why (exit 1)."""
 
 
-class VideoInputError(Exception):
+class VideoInputError(InputError):
     """A video is unreadable or the two cannot be compared (exit 2)."""
 
 
@@ -302,7 +303,7 @@ def extract_pairs(left_path, right_path, sync: SyncResult, out, *, every: int = 
     """
     import cv2
 
-    from .session import CameraInfo, SessionWriter
+    from bubblebox_core.session import CameraInfo, SessionWriter
 
     k = sync.pair_offset
     caps = [cv2.VideoCapture(str(left_path)), cv2.VideoCapture(str(right_path))]

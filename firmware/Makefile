@@ -12,7 +12,7 @@ Q          := @
 
 PORTABLE   := src/bb_num.c src/bb_settings.c src/bb_sched.c src/bb_cmd.c
 HEADERS    := $(wildcard src/*.h)
-GENERATED  := src/bb_protocol.h ../bubblebox_ctrl/protocol.py
+GENERATED  := src/bb_protocol.h ../bubblebox_ctrl/trigger/protocol.py
 
 AVR_CFLAGS := -mmcu=$(MCU) -DF_CPU=$(F_CPU) -Os -std=gnu11 -Wall -Wextra -Werror -Wno-type-limits -ffunction-sections \
               -fdata-sections -I/usr/include/simavr/avr -Isrc

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Generate the C header and the Python constants of the bubblebox serial protocol from protocol.toml.
 
-    python3 firmware/gen_protocol.py            # write firmware/src/bb_protocol.h and bubblebox_ctrl/protocol.py
+    python3 firmware/gen_protocol.py            # write firmware/src/bb_protocol.h and bubblebox_ctrl/trigger/protocol.py
     python3 firmware/gen_protocol.py --check    # exit 1 if either committed file is out of date
 
 protocol.toml is the one source of truth; the outputs are committed so that a checkout builds without Python
@@ -19,7 +19,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 SPEC = HERE / "protocol.toml"
 C_OUT = HERE / "src" / "bb_protocol.h"
-PY_OUT = HERE.parent / "bubblebox_ctrl" / "protocol.py"
+PY_OUT = HERE.parent / "bubblebox_ctrl" / "trigger" / "protocol.py"
 
 TYPES = ["none", "frequency", "time", "fraction", "count", "bool", "bits"]
 KINDS = {"set": 1, "query": 2, "both": 3}

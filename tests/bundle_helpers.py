@@ -1,9 +1,9 @@
 """Shared fixtures for the bundle tests: a known two-camera rig ~90 degrees apart (pinhole, in air)."""
 import numpy as np
 
-from bubblebox_cal.camera import Camera
-from bubblebox_cal.lens_models import LensModel
-from bubblebox_cal.rig import Rig
+from bubblebox_cal.geometry.camera import Camera
+from bubblebox_cal.geometry.lenses.models import LensModel
+from bubblebox_cal.geometry.rig import Rig
 
 
 def rot_y(deg):

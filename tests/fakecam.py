@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import pytest
 
-from bubblebox_ctrl.fakecam import ADDRESSES, FakeCamera, ensure_loopback_addresses
+from bubblebox_ctrl.cameras.fake import ADDRESSES, FakeCamera, ensure_loopback_addresses
 
 
 @pytest.fixture

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bubblebox_cal.reconstruction import simulator as S
-from bubblebox_cal.virtual_tank.rig_file import load_rig
+from bubblebox_cal.simulation import bubbles as S
+from bubblebox_cal.simulation.rig_file import load_rig
 
 N_BUBBLES, N_FRAMES, FPS = 300, 100, S.PAPER_TABLE1_FPS
 RIG = "bubblebox-flatport-3cam"          # sim2's preset: cam0, cam1 at 90 deg, cam2 at 20 deg from cam0

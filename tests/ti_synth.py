@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bubblebox_cal.poses import matrix_from_rt
+from bubblebox_cal.geometry.poses import matrix_from_rt
 
 
 def homography_board_image_to_camera(board, K, camera_from_board, k, margin_px):

@@ -3,8 +3,8 @@
 
 Kept import-light: importing this package loads only the loader's dependencies (numpy, jsonschema).
 """
-from .errors import BundleCorruptError, BundleError, BundleNotValidatedError, BundleVersionError
-from .loader import BundleInfo, BundleRig, load_bundle
+from bubblebox_cal.bundle.errors import BundleCorruptError, BundleError, BundleNotValidatedError, BundleVersionError
+from bubblebox_cal.bundle.loader import BundleInfo, BundleRig, load_bundle
 
 __all__ = ["load_bundle", "BundleRig", "BundleInfo", "BundleError", "BundleCorruptError",
            "BundleVersionError", "BundleNotValidatedError"]

@@ -13,9 +13,9 @@ def build_bundle(rig, *, out, water, method: str, observations: dict | None = No
     """Make a bundle of `rig`, validate it against `observations` of `board` when given (else it stays
     NOT_VALIDATED), record `session`'s fingerprint and acquisition settings, write it atomically to `out`.
     Returns (document, file path). `water`: refractive index, dict or WaterConditions."""
-    from .format import make_bundle, water_section, with_validation, write_bundle
-    from .provenance import acquisition_from_session, session_fingerprint
-    from .validation import load_profile, validate_observations
+    from bubblebox_cal.bundle.format import make_bundle, water_section, with_validation, write_bundle
+    from bubblebox_cal.bundle.provenance import acquisition_from_session, session_fingerprint
+    from bubblebox_cal.bundle.validation import load_profile, validate_observations
 
     inputs = list(inputs or [])
     if session is not None:

@@ -20,13 +20,15 @@ import socket
 import subprocess
 from pathlib import Path
 
-from . import store
-from .errors import BundleError
-from .format import bundle_file, read_bundle
+from bubblebox_cal.bundle import store
+from bubblebox_cal.bundle.errors import BundleError
+from bubblebox_cal.bundle.format import bundle_file, read_bundle
+from bubblebox_core.errors import BubbleboxError
 
 
-class DeployError(Exception):
+class DeployError(BubbleboxError):
     """The deploy, rollback or status request failed; nothing was changed unless the message says so."""
+    exit_code = 1  # the deploy ran and did not complete: a failed operation, not bad input
 
 
 class DeployRefused(DeployError):

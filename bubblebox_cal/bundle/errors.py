@@ -1,7 +1,8 @@
 """Errors raised when a bundle cannot be read, trusted or deployed. Messages name the file, the field, the fix."""
+from bubblebox_core.errors import InputError
 
 
-class BundleError(ValueError):
+class BundleError(InputError):
     """A bundle file is missing, unreadable or does not follow the schema."""
 
 

@@ -15,9 +15,9 @@ import secrets
 import socket
 from pathlib import Path
 
-from . import canonical
-from .errors import BundleCorruptError, BundleError, BundleVersionError
-from .migrations import CURRENT_VERSION, MIGRATIONS, detect_version
+from bubblebox_cal.bundle import canonical
+from bubblebox_cal.bundle.errors import BundleCorruptError, BundleError, BundleVersionError
+from bubblebox_cal.bundle.migrations import CURRENT_VERSION, MIGRATIONS, detect_version
 
 FORMAT = "bubblebox-calibration-bundle"
 FILE_NAME = "bundle.json"
@@ -85,7 +85,7 @@ def make_bundle(rig, *, water, method: str, acquisition: dict | None = None, inp
     calibrated in). inputs: [{"kind": "session"|"calibmar-camera"|..., "path": ..., "sha256": ...}].
     validation: a validation section (see validation.py); default NOT_VALIDATED.
     """
-    from .. import __version__
+    from bubblebox_cal import __version__
 
     now = utc_now()
     if isinstance(water, (int, float)):
@@ -150,7 +150,7 @@ def bundle_file(path: str | os.PathLike) -> Path:
 def write_bundle(doc: dict, path: str | os.PathLike) -> Path:
     """Write a sealed bundle atomically. `path` ending in .json is the file; otherwise a directory gets
     `bundle.json`. Returns the file written."""
-    from bubblebox_ctrl.atomic import atomic_write_bytes
+    from bubblebox_core.atomic import atomic_write_bytes
 
     problem = canonical.checksum_problem(doc)
     if problem:
@@ -221,7 +221,7 @@ def read_bundle(path: str | os.PathLike) -> tuple[dict, Path]:
 
 def rig_of(doc: dict, source: str = "bundle"):
     """The `Rig` of a checked bundle document."""
-    from ..rig import Rig
+    from bubblebox_cal.geometry.rig import Rig
 
     try:
         return Rig.from_dict({"cameras": doc["rig"]["cameras"]}, source=f"{source}: rig")

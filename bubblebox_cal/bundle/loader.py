@@ -9,9 +9,9 @@ import dataclasses
 import os
 from pathlib import Path
 
-from ..rig import Rig
-from .errors import BundleNotValidatedError
-from .format import read_bundle, rig_of
+from bubblebox_cal.geometry.rig import Rig
+from bubblebox_cal.bundle.errors import BundleNotValidatedError
+from bubblebox_cal.bundle.format import read_bundle, rig_of
 
 
 @dataclasses.dataclass(frozen=True)

@@ -36,8 +36,8 @@ def migrate_v0_to_v1(doc: dict) -> dict:
     `water_index`, boolean `validated` (no thresholds kept, so it becomes NOT_VALIDATED)."""
     import numpy as np
 
-    from .. import __version__
-    from ..poses import invert
+    from bubblebox_cal import __version__
+    from bubblebox_cal.geometry.poses import invert
 
     cams = []
     for name, c in doc["cameras"].items():

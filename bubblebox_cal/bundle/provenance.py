@@ -13,9 +13,9 @@ from pathlib import Path
 def session_fingerprint(path) -> dict:
     """{kind: "session", path, sha256, files, bytes}: SHA-256 over the session's manifest, frame lists and the
     bytes of every image they name (relative path + NUL + content, sorted), so any changed frame changes it."""
-    from bubblebox_ctrl.session import SessionError, open_session
+    from bubblebox_core.session import SessionError, open_session
 
-    from .errors import BundleError
+    from bubblebox_cal.bundle.errors import BundleError
 
     try:
         s = open_session(path)
@@ -41,7 +41,7 @@ def session_fingerprint(path) -> dict:
 def acquisition_from_session(path) -> dict:
     """The bundle's `acquisition` section from a session: trigger settings from its `meta.trigger`, and per
     camera the median `exposure_s` / `gain_db` of the frames that recorded them."""
-    from bubblebox_ctrl.session import open_session
+    from bubblebox_core.session import open_session
 
     s = open_session(path)
     acq: dict = {}

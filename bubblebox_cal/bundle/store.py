@@ -31,7 +31,7 @@ import socket
 import time
 
 try:
-    from .canonical import checksum_problem
+    from bubblebox_cal.bundle.canonical import checksum_problem
 except ImportError:  # running on the box as one program, canonical.py prepended
     pass
 

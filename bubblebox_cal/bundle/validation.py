@@ -23,6 +23,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from bubblebox_core.errors import InputError
 
 DEFAULT_PROFILE = {
     "name": "bubblebox-default-v1",
@@ -46,7 +47,7 @@ DEFAULT_PROFILE = {
 RANK = {"PASS": 0, "NOT_RUN": 0, "WARN": 1, "FAIL": 2}
 
 
-class ProfileError(ValueError):
+class ProfileError(InputError):
     """A validation profile file that cannot be used; the message names the file and the field."""
 
 
@@ -96,7 +97,7 @@ def load_profile(path=None, overrides: dict | None = None) -> dict:
 
 
 # ---------------------------------------------------------------------------------------- geometry
-from ..triangulation import corridor_centre, triangulate_midpoint, triangulate_pixels  # noqa: E402,F401
+from bubblebox_cal.geometry.triangulation import corridor_centre, triangulate_midpoint, triangulate_pixels  # noqa: E402,F401
 
 
 def centre_uncertainty(rig, cam_a: str, cam_b: str, X, sigma_px: float, step_px: float = 0.05):
@@ -201,7 +202,7 @@ def _coverage(observations, cam, lens, grid):
 def validate_observations(rig, observations: dict, board, profile: dict | None = None,
                           cameras: tuple[str, str] | None = None) -> dict:
     """Run the gates on board observations -> a bundle `validation` section (verdict, reason, checks)."""
-    from .format import utc_now
+    from bubblebox_cal.bundle.format import utc_now
 
     prof = profile or load_profile()
     th = prof["thresholds"]
@@ -260,7 +261,7 @@ def validate_observations(rig, observations: dict, board, profile: dict | None =
                        "reason": "k-fold cross-validation not requested (profile kfold_folds = 0; "
                                  "bubblebox-cal validate --kfold K)"})
     else:
-        from ..calibration.crossval import kfold_holdout
+        from bubblebox_cal.calibration.crossval import kfold_holdout
 
         try:
             kf = kfold_holdout(rig, observations, board, folds=folds, cameras=(cam_a, cam_b))

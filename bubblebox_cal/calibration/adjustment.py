@@ -21,8 +21,8 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 from threadpoolctl import threadpool_limits
 
-from .. import poses
-from ..camera import Camera
+from bubblebox_cal.geometry import poses
+from bubblebox_cal.geometry.camera import Camera
 
 INVALID_RESIDUAL_PX = 100.0
 

@@ -22,13 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera import Camera
-from .adjustment import View
+from bubblebox_cal.geometry.camera import Camera
+from bubblebox_cal.calibration.adjustment import View
+from bubblebox_core.errors import InputError
 
 FORMAT = "bubblebox-correspondences"
 
 
-class CorrespondenceError(ValueError):
+class CorrespondenceError(InputError):
     pass
 
 
@@ -51,7 +52,7 @@ def load_correspondences(path) -> tuple[dict[str, Camera], list[View]]:
     for name, c in cams_doc.items():
         try:
             if isinstance(c, str):
-                from .. import load_camera
+                from bubblebox_cal import load_camera
 
                 cameras[name] = load_camera(path.parent / c)
             else:

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..targets import Board
-from .adjustment import Adjustment, Estimate, View
-from .initialization import initial_poses
-from .workflows import calibrate_stereo
+from bubblebox_cal.calibration.targets import Board
+from bubblebox_cal.calibration.adjustment import Adjustment, Estimate, View
+from bubblebox_cal.calibration.initialization import initial_poses
+from bubblebox_cal.calibration.workflows import calibrate_stereo
 
 
 def kfold_holdout(rig, observations: dict, board: Board, *, folds: int = 4, refine_housings: bool = True,

@@ -14,12 +14,13 @@ import dataclasses
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .. import poses
-from ..camera import Camera
-from .adjustment import Adjustment, Estimate, View
+from bubblebox_cal.geometry import poses
+from bubblebox_cal.geometry.camera import Camera
+from bubblebox_cal.calibration.adjustment import Adjustment, Estimate, View
+from bubblebox_core.errors import InputError
 
 
-class InitializationError(ValueError):
+class InitializationError(InputError):
     """Not enough information to start: the message says what is missing."""
 
 
@@ -43,10 +44,10 @@ def perspective_pose(camera: Camera, view: View) -> np.ndarray:
     lens = camera.lens
     K = lens.camera_matrix()
     h = camera.housing
-    if h is not None and h.kind == "flat":
+    if h is not None:
         K = K.copy()
-        K[0, 0] *= h.outer_index / h.inner_index
-        K[1, 1] *= h.outer_index / h.inner_index
+        K[0, 0] *= h.paraxial_magnification()
+        K[1, 1] *= h.paraxial_magnification()
     # undistort with the lens alone, then PnP on normalized coordinates
     dirs, ok = lens.unproject(view.pixels)
     if ok.sum() < 6:

@@ -6,11 +6,11 @@ from pathlib import Path
 
 import numpy as np
 
-from bubblebox_ctrl.atomic import atomic_write_json
+from bubblebox_core.atomic import atomic_write_json
 
-from .. import poses
-from ..camera import save_camera
-from .workflows import CalibrationReport
+from bubblebox_cal.geometry import poses
+from bubblebox_cal.io.camera_files import save_camera
+from bubblebox_cal.calibration.workflows import CalibrationReport
 
 
 def write_outputs(report: CalibrationReport, out_dir, *, plots: bool = True, extra: dict | None = None) -> dict:
@@ -24,7 +24,7 @@ def write_outputs(report: CalibrationReport, out_dir, *, plots: bool = True, ext
         save_camera(cam, out / f"{k}.camera.json")
         files.append(f"{k}.camera.json")
         try:
-            from ..calibmar_io import write_calibmar
+            from bubblebox_cal.io.calibmar import write_calibmar
 
             ref = names[0]
             # calibmar stereo convention: the pose of this camera in the first camera's frame
@@ -52,7 +52,7 @@ def _residual_plots(report: CalibrationReport, out: Path) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from bubblebox_ctrl.atomic import atomic_write_bytes
+    from bubblebox_core.atomic import atomic_write_bytes
     import io
 
     written = []

@@ -10,19 +10,18 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .. import poses
-from ..camera import Camera
-from .adjustment import Adjustment, AdjustmentResult, Estimate, View
-from ..triangulation import corridor_centre, triangulate_midpoint
-from .initialization import InitializationError, initial_poses
+from bubblebox_cal.geometry import poses
+from bubblebox_cal.geometry.camera import Camera
+from bubblebox_cal.calibration.adjustment import Adjustment, AdjustmentResult, Estimate, View
+from bubblebox_cal.geometry.triangulation import corridor_centre, triangulate_midpoint
+from bubblebox_cal.calibration.initialization import InitializationError, initial_poses
+from bubblebox_core.errors import InputError
 
-FLAT_DEFAULT = ("normal_a", "normal_b", "distance")
-DOME_DEFAULT = ("centre_x", "centre_y", "centre_z")
 MIN_VIEWS = 4
 MIN_TILT_DEG = 10.0
 
 
-class DegenerateInputError(ValueError):
+class DegenerateInputError(InputError):
     """The views cannot determine what was asked; the message says why and what to capture instead."""
 
 
@@ -137,7 +136,7 @@ def _perspective_fit(cameras: Mapping[str, Camera], views: Sequence[View], rig_f
     those intrinsics fixed over the synchronized views. Planar targets only (z = 0 in the target frame)."""
     import cv2
 
-    from ..lens_models import LensModel
+    from bubblebox_cal.geometry.lenses.models import LensModel
 
     if any(np.ptp(v.object_points[:, 2]) > 1e-9 or abs(v.object_points[0, 2]) > 1e-9 for v in views):
         return {"rms_px": None, "error": "perspective comparison needs a planar target"}
@@ -147,8 +146,8 @@ def _perspective_fit(cameras: Mapping[str, Camera], views: Sequence[View], rig_f
     for k, cam in cameras.items():
         vs = [v for v in views if v.camera == k]
         K = cam.lens.camera_matrix()
-        if cam.housing is not None and cam.housing.kind == "flat":
-            K[:2, :2] *= cam.housing.outer_index / cam.housing.inner_index
+        if cam.housing is not None:
+            K[:2, :2] *= cam.housing.paraxial_magnification()
         obj = [v.object_points.astype(np.float32) for v in vs]
         img = [v.pixels.astype(np.float32).reshape(-1, 1, 2) for v in vs]
         rms, K1, D1, _, _ = cv2.calibrateCamera(obj, img, (cam.width, cam.height), K, np.zeros(8), flags=flags,
@@ -210,7 +209,7 @@ def calibrate_housing(camera: Camera, views: Sequence[View], *, housing_params: 
     if any(v.camera != name for v in views):
         raise ValueError("calibrate_housing takes the views of one camera")
     _check_views(views, [name])
-    hp = tuple(housing_params or (FLAT_DEFAULT if camera.housing.kind == "flat" else DOME_DEFAULT))
+    hp = tuple(housing_params or camera.housing.default_free_params)
     cams = {name: camera}
     warnings: list[str] = []
     st = initial_poses(cams, views)
@@ -243,7 +242,7 @@ def calibrate_stereo(cameras: Mapping[str, Camera], views: Sequence[View], *, re
         for k, c in cameras.items():
             if c.housing is not None:
                 hp[k] = tuple((housing_params or {}).get(k) or
-                              (FLAT_DEFAULT if c.housing.kind == "flat" else DOME_DEFAULT))
+                              c.housing.default_free_params)
     est = Estimate(lens=dict(lens_params or {}), housing=hp, camera_poses=names[1:])
     adj = Adjustment(cameras, views, st.rig_from_camera, st.rig_from_target, est)
     res = adj.solve()
@@ -277,7 +276,7 @@ def solve_correspondences(cameras: Mapping[str, Camera], views: Sequence[View], 
         for k in names:
             h = cameras[k].housing
             if h is not None:
-                hp[k] = FLAT_DEFAULT if h.kind == "flat" else DOME_DEFAULT
+                hp[k] = h.default_free_params
     est = Estimate(lens=lens, housing=hp, camera_poses=names[1:] if "pose" in estimate else ())
     adj = Adjustment({k: cameras[k] for k in names}, views, st.rig_from_camera, st.rig_from_target, est)
     res = adj.solve()
@@ -287,7 +286,7 @@ def solve_correspondences(cameras: Mapping[str, Camera], views: Sequence[View], 
 
 def rig_corridor_centre(cameras: Mapping[str, Camera], rig_from_camera: Mapping[str, np.ndarray]) -> np.ndarray:
     """The rig-frame point nearest to the principal rays of the first two cameras: where they look together."""
-    from ..rig import Rig
+    from bubblebox_cal.geometry.rig import Rig
 
     names = list(cameras)[:2]
     return corridor_centre(Rig({k: cameras[k] for k in names}, {k: rig_from_camera[k] for k in names}), *names)

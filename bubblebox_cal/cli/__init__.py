@@ -1,9 +1,9 @@
 """`bubblebox-cal`: calibration, validation, deployment and reconstruction."""
 from __future__ import annotations
 
-from bubblebox_ctrl.cli_common import run_cli
+from bubblebox_core.cli import run_cli
 
-from .. import __version__
+from bubblebox_cal import __version__
 
 # (subcommand, module). Each module: HELP, add_arguments(parser), run(args) -> exit code.
 COMMANDS: list[tuple[str, str]] = [

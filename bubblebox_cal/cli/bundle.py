@@ -37,14 +37,15 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from bubblebox_ctrl.cli_common import InputError, emit
+    from bubblebox_core.errors import InputError
+    from bubblebox_core.cli import emit
 
-    from ..bundle.errors import BundleError
-    from ..bundle.format import read_bundle, rig_of, short_id, write_bundle
+    from bubblebox_cal.bundle.errors import BundleError
+    from bubblebox_cal.bundle.format import read_bundle, rig_of, short_id, write_bundle
 
     try:
         if args.bundle_command == "import":
-            from ..bundle.imports import import_bundle
+            from bubblebox_cal.bundle.imports import import_bundle
 
             cams = []
             for c in args.camera:
@@ -65,7 +66,7 @@ def run(args) -> int:
             return 0
         doc, f = read_bundle(args.bundle)
         if args.bundle_command == "export":
-            from ..bundle.exports import export_bundle
+            from bubblebox_cal.bundle.exports import export_bundle
 
             files = export_bundle(rig_of(doc, str(f)), args.format, args.out)
             emit(args, {"bundle": str(f), "format": args.format, "files": [str(x) for x in files]},

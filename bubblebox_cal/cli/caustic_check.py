@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import math
 
-from bubblebox_ctrl.cli_common import InputError, emit
+from bubblebox_core.errors import InputError
+from bubblebox_core.cli import emit
 
 HELP = "is this housing's caustic small enough for a perspective model? (verdict, heat map)"
 DESCRIPTION = """\
@@ -77,7 +78,7 @@ def parse_water(text: str):
     """'T:S:DEPTH' -> WaterConditions, or None for 'none'."""
     if str(text).lower() == "none":
         return None
-    from ..water import WaterConditions, WaterError
+    from bubblebox_cal.geometry.water import WaterConditions, WaterError
 
     parts = str(text).split(":")
     try:
@@ -98,14 +99,14 @@ def parse_water(text: str):
 def load_camera_arg(spec: str):
     """CAMERA argument -> (Camera, label). default:NAME or a file path; InputError on failure."""
     if spec.startswith("default:"):
-        from ..default_cameras import DEFAULT_CAMERAS, default_camera
+        from bubblebox_cal.simulation.default_cameras import DEFAULT_CAMERAS, default_camera
 
         name = spec.split(":", 1)[1]
         if name not in DEFAULT_CAMERAS:
             raise InputError(f"camera {spec!r}: no such built-in camera; use one of "
                              f"{', '.join('default:' + k for k in DEFAULT_CAMERAS)}")
         return default_camera(name), spec
-    from .. import load_camera
+    from bubblebox_cal import load_camera
 
     try:
         return load_camera(spec), spec
@@ -114,17 +115,9 @@ def load_camera_arg(spec: str):
 
 
 def describe_housing(camera) -> str:
-    h = camera.housing
-    if h is None:
+    if camera.housing is None:
         return "no housing (single-viewpoint camera)"
-    if h.kind == "flat":
-        tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(h.normal[2])))))
-        stack = " | ".join([f"n={h.inner_index:g}"] + [f"{t * 1e3:g} mm n={i:.4g}" for t, i in h.layers]
-                           + [f"n={h.outer_index:.4g}"])
-        return f"flat port, {h.distance * 1e3:g} mm from the centre, tilt {tilt:.2f}°: {stack}"
-    c = h.centre * 1e3
-    return (f"dome port, inner radius {h.inner_radius * 1e3:g} mm, {h.thickness * 1e3:g} mm glass n={h.glass_index:g}, "
-            f"centre ({c[0]:.2f}, {c[1]:.2f}, {c[2]:.2f}) mm, water n={h.outer_index:.4g}")
+    return camera.housing.describe()
 
 
 def report_text(label: str, camera, r, deploy=None) -> str:
@@ -171,7 +164,7 @@ def report_text(label: str, camera, r, deploy=None) -> str:
 def run_check(camera, z_range, *, threshold_px=None, model="OPENCV", grid=31, depths=7, bubble_diameter=0.005,
               bubble_depth=None, deploy=None, roi=None):
     """The check as the CLI and the demo run it; InputError on values the check rejects."""
-    from .. import caustic
+    from bubblebox_cal.analysis import caustic
 
     if threshold_px is None:
         threshold_px = caustic.DEFAULT_THRESHOLD_PX
@@ -204,7 +197,7 @@ def run(args) -> int:
     if r.water is not None and deploy is not None:
         doc["water"]["deployment_conditions"] = deploy.to_dict()
     if args.plot:
-        from ..caustic_plot import plot_check
+        from bubblebox_cal.analysis.caustic_plot import plot_check
 
         try:
             plot_check(r, args.plot, title=label)

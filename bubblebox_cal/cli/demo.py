@@ -26,9 +26,9 @@ def add_arguments(p):
 
 def _caustic_step(default_name: str):
     def step(ctx) -> str:
-        from ..default_cameras import DEEP_SEA_WATER, default_camera
-        from ..caustic_plot import plot_check
-        from .caustic_check import report_text, run_check
+        from bubblebox_cal.simulation.default_cameras import DEEP_SEA_WATER, default_camera
+        from bubblebox_cal.analysis.caustic_plot import plot_check
+        from bubblebox_cal.cli.caustic_check import report_text, run_check
 
         cam = default_camera(default_name)
         r = run_check(cam, CORRIDOR_RANGE_M, deploy=DEEP_SEA_WATER)
@@ -36,7 +36,7 @@ def _caustic_step(default_name: str):
         png = out / f"caustic-{default_name}.png"
         plot_check(r, png, title=f"default:{default_name}")
         doc = {"camera": f"default:{default_name}", **r.to_dict(), "plot": str(png)}
-        from bubblebox_ctrl.atomic import atomic_write_json
+        from bubblebox_core.atomic import atomic_write_json
 
         atomic_write_json(out / f"caustic-{default_name}.json", json.loads(json.dumps(doc, default=float)))
         ctx[f"caustic-{default_name}"] = doc
@@ -56,9 +56,9 @@ def _session_step(medium: str, n_poses: int):
     """Render a virtual-tank session of the flat-port Bubble Box: in air without housings (for the lenses), or
     in water through the ports and the acrylic corridor wall (for the housings and the rig)."""
     def step(ctx) -> str:
-        from ..targets import parse_target
-        from ..virtual_tank.rig_file import load_rig
-        from ..virtual_tank.simulate import simulate_session
+        from bubblebox_cal.calibration.targets import parse_target
+        from bubblebox_cal.simulation.rig_file import load_rig
+        from bubblebox_cal.simulation.board_sessions import simulate_session
 
         out: Path = ctx["out"] / f"{medium}-session"
         vrig = load_rig(DEMO_RIG)
@@ -74,12 +74,12 @@ def _session_step(medium: str, n_poses: int):
 
 def _intrinsics_step(ctx) -> str:
     """Detect the board in the in-air session and calibrate each lens (OpenCV backend, OPENCV model)."""
-    from bubblebox_ctrl.session import open_session
+    from bubblebox_core.session import open_session
 
-    from ..detection import detect_session
-    from ..intrinsics import calibrate_intrinsics
-    from ..targets import parse_target
-    from ..virtual_tank.simulate import load_ground_truth
+    from bubblebox_cal.calibration.board_detection import detect_session
+    from bubblebox_cal.calibration.intrinsics import calibrate_intrinsics
+    from bubblebox_cal.calibration.targets import parse_target
+    from bubblebox_cal.simulation.board_sessions import load_ground_truth
 
     path = ctx["air-session"]["session"]
     sess = open_session(path)
@@ -101,13 +101,13 @@ def _intrinsics_step(ctx) -> str:
 
 def _stereo_step(ctx) -> str:
     """Housings + rig from the water session, from nominal ports (design sizes, normal along the optical axis)."""
-    from ..calibration.session_views import views_from_session
-    from ..calibration.workflows import calibrate_stereo
-    from ..camera import Camera
-    from ..flat_port import FlatPort
-    from ..poses import invert, rt_from_matrix
-    from ..targets import parse_target
-    from ..virtual_tank.simulate import load_ground_truth
+    from bubblebox_cal.calibration.session_views import views_from_session
+    from bubblebox_cal.calibration.workflows import calibrate_stereo
+    from bubblebox_cal.geometry.camera import Camera
+    from bubblebox_cal.geometry.housings.flat import FlatPort
+    from bubblebox_cal.geometry.poses import invert, rt_from_matrix
+    from bubblebox_cal.calibration.targets import parse_target
+    from bubblebox_cal.simulation.board_sessions import load_ground_truth
 
     path = ctx["water-session"]["session"]
     board = parse_target(DEMO_TARGET)
@@ -139,10 +139,10 @@ def _stereo_step(ctx) -> str:
 
 def _bundle_step(ctx) -> str:
     """Validate the calibrated rig on the water session, write the bundle, deploy it to a local 'box' folder."""
-    from ..bundle import deploy as deploy_mod
-    from ..bundle.build import build_bundle
-    from ..rig import Rig
-    from ..targets import parse_target
+    from bubblebox_cal.bundle import deploy as deploy_mod
+    from bubblebox_cal.bundle.build import build_bundle
+    from bubblebox_cal.geometry.rig import Rig
+    from bubblebox_cal.calibration.targets import parse_target
 
     r = ctx["stereo"].result
     rig = Rig(dict(r.cameras), dict(r.rig_from_camera))
@@ -150,7 +150,7 @@ def _bundle_step(ctx) -> str:
     for v in ctx["views"]:
         obs.setdefault(v.camera, {})[v.frame] = (v.ids, v.pixels)
     out = ctx["out"]
-    from ..bundle.validation import load_profile
+    from bubblebox_cal.bundle.validation import load_profile
 
     profile = load_profile(None)
     profile["kfold_folds"] = 3  # held-out frames: does the calibration generalize?
@@ -170,9 +170,9 @@ def _bundle_step(ctx) -> str:
 
 def _gopro_step(ctx) -> str:
     """The paper's GoPro remark (§2.2.2): perspective is fine in the central bubble area, not in the corners."""
-    from ..caustic_plot import plot_check
-    from ..default_cameras import gopro_flat_camera
-    from .caustic_check import run_check
+    from bubblebox_cal.analysis.caustic_plot import plot_check
+    from bubblebox_cal.simulation.default_cameras import gopro_flat_camera
+    from bubblebox_cal.cli.caustic_check import run_check
 
     cam = gopro_flat_camera()
     rng = (0.15, 0.35)  # the gopro-tank scene, ~25 cm from the cameras
@@ -202,7 +202,8 @@ STEPS += [("intrinsics from the in-air session", _intrinsics_step),
 
 
 def run(args) -> int:
-    from bubblebox_ctrl.cli_common import InputError, emit
+    from bubblebox_core.errors import InputError
+    from bubblebox_core.cli import emit
 
     out = Path(args.out)
     try:

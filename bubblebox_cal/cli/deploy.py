@@ -27,7 +27,7 @@ def add_ssh_arguments(p):
 
 
 def ssh_options(args):
-    from ..bundle.deploy import SshOptions
+    from bubblebox_cal.bundle.deploy import SshOptions
 
     return SshOptions(identity=args.identity, config=args.ssh_config, options=tuple(args.ssh_option),
                       remote_python=args.remote_python, batch=not args.interactive)
@@ -44,7 +44,7 @@ def add_arguments(p):
 
 
 def print_status(args, res: dict, headline: str | None = None) -> None:
-    from bubblebox_ctrl.cli_common import emit
+    from bubblebox_core.cli import emit
 
     lines = [headline] if headline else []
     a = res.get("active")
@@ -71,10 +71,10 @@ def print_status(args, res: dict, headline: str | None = None) -> None:
 def run(args) -> int:
     import sys
 
-    from bubblebox_ctrl.cli_common import InputError
+    from bubblebox_core.errors import InputError
 
-    from ..bundle.deploy import DeployError, DeployRefused, deploy, parse_target, rollback
-    from ..bundle.errors import BundleError
+    from bubblebox_cal.bundle.deploy import DeployError, DeployRefused, deploy, parse_target, rollback
+    from bubblebox_cal.bundle.errors import BundleError
 
     try:
         target = parse_target(args.to)

@@ -8,7 +8,7 @@ Exit codes: 0 an intact bundle is active, 1 nothing active or the active bundle 
 
 
 def add_arguments(p):
-    from .deploy import add_ssh_arguments
+    from bubblebox_cal.cli.deploy import add_ssh_arguments
 
     p.add_argument("--on", required=True, metavar="TARGET", help="user@host:/path or a directory")
     add_ssh_arguments(p)
@@ -17,8 +17,8 @@ def add_arguments(p):
 def run(args) -> int:
     import sys
 
-    from ..bundle.deploy import DeployError, deployed, parse_target
-    from .deploy import print_status, ssh_options
+    from bubblebox_cal.bundle.deploy import DeployError, deployed, parse_target
+    from bubblebox_cal.cli.deploy import print_status, ssh_options
 
     try:
         res = deployed(parse_target(args.on), ssh_options(args))

@@ -24,10 +24,11 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from bubblebox_ctrl.cli_common import InputError, emit
+    from bubblebox_core.errors import InputError
+    from bubblebox_core.cli import emit
 
-    from ..detection import DetectionError, DetectorSettings, detect_session
-    from ..targets import TargetSpecError
+    from bubblebox_cal.calibration.board_detection import DetectionError, DetectorSettings, detect_session
+    from bubblebox_cal.calibration.targets import TargetSpecError
 
     try:
         det = detect_session(args.session if len(args.session) > 1 else args.session[0], args.target,

@@ -1,7 +1,8 @@
 """`bubblebox-cal housing SESSION --target SPEC --intrinsics CAM --port flat|dome --out DIR`."""
 from __future__ import annotations
 
-from bubblebox_ctrl.cli_common import InputError, emit
+from bubblebox_core.errors import InputError
+from bubblebox_core.cli import emit
 
 HELP = "calibrate a camera's housing (flat-port normal + distance, or dome centre) from underwater views"
 DESCRIPTION = """Housing calibration (the calibmar workflow): the in-air lens is given (--intrinsics, a camera file),
@@ -29,24 +30,24 @@ def add_arguments(p):
 def run(args) -> int:
     import numpy as np
 
-    from .. import load_camera
-    from ..calibration.initialization import InitializationError
-    from ..calibration.outputs import write_outputs
-    from ..calibration.session_views import views_from_session
-    from ..calibration.workflows import DegenerateInputError, calibrate_housing
-    from ..camera import Camera
-    from ..targets import TargetSpecError, load_target
+    from bubblebox_cal import load_camera
+    from bubblebox_cal.calibration.initialization import InitializationError
+    from bubblebox_cal.calibration.outputs import write_outputs
+    from bubblebox_cal.calibration.session_views import views_from_session
+    from bubblebox_cal.calibration.workflows import DegenerateInputError, calibrate_housing
+    from bubblebox_cal.geometry.camera import Camera
+    from bubblebox_cal.calibration.targets import TargetSpecError, load_target
 
     try:
         board = load_target(args.target)
         cam = load_camera(args.intrinsics)
         if cam.housing is None or cam.housing.kind != args.port:
             if args.port == "flat":
-                from ..flat_port import FlatPort
+                from bubblebox_cal.geometry.housings.flat import FlatPort
 
                 h = FlatPort([0, 0, 1], args.distance, [(args.glass_thickness, args.glass_index)], args.water_index)
             else:
-                from ..dome_port import DomePort
+                from bubblebox_cal.geometry.housings.dome import DomePort
 
                 h = DomePort([0, 0, 0], args.dome_radius, args.glass_thickness, args.glass_index, args.water_index)
             cam = Camera(cam.lens, h)

@@ -30,11 +30,12 @@ def add_arguments(p):
 def run(args) -> int:
     from pathlib import Path
 
-    from bubblebox_ctrl.cli_common import InputError, emit
+    from bubblebox_core.errors import InputError
+    from bubblebox_core.cli import emit
 
-    from ..detection import DetectionError, detect_session
-    from ..intrinsics import CalibrationError, calibrate_intrinsics, normalize_model, write_outputs
-    from ..targets import TargetSpecError
+    from bubblebox_cal.calibration.board_detection import DetectionError, detect_session
+    from bubblebox_cal.calibration.intrinsics import CalibrationError, calibrate_intrinsics, normalize_model, write_outputs
+    from bubblebox_cal.calibration.targets import TargetSpecError
 
     out = Path(args.out)
     sess = args.session if len(args.session) > 1 else args.session[0]

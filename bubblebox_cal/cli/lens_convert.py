@@ -27,7 +27,7 @@ def add_arguments(p):
 def _fmt(path, given, what):
     from pathlib import Path
 
-    from bubblebox_ctrl.cli_common import InputError
+    from bubblebox_core.errors import InputError
 
     fmt = given or _SUFFIX.get(Path(path).suffix.lower())
     if fmt is None:
@@ -39,11 +39,12 @@ def _fmt(path, given, what):
 def run(args) -> int:
     import numpy as np
 
-    from bubblebox_ctrl.cli_common import InputError, emit
+    from bubblebox_core.errors import InputError
+    from bubblebox_core.cli import emit
 
-    from ..lens_models import LensModelError
-    from ..mrcal_io import MrcalIOError, read_cameramodel, write_cameramodel
-    from ..opencv_io import OpenCVIOError, read_opencv_camera, write_opencv_camera
+    from bubblebox_cal.geometry.lenses.models import LensModelError
+    from bubblebox_cal.io.mrcal import MrcalIOError, read_cameramodel, write_cameramodel
+    from bubblebox_cal.io.opencv import OpenCVIOError, read_opencv_camera, write_opencv_camera
 
     src, dst = _fmt(args.input, args.from_fmt, "input"), _fmt(args.output, args.to_fmt, "output")
     notes = []

@@ -53,8 +53,9 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from bubblebox_ctrl.cli_common import InputError, emit
-    from bubblebox_ctrl.session import SessionError, open_session
+    from bubblebox_core.errors import InputError
+    from bubblebox_core.cli import emit
+    from bubblebox_core.session import SessionError, open_session
 
     from bubblebox_cal.bundle.errors import BundleError
     from bubblebox_cal.bundle.loader import load_bundle

@@ -13,7 +13,7 @@ examples:
 
 
 def add_arguments(p):
-    from bubblebox_cal.virtual_tank.pose_generators import BAD_KINDS
+    from bubblebox_cal.simulation.pose_generators import BAD_KINDS
 
     p.add_argument("--rig", default="bubblebox-flatport",
                    help="preset (bubblebox-deepsea, bubblebox-flatport, gopro-tank, small-baseline) or a rig "
@@ -44,12 +44,13 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from bubblebox_ctrl.cli_common import InputError, emit
-    from bubblebox_ctrl.session import SessionError
+    from bubblebox_core.errors import InputError
+    from bubblebox_core.cli import emit
+    from bubblebox_core.session import SessionError
 
-    from bubblebox_cal.targets import TargetSpecError, parse_target
-    from bubblebox_cal.virtual_tank.rig_file import RigFileError, load_rig
-    from bubblebox_cal.virtual_tank.simulate import simulate_session
+    from bubblebox_cal.calibration.targets import TargetSpecError, parse_target
+    from bubblebox_cal.simulation.rig_file import RigFileError, load_rig
+    from bubblebox_cal.simulation.board_sessions import simulate_session
 
     if args.poses < 1:
         raise InputError(f"--poses {args.poses}: give at least 1 pose")
@@ -68,7 +69,7 @@ def run(args) -> int:
         raise InputError(str(e)) from None
     defocus = None
     if args.defocus:
-        from bubblebox_cal.virtual_tank.render import Defocus
+        from bubblebox_cal.simulation.render import Defocus
 
         try:
             a, f = (float(x) for x in args.defocus.split(":"))

@@ -56,7 +56,7 @@ def add_arguments(p):
 
 def _defaults(args):
     table1 = args.scene == "paper-table1"
-    from bubblebox_cal.reconstruction import simulator as S
+    from bubblebox_cal.simulation import bubbles as S
 
     d = {"bubbles": 300 if table1 else 15, "frames": 100 if table1 else 12,
          "fps": S.PAPER_TABLE1_FPS if table1 else 60.0, "plumes": 3,
@@ -67,11 +67,12 @@ def _defaults(args):
 
 
 def run(args) -> int:
-    from bubblebox_ctrl.cli_common import InputError, emit
-    from bubblebox_ctrl.session import SessionError
+    from bubblebox_core.errors import InputError
+    from bubblebox_core.cli import emit
+    from bubblebox_core.session import SessionError
 
-    from bubblebox_cal.reconstruction import simulator as S
-    from bubblebox_cal.virtual_tank.rig_file import RigFileError, load_rig
+    from bubblebox_cal.simulation import bubbles as S
+    from bubblebox_cal.simulation.rig_file import RigFileError, load_rig
 
     _defaults(args)
     if args.bubbles < 0 or args.frames < 1 or args.plumes < 1 or args.fps <= 0:

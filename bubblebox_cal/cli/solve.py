@@ -1,7 +1,8 @@
 """`bubblebox-cal solve CORRESPONDENCES.json --estimate housing,pose --out DIR`."""
 from __future__ import annotations
 
-from bubblebox_ctrl.cli_common import InputError, emit
+from bubblebox_core.errors import InputError
+from bubblebox_core.cli import emit
 
 HELP = "calibrate from a correspondence file (2D pixels + 3D target points, any target)"
 DESCRIPTION = """Adjust what --estimate names from per-image 2D-3D correspondences (docs/calibration.md):
@@ -19,10 +20,10 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from ..calibration.correspondences import CorrespondenceError, load_correspondences
-    from ..calibration.initialization import InitializationError
-    from ..calibration.outputs import write_outputs
-    from ..calibration.workflows import DegenerateInputError, solve_correspondences
+    from bubblebox_cal.calibration.correspondences import CorrespondenceError, load_correspondences
+    from bubblebox_cal.calibration.initialization import InitializationError
+    from bubblebox_cal.calibration.outputs import write_outputs
+    from bubblebox_cal.calibration.workflows import DegenerateInputError, solve_correspondences
 
     estimate = [e.strip() for e in args.estimate.split(",") if e.strip()]
     try:

@@ -1,7 +1,8 @@
 """`bubblebox-cal stereo SESSION --target SPEC --cameras CAM0,CAM1 --out DIR`."""
 from __future__ import annotations
 
-from bubblebox_ctrl.cli_common import InputError, emit
+from bubblebox_core.errors import InputError
+from bubblebox_core.cli import emit
 
 HELP = "calibrate rig_from_camera of a stereo rig (optionally refining the housings) from synchronized views"
 DESCRIPTION = """Wide-baseline stereo extrinsics through the full refractive models: synchronized views of one board
@@ -22,12 +23,12 @@ def add_arguments(p):
 def run(args) -> int:
     import numpy as np
 
-    from .. import load_camera
-    from ..calibration.initialization import InitializationError
-    from ..calibration.outputs import write_outputs
-    from ..calibration.session_views import views_from_session
-    from ..calibration.workflows import DegenerateInputError, calibrate_stereo
-    from ..targets import TargetSpecError, load_target
+    from bubblebox_cal import load_camera
+    from bubblebox_cal.calibration.initialization import InitializationError
+    from bubblebox_cal.calibration.outputs import write_outputs
+    from bubblebox_cal.calibration.session_views import views_from_session
+    from bubblebox_cal.calibration.workflows import DegenerateInputError, calibrate_stereo
+    from bubblebox_cal.calibration.targets import TargetSpecError, load_target
 
     files = [f for f in args.cameras.split(",") if f]
     try:

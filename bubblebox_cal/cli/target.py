@@ -30,9 +30,10 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from bubblebox_ctrl.cli_common import InputError, emit
+    from bubblebox_core.errors import InputError
+    from bubblebox_core.cli import emit
 
-    from ..targets import TargetSpecError, load_target, print_board, save_target
+    from bubblebox_cal.calibration.targets import TargetSpecError, load_target, print_board, save_target
 
     try:
         board = load_target(args.spec)

@@ -29,7 +29,7 @@ def _observations_file(path):
 
     import numpy as np
 
-    from bubblebox_ctrl.cli_common import InputError
+    from bubblebox_core.errors import InputError
 
     try:
         d = json.loads(open(path, encoding="utf-8").read())
@@ -42,7 +42,7 @@ def _observations_file(path):
 
 
 def _print(args, v, f, written):
-    from bubblebox_ctrl.cli_common import emit
+    from bubblebox_core.cli import emit
 
     lines = [f"{f}: {v['verdict']}", f"  {v['reason']}"]
     for c in v.get("checks", []):
@@ -55,10 +55,10 @@ def _print(args, v, f, written):
 def run(args) -> int:
     import hashlib
 
-    from bubblebox_ctrl.cli_common import InputError
+    from bubblebox_core.errors import InputError
 
-    from ..bundle.errors import BundleError
-    from ..bundle.format import read_bundle, rig_of, with_validation, write_bundle
+    from bubblebox_cal.bundle.errors import BundleError
+    from bubblebox_cal.bundle.format import read_bundle, rig_of, with_validation, write_bundle
 
     try:
         doc, f = read_bundle(args.bundle)
@@ -71,8 +71,8 @@ def run(args) -> int:
     if not args.no_write and not args.out and (f.parent / "deployed.json").exists():
         raise InputError(f"{f} is a deployed copy on a box (next to deployed.json); it is never rewritten in "
                          "place — use --no-write to check it, or --out NEW_BUNDLE and deploy that")
-    from ..bundle.validation import ProfileError, load_profile, validate_observations
-    from ..targets import TargetSpecError, load_target
+    from bubblebox_cal.bundle.validation import ProfileError, load_profile, validate_observations
+    from bubblebox_cal.calibration.targets import TargetSpecError, load_target
 
     try:
         profile = load_profile(args.profile)
@@ -97,7 +97,7 @@ def run(args) -> int:
     except (TargetSpecError, ValueError, OSError) as e:
         raise InputError(str(e)) from None
     if args.session:
-        from ..detection import DetectionError, detect_session
+        from bubblebox_cal.calibration.board_detection import DetectionError, detect_session
 
         try:
             det = detect_session(args.session, board, progress=True)
@@ -116,8 +116,8 @@ def run(args) -> int:
     if not args.no_write:
         new = with_validation(doc, v)
         if args.session:
-            from ..bundle.format import seal
-            from ..bundle.provenance import session_fingerprint
+            from bubblebox_cal.bundle.format import seal
+            from bubblebox_cal.bundle.provenance import session_fingerprint
 
             new["provenance"]["inputs"].append(dict(session_fingerprint(args.session), kind="validation-session"))
             new = seal(new)

@@ -23,11 +23,12 @@ import numpy as np
 import scipy.fft as sfft
 import scipy.ndimage as ndi
 import scipy.optimize as sopt
+from bubblebox_core.errors import InputError
 
 KINDS = ("auto", "defocus", "gaussian", "motion")
 
 
-class DeblurError(ValueError):
+class DeblurError(InputError):
     """An image the PSF cannot be estimated from (message names the reason and the fix)."""
 
 

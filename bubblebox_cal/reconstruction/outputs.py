@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import statistics
+from bubblebox_cal.reconstruction import statistics
 
 BUBBLES_FORMAT = "bubblebox-bubbles"
 BUBBLES_VERSION = 1
@@ -74,7 +74,7 @@ def orientation_columns(R) -> dict:
 def csv_rows(rows) -> tuple[list[str], list[dict]]:
     """(column names, rows) for bubbles.csv: CSV_FIELDS, semi-axes / mean centre / orientation columns
     where the rows have them, then any other scalar fields in order of first appearance."""
-    from . import pipeline
+    from bubblebox_cal.reconstruction import pipeline
 
     first = list(dict.fromkeys(CSV_FIELDS + tuple(getattr(pipeline, "CSV_FIELDS", ()))))
     cols: list[str] = list(first)
@@ -178,7 +178,7 @@ def write_outputs(result: dict, out, *, plots: bool = True, truth=None,
     summary.json (pipeline summary + `statistics.stream_statistics`) and, with `plots`, the PNGs
     size_distribution.png, rise_speed.png, tracks_3d.png (`truth`: the simulator's ground truth drawn over
     the size and speed distributions). Atomic writes; summary.json is written last."""
-    from bubblebox_ctrl.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
+    from bubblebox_core.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -187,7 +187,7 @@ def write_outputs(result: dict, out, *, plots: bool = True, truth=None,
     written["bubbles.csv"] = atomic_write_text(out / "bubbles.csv", bubbles_csv(result["rows"]), durable=durable)
     written["bubbles.json"] = atomic_write_json(out / "bubbles.json", bubbles_document(result), durable=durable)
     if plots:
-        from . import plots as P
+        from bubblebox_cal.reconstruction import plots as P
 
         td, ts = _truth_lists(truth)
         rows = _with_track_times(result["rows"], result.get("tracks"))
@@ -209,7 +209,7 @@ def frame_overlay(rig, images: dict, frame_result: dict, cams=("cam0", "cam1"), 
 
     A pair is recovered from the result itself: each stereo bubble's centre is projected into both views
     and taken by the detection whose ellipse holds it (nearest centre)."""
-    from . import detection, plots as P
+    from bubblebox_cal.reconstruction import detection, plots as P
 
     a, b = cams
     dets = {c: [d for d in detection.detect(images[c]) if not d.touches_edge] for c in cams}
@@ -223,7 +223,7 @@ def frame_overlay(rig, images: dict, frame_result: dict, cams=("cam0", "cam1"), 
             pairs.append(tuple(ij))
     curves = None
     if epipolar and pairs:
-        from .matching import epipolar_polylines
+        from bubblebox_cal.reconstruction.matching import epipolar_polylines
 
         ca = np.array([dets[a][i].centre_px for i, _ in pairs])
         curves = list(epipolar_polylines(rig, a, ca, b, np.linspace(0.005, 0.40, 80)))
@@ -251,7 +251,7 @@ def write_frame_overlay(path, rig, images: dict, frame_result: dict, cams=("cam0
     """`frame_overlay` written as a PNG (atomic)."""
     import cv2
 
-    from bubblebox_ctrl.atomic import atomic_write_bytes
+    from bubblebox_core.atomic import atomic_write_bytes
 
     rgb = frame_overlay(rig, images, frame_result, cams)
     ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))

@@ -12,13 +12,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..triangulation import triangulate_midpoint
-from . import detection, matching, shape, tracking
-from . import roi as _roi
-from .ray_cache import CachedRig
+from bubblebox_cal.geometry.triangulation import triangulate_midpoint
+from bubblebox_cal.reconstruction import detection, matching, shape, tracking
+from bubblebox_cal.reconstruction import roi as _roi
+from bubblebox_cal.geometry.ray_cache import CachedRig
+from bubblebox_core.errors import InputError
 
 
-class ReconstructionError(ValueError):
+class ReconstructionError(InputError):
     """Input the pipeline cannot reconstruct from (message names the input and the fix)."""
 
 
@@ -420,7 +421,7 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
                 min_track_frames: int = 3, min_monocular_frames: int = 3, flux_plane_z_m: float = 0.0,
                 mono_distance_m: float | None = None, max_gap: int = 3, roi=None, deblur=False,
                 preprocess_frames: int = 40, shape_method: str = "cone", workers: int = 1) -> dict:
-    """Run the pipeline over a `bubblebox_ctrl.session.Session` with the cameras `cams`: two names = stereo (any
+    """Run the pipeline over a `bubblebox_core.session.Session` with the cameras `cams`: two names = stereo (any
     pair of the rig), one name = monocular (the paper's fixed pixel-to-mm ratio at `mono_distance_m`, default
     the camera's distance to the corridor centre). `roi` ("auto", None or {cam: (x, y, w, h)}) and `deblur`
     (False, True, "auto"): the preprocessing stage (`preprocess.Preprocessor`, fitted on up to
@@ -474,7 +475,7 @@ def reconstruct(rig, session, *, fps: float | None = None, cams=("cam0", "cam1")
 
     pre = None
     if roi is not None or deblur:
-        from .preprocess import Preprocessor
+        from bubblebox_cal.reconstruction.preprocess import Preprocessor
         sample = [idx[k] for k in np.unique(np.linspace(0, len(idx) - 1, min(preprocess_frames, len(idx))).astype(int))]
         frames = [read(f) for f in sample]
         try:
@@ -636,7 +637,7 @@ CSV_FIELDS = ("id", "n_frames", "first_frame", "last_frame", "volume_m3", "equiv
 
 def write_outputs(result: dict, out) -> None:
     """out/bubbles.csv, out/bubbles.json (with 3D paths), out/summary.json; atomic writes."""
-    from bubblebox_ctrl.atomic import atomic_write_json, atomic_write_text
+    from bubblebox_core.atomic import atomic_write_json, atomic_write_text
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

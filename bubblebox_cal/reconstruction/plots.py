@@ -7,7 +7,7 @@ import io
 
 import numpy as np
 
-from . import statistics
+from bubblebox_cal.reconstruction import statistics
 
 FIGSIZE_IN = (8.0, 6.0)
 DPI = 100                    # -> 800 x 600 px PNGs
@@ -36,7 +36,7 @@ def png_bytes(fig) -> bytes:
 
 
 def save_png(fig, path, *, durable: bool = True):
-    from bubblebox_ctrl.atomic import atomic_write_bytes
+    from bubblebox_core.atomic import atomic_write_bytes
 
     return atomic_write_bytes(path, png_bytes(fig), durable=durable)
 

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import deblur as _deblur
-from . import roi as _roi
+from bubblebox_cal.reconstruction import deblur as _deblur
+from bubblebox_cal.reconstruction import roi as _roi
 
 
 class Preprocessor:
@@ -174,7 +174,7 @@ class Preprocessor:
         """out_dir/roi_heat_<cam>.png (heat map + ROI), roi_heat.png (all cameras side by side, half size) and,
         for cameras with a PSF, psf_<cam>.png (the kernel, scaled to its maximum, 8x); atomic writes."""
         import cv2
-        from bubblebox_ctrl.atomic import atomic_write_bytes
+        from bubblebox_core.atomic import atomic_write_bytes
 
         out_dir = Path(out_dir)
         paths, pics = [], []

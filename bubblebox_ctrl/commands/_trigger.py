@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import os
 
-from ..cli_common import InputError
+from bubblebox_core.errors import InputError
 
 DEFAULT_PORT = os.environ.get("BUBBLEBOX_TRIGGER", "/dev/ttyUSB0")
 ALIASES = {  # CLI names (case-insensitive) -> TriggerBox setting names
@@ -24,7 +24,7 @@ def add_port(p):
 
 
 def open_box(args):
-    from ..trigger_box import TriggerBox, TriggerBoxError
+    from bubblebox_ctrl.trigger.box import TriggerBox, TriggerBoxError
 
     try:
         return TriggerBox(args.port, timeout=args.timeout, boot_wait=args.boot_wait)
@@ -38,8 +38,8 @@ def simple(line_method: str, help_text: str):
         add_port(p)
 
     def run(args) -> int:
-        from ..cli_common import emit
-        from ..trigger_box import DeviceError, TriggerBoxError
+        from bubblebox_core.cli import emit
+        from bubblebox_ctrl.trigger.box import DeviceError, TriggerBoxError
 
         with open_box(args) as box:
             try:

@@ -1,7 +1,8 @@
 """`bubblebox-ctrl cameras`: list the GigE Vision / USB3 Vision cameras Aravis finds, optionally their settings."""
 from __future__ import annotations
 
-from ..cli_common import InputError, emit
+from bubblebox_core.errors import InputError
+from bubblebox_core.cli import emit
 
 HELP = "list (discover) the cameras Aravis finds; --settings reads each camera's current settings"
 
@@ -11,7 +12,7 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from ..cameras import CameraError, discover, open_camera
+    from bubblebox_ctrl.cameras.aravis import CameraError, discover, open_camera
 
     try:
         devices = discover()

@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import sys
 
-from ..cli_common import InputError, emit
+from bubblebox_core.errors import InputError
+from bubblebox_core.cli import emit
 
 HELP = "capture synchronized frames from two (or more) GigE cameras into a session"
 DESCRIPTION = """Capture synchronized frames into SESSION (docs/capture.md, docs/session-format.md).
@@ -46,11 +47,11 @@ def add_arguments(p):
 def run(args) -> int:
     from pathlib import Path
 
-    from ..board_feedback import TargetSpecError, parse_target_spec
-    from ..cameras import CameraError, CameraNotFound, FeatureUnsupported
-    from ..capture import CaptureError, CaptureOptions, StereoCapture
-    from ..session import SessionError
-    from ..units import parse_duration_s
+    from bubblebox_ctrl.board_feedback import TargetSpecError, parse_target_spec
+    from bubblebox_ctrl.cameras.aravis import CameraError, CameraNotFound, FeatureUnsupported
+    from bubblebox_ctrl.capture import CaptureError, CaptureOptions, StereoCapture
+    from bubblebox_core.session import SessionError
+    from bubblebox_ctrl.units import parse_duration_s
 
     cams = [c.strip() for c in args.cameras.split(",") if c.strip()]
     try:

@@ -1,8 +1,9 @@
 """`bubblebox-ctrl session-info SESSION`: what a capture session holds and how far it got."""
 from __future__ import annotations
 
-from ..cli_common import InputError, emit
-from ..session import SessionError, open_session
+from bubblebox_core.errors import InputError
+from bubblebox_core.cli import emit
+from bubblebox_core.session import SessionError, open_session
 
 HELP = "show a capture session's cameras, frame counts, state and synchronized sets"
 

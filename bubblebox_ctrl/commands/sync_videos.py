@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import sys
 
-from ..cli_common import CheckFailed, InputError, emit
+from bubblebox_core.errors import CheckFailed, InputError
+from bubblebox_core.cli import emit
 
 HELP = "find the sync flash in two videos (GoPro variant), report the offset, extract synchronized pairs"
 DESCRIPTION = """Find the trigger box's coded sync flash in LEFT and RIGHT automatically, report the frame offset
@@ -38,9 +39,8 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from ..session import SessionError
-    from ..video_sync import (VideoInputError, VideoSyncError, extract_pairs, read_brightness, restrict,
-                              synchronize)
+    from bubblebox_core.session import SessionError
+    from bubblebox_ctrl.video_sync import VideoInputError, VideoSyncError, extract_pairs, read_brightness, restrict, synchronize
 
     if not args.no_extract and not args.out:
         raise InputError("give --out SESSION for the pairs, or --no-extract to only report the offset")

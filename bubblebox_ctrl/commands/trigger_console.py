@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import sys
 
-from ._trigger import add_port, open_box
+from bubblebox_ctrl.commands._trigger import add_port, open_box
 
 HELP = "interactive protocol console to the trigger box (history with the arrow keys; Ctrl-D quits)"
 JSON_OUTPUT = False
@@ -14,7 +14,7 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from ..trigger_box import DeviceError, TriggerBoxError
+    from bubblebox_ctrl.trigger.box import DeviceError, TriggerBoxError
 
     interactive = sys.stdin.isatty()
     if interactive:

@@ -1,4 +1,4 @@
 """`bubblebox-ctrl save`: save the settings to the box's EEPROM (SYST:SAVE)."""
-from ._trigger import simple
+from bubblebox_ctrl.commands._trigger import simple
 
 HELP, add_arguments, run = simple("save", "save the settings to the box's EEPROM (SYST:SAVE)")

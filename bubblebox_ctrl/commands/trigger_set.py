@@ -1,8 +1,8 @@
 """`bubblebox-ctrl set FREQ=120 LED_WIDTH=2ms ...`: change settings; each is read back and checked."""
 from __future__ import annotations
 
-from ..cli_common import InputError
-from ._trigger import ALIASES, add_port, open_box
+from bubblebox_core.errors import InputError
+from bubblebox_ctrl.commands._trigger import ALIASES, add_port, open_box
 
 HELP = "change trigger-box settings (FREQ=120 LED_WIDTH=2ms LED_DELAY=-0.5ms LED=ON BURST=600 ...)"
 DESCRIPTION = HELP + """
@@ -19,9 +19,9 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from .. import protocol as P
-    from ..cli_common import emit
-    from ..trigger_box import SETTINGS, DeviceError, TriggerBoxError, parse_value
+    from bubblebox_ctrl.trigger import protocol as P
+    from bubblebox_core.cli import emit
+    from bubblebox_ctrl.trigger.box import DeviceError, SETTINGS, TriggerBoxError, parse_value
 
     todo = []
     for item in args.settings:

@@ -1,4 +1,4 @@
 """`bubblebox-ctrl start`: start triggering (TRIG:STAR)."""
-from ._trigger import simple
+from bubblebox_ctrl.commands._trigger import simple
 
 HELP, add_arguments, run = simple("start", "start triggering (TRIG:STAR)")

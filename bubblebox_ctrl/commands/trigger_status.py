@@ -1,7 +1,7 @@
 """`bubblebox-ctrl status`: every setting of the trigger box as applied, and whether it is triggering."""
 from __future__ import annotations
 
-from ._trigger import add_port, open_box
+from bubblebox_ctrl.commands._trigger import add_port, open_box
 
 HELP = "show the trigger box's settings (as applied) and state"
 
@@ -11,7 +11,7 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from ..cli_common import emit
+    from bubblebox_core.cli import emit
 
     with open_box(args) as box:
         doc = box.status()

@@ -5,7 +5,7 @@
 #include "bb_pgm.h"
 
 #define BB_PROTO_VERSION 1
-#define BB_SPEC_HASH "9b7b72b8"
+#define BB_SPEC_HASH "0bed8d07"
 #define BB_FW_VERSION "1.0.0"
 #define BB_IDN "BUBBLEBOX,TRIGGER-LED,0,1.0.0"
 #define BB_SCPI_VERSION "1999.0"

@@ -1,0 +1,620 @@
+"""Board detection over a capture session: checkerboard (findChessboardCornersSB) and ChArUco (partial views).
+
+`detect_session(session, board, out=...) -> Detections` runs over every image of every camera in parallel,
+writes the detections file atomically (docs/detections-format.md) as it goes and resumes without redoing
+finished images. Per image: status `found` / `not_found` / `rejected` (with a reason) / `unreadable`, corner ids
+(the board's row-major inner-corner ids, `targets.py`), pixels (OpenCV convention) and image quality
+(sharpness, contrast, blur width, board area).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bubblebox_core.atomic import atomic_write_json
+from bubblebox_core.session import Session, SessionError, open_session
+
+from bubblebox_cal.calibration.targets import Board, load_target
+from bubblebox_core.errors import InputError
+
+FORMAT = "bubblebox-detections"
+VERSION = 1
+STATUSES = ("found", "not_found", "rejected", "unreadable")
+FINISHED = ("found", "not_found", "rejected")  # unreadable images are retried on resume
+
+
+class DetectionError(InputError):
+    """Detections cannot be made or read; the message names the session/file and the fix."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DetectorSettings:
+    """Acceptance thresholds. `max_blur_px`: largest edge blur (Gaussian sigma, px) accepted."""
+    min_corners: int = 8
+    max_blur_px: float = 3.0
+    max_marker_error: float = 0.05  # ChArUco: marker corners vs the board's layout, in squares
+    min_gap_px: float = 2.0  # ChArUco: smallest white gap (px) between a corner and the marker edges
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# --------------------------------------------------------------------------------------------- one image
+def _file_is_truncated(path: Path) -> str | None:
+    """A reason string if a PNG/JPEG file is cut short (OpenCV may decode those partially), else None."""
+    suffix = path.suffix.lower()
+    try:
+        size = path.stat().st_size
+        if size == 0:
+            return "empty file"
+        with open(path, "rb") as f:
+            f.seek(max(0, size - 12))
+            tail = f.read()
+    except OSError as e:
+        return f"cannot read ({e.strerror})"
+    if suffix == ".png" and b"IEND" not in tail:
+        return "truncated PNG (no IEND chunk at the end)"
+    if suffix in (".jpg", ".jpeg") and not tail.rstrip(b"\x00").endswith(b"\xff\xd9"):
+        return "truncated JPEG (no end-of-image marker)"
+    return None
+
+
+def _to_gray8(img: np.ndarray) -> np.ndarray:
+    import cv2
+
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    if img.dtype != np.uint8:
+        img = img.astype(np.float64)
+        top = np.percentile(img, 99.9)
+        img = np.clip(img * (255.0 / max(top, 1e-9)), 0, 255).astype(np.uint8)
+    return img
+
+
+def image_quality(gray: np.ndarray, pixels: np.ndarray | None = None) -> dict:
+    """Quality of a uint8 image over the board region (convex hull of `pixels`) or the whole image.
+
+    sharpness: variance of the Laplacian (grey levels^2); contrast: (p95 - p5) / 255; blur_px: edge blur as
+    the Gaussian sigma (px) of a step edge with that contrast and the observed peak gradient; board_area:
+    fraction of the image covered by the corners' convex hull.
+    """
+    import cv2
+
+    h, w = gray.shape
+    mask = None
+    area = 0.0
+    if pixels is not None and len(pixels) >= 3:
+        hull = cv2.convexHull(pixels.astype(np.float32))
+        area = float(cv2.contourArea(hull)) / (w * h)
+        mask = np.zeros_like(gray)
+        cv2.fillConvexPoly(mask, np.round(hull).astype(np.int32), 255)
+        if mask.sum() == 0:
+            mask = None
+    g = gray.astype(np.float32)
+    lap = cv2.Laplacian(g, cv2.CV_32F)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    grad = np.hypot(gx, gy)
+    sel = (mask > 0) if mask is not None else np.ones_like(gray, bool)
+    vals = g[sel]
+    p5, p95 = np.percentile(vals, (5, 95))
+    contrast = float(p95 - p5)
+    peak = float(np.percentile(grad[sel], 99.5))
+    blur = contrast / (np.sqrt(2 * np.pi) * peak) if peak > 0 else float("inf")
+    return {"sharpness": float(lap[sel].var()), "contrast": contrast / 255.0, "blur_px": float(blur),
+            "board_area": area, "mean": float(vals.mean()) / 255.0}
+
+
+class _Detector:
+    """Per-process detector (built once per worker)."""
+
+    def __init__(self, board: Board, settings: DetectorSettings):
+        import cv2
+
+        self.board = board
+        self.settings = settings
+        if board.kind == "charuco":
+            cb = board.cv2_board()
+            cp = cv2.aruco.CharucoParameters()
+            cp.tryRefineMarkers = True
+            dp = cv2.aruco.DetectorParameters()
+            dp.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+            self.cv_board = cb
+            self.detector = cv2.aruco.CharucoDetector(cb, cp, dp)
+            self.marker_obj = {int(i): np.asarray(c, float).reshape(4, 3)
+                               for i, c in zip(np.asarray(cb.getIds()).reshape(-1), cb.getObjPoints())}
+
+    def detect(self, path: Path) -> dict:
+        import cv2
+
+        reason = _file_is_truncated(path)
+        if reason:
+            return {"status": "unreadable", "reason": reason}
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None or img.size == 0:
+            return {"status": "unreadable", "reason": "OpenCV cannot decode the image"}
+        gray = _to_gray8(img)
+        h, w = gray.shape
+        base = {"width": int(w), "height": int(h)}
+        if self.board.kind == "checkerboard":
+            ids, px, reason = self._checkerboard(gray)
+        else:
+            ids, px, reason = self._charuco(gray)
+        if px is None:
+            q = image_quality(gray)
+            hint = reason or "no board found"
+            if q["contrast"] < 0.1:
+                hint += f"; low contrast ({q['contrast']:.2f}): check exposure and lighting"
+            if q["blur_px"] > self.settings.max_blur_px:
+                hint += f"; image blurred (edge width {q['blur_px']:.1f} px): check focus and motion"
+            return base | {"status": "not_found", "reason": hint, "quality": q}
+        q = image_quality(gray, px)
+        out = base | {"ids": ids.tolist(), "pixels": px.tolist(), "quality": q}
+        s = self.settings
+        if reason:
+            return out | {"status": "rejected", "reason": reason}
+        if len(ids) < s.min_corners:
+            return out | {"status": "rejected", "reason": f"too few corners ({len(ids)} < {s.min_corners})"}
+        if _collinear(self.board, ids):
+            return out | {"status": "rejected", "reason": "corners on a single board row or column"}
+        if q["blur_px"] > s.max_blur_px:
+            return out | {"status": "rejected",
+                          "reason": f"blur: edge width {q['blur_px']:.1f} px > {s.max_blur_px:g} px"}
+        return out | {"status": "found"}
+
+    def _checkerboard(self, gray):
+        import cv2
+
+        b = self.board
+        flags = cv2.CALIB_CB_NORMALIZE_IMAGE  # CALIB_CB_ACCURACY is 4x slower; cornerSubPix below refines
+        ok, corners = cv2.findChessboardCornersSB(gray, (b.inner_x, b.inner_y), flags=flags)
+        if not ok:  # the exhaustive search is slow; only when the fast one fails
+            ok, corners = cv2.findChessboardCornersSB(gray, (b.inner_x, b.inner_y),
+                                                      flags=flags | cv2.CALIB_CB_EXHAUSTIVE)
+        if not ok or corners is None:
+            return None, None, f"no {b.inner_x} x {b.inner_y} checkerboard found"
+        px = corners.reshape(-1, 2).astype(np.float64)
+        px = _canonical_checkerboard_order(gray, b, px)
+        ids = np.arange(b.n_corners)
+        return ids, _refine(gray, b, ids, px, 0.35), None
+
+    def _charuco(self, gray):
+        import cv2
+
+        corners, ids, mcorners, mids = self.detector.detectBoard(gray)
+        nm = 0 if mids is None else len(mids)
+        if ids is None or len(ids) == 0:
+            if nm >= 4:
+                if self._markers_fit_layout(mcorners, mids):
+                    return None, None, (f"{nm} markers seen and they fit the board, but no ChArUco corner could "
+                                        "be interpolated: the view is too oblique or the squares too small")
+                return None, None, (f"{nm} markers seen but no ChArUco corners interpolated: the markers do not "
+                                    "fit the spec's layout (rows/columns swapped, wrong dictionary or "
+                                    "wrong marker size?)")
+            return None, None, "no ChArUco markers found" if nm == 0 else f"only {nm} markers found"
+        ids = np.asarray(ids).reshape(-1).astype(int)
+        px = np.asarray(corners, float).reshape(-1, 2)
+        order = np.argsort(ids)
+        ids, px = ids[order], px[order]
+        # window inside the white margin around the markers, so marker edges do not pull the corners
+        margin = (self.board.square_size - self.board.marker_size) / (2 * self.board.square_size)
+        px, local = _refine(gray, self.board, ids, px, 0.7 * margin, return_local=True)
+        # foreshortened corners whose white gap to the markers is under min_gap_px are biased by the marker
+        # edges (no detector separates them): drop them, and mis-detected corners
+        keep = (local * margin >= self.settings.min_gap_px) & _consistent_with_neighbours(self.board, ids, px)
+        ids, px = ids[keep], px[keep]
+        reason = self._check_layout(ids, px, mcorners, mids)
+        return ids, px, reason
+
+    def _markers_fit_layout(self, mcorners, mids) -> bool:
+        """True if one homography maps the spec's marker corners onto the detected ones (within 3 % of the
+        markers' extent in the image): the layout is right even though no corner was interpolated."""
+        import cv2
+
+        mids = np.asarray(mids).reshape(-1)
+        known = [(self.marker_obj[int(i)][:, :2], np.asarray(c, float).reshape(4, 2))
+                 for i, c in zip(mids, mcorners) if int(i) in self.marker_obj]
+        if len(known) < 4:
+            return False
+        obj = np.concatenate([k[0] for k in known])
+        img = np.concatenate([k[1] for k in known])
+        H, _ = cv2.findHomography(obj, img, 0)
+        if H is None:
+            return False
+        pred = cv2.perspectiveTransform(obj.reshape(-1, 1, 2), H).reshape(-1, 2)
+        extent = np.linalg.norm(img.max(axis=0) - img.min(axis=0))
+        return bool(np.median(np.linalg.norm(pred - img, axis=1)) < 0.03 * extent)
+
+    def _check_layout(self, ids, px, mcorners, mids) -> str | None:
+        """Predict each marker's corners from the nearest ChArUco corners (local homography, robust to lens
+        distortion) and compare with the detected marker corners: a wrong spec shows as a misfit."""
+        import cv2
+
+        if mids is None or len(ids) < 6:
+            return None
+        obj = self.board.corner_points()[ids, :2]
+        mids = np.asarray(mids).reshape(-1)
+        errs = []
+        unknown = 0
+        for i, c in zip(mids, mcorners):
+            om = self.marker_obj.get(int(i))
+            if om is None:
+                unknown += 1
+                continue
+            centre = om[:, :2].mean(axis=0)
+            near = np.argsort(np.linalg.norm(obj - centre, axis=1))[:8]
+            if np.linalg.norm(obj[near[3]] - centre) > 1.6 * self.board.square_size:
+                continue  # too few corners around this marker for a local fit
+            H, _ = cv2.findHomography(obj[near], px[near], 0)
+            if H is None:
+                continue
+            pred = cv2.perspectiveTransform(om[:, :2].reshape(-1, 1, 2), H).reshape(-1, 2)
+            step = cv2.perspectiveTransform((om[:, :2] + [self.board.square_size, 0]).reshape(-1, 1, 2),
+                                            H).reshape(-1, 2)
+            sq_px = np.linalg.norm(step - pred, axis=1)
+            errs.append(np.linalg.norm(pred - np.asarray(c, float).reshape(4, 2), axis=1) / sq_px)
+        if unknown and not errs:
+            return "markers seen whose ids are not on this board (wrong dictionary or board?)"
+        if not errs:
+            return None
+        err = float(np.median(np.concatenate(errs)))
+        if err > self.settings.max_marker_error:
+            return (f"marker corners are {err:.2f} squares off the spec's layout: wrong marker size "
+                    f"(spec {self.board.marker_size * 1000:g} mm on {self.board.square_size * 1000:g} mm "
+                    "squares), rows/columns swapped or a different board")
+        return None
+
+
+def _refine(gray, board: Board, ids, px, frac: float, return_local: bool = False):
+    """cornerSubPix with a per-corner half-window of `frac` of the local square size in pixels (shorter of
+    the two foreshortened square sides, from the board-to-image homography), 2..12 px. Corners whose
+    window would be under 2 px use 2 px."""
+    import cv2
+
+    if len(ids) < 4:
+        return (px, np.full(len(ids), np.inf)) if return_local else px
+    obj = board.corner_points()[ids, :2]
+    H, _ = cv2.findHomography(obj, px, 0)
+    if H is None:
+        return (px, np.full(len(ids), np.inf)) if return_local else px
+    s = board.square_size
+    sx = cv2.perspectiveTransform((obj + [s, 0]).reshape(-1, 1, 2), H).reshape(-1, 2)
+    sy = cv2.perspectiveTransform((obj + [0, s]).reshape(-1, 1, 2), H).reshape(-1, 2)
+    here = cv2.perspectiveTransform(obj.reshape(-1, 1, 2), H).reshape(-1, 2)
+    local = np.minimum(np.linalg.norm(sx - here, axis=1), np.linalg.norm(sy - here, axis=1))
+    win = np.clip(np.floor(frac * local), 2, 12).astype(int)
+    out = px.copy()
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
+    for w in np.unique(win[win >= 2]):  # a handful of distinct window sizes
+        sel = np.flatnonzero(win == w)
+        r = cv2.cornerSubPix(gray, px[sel].astype(np.float32).reshape(-1, 1, 2), (int(w), int(w)), (-1, -1), crit)
+        r = r.reshape(-1, 2).astype(np.float64)
+        ok = np.linalg.norm(r - px[sel], axis=1) < w  # a corner that ran out of its window keeps its first estimate
+        out[sel[ok]] = r[ok]
+    return (out, local) if return_local else out
+
+
+def _consistent_with_neighbours(board: Board, ids, px, tol_px: float = 0.5):
+    """Keep-mask: a corner is dropped when a robust (RANSAC) homography of its neighbours within 2.5 squares
+    (board frame) puts it more than max(tol_px, 5 % of a square) away. Lens distortion is smooth over such a
+    patch; a mis-interpolated or mis-refined corner is not. Corners with fewer than 5 neighbours are kept."""
+    import cv2
+
+    keep = np.ones(len(ids), bool)
+    if len(ids) < 6:
+        return keep
+    obj = board.corner_points()[ids, :2]
+    s = board.square_size
+    d2 = ((obj[:, None, :] - obj[None, :, :]) ** 2).sum(-1)
+    np.fill_diagonal(d2, np.inf)
+    for i in range(len(ids)):
+        nb = np.flatnonzero(d2[i] <= (2.5 * s) ** 2)
+        if nb.size < 5:
+            continue
+        # local pixels per metre from the neighbours, for the RANSAC threshold
+        ppm = np.median(np.linalg.norm(px[nb] - px[i], axis=1) / np.sqrt(d2[i, nb]))
+        tol = max(tol_px, 0.05 * s * ppm)
+        H, _ = cv2.findHomography(obj[nb], px[nb], cv2.RANSAC, tol)
+        if H is None:
+            continue
+        q = cv2.perspectiveTransform(obj[i].reshape(1, 1, 2), H).reshape(2)
+        if np.linalg.norm(q - px[i]) > tol:
+            keep[i] = False
+    return keep
+
+
+def _collinear(board: Board, ids: np.ndarray) -> bool:
+    r, c = np.divmod(np.asarray(ids), board.inner_x)
+    return len(np.unique(r)) < 2 or len(np.unique(c)) < 2
+
+
+def _canonical_checkerboard_order(gray, board: Board, px: np.ndarray) -> np.ndarray:
+    """Reverse the corner order if OpenCV started at the wrong end (square (0,0) must be black).
+
+    Boards with an odd number of squares both ways look the same after a half turn; their order is kept.
+    """
+    if board.squares_x % 2 == 1 and board.squares_y % 2 == 1:
+        return px
+    g = px.reshape(board.inner_y, board.inner_x, 2)
+    # outer square diagonal beyond corner 0: corner0 - half a step along both grid directions
+    p = g[0, 0] - 0.5 * (g[0, 1] - g[0, 0]) - 0.5 * (g[1, 0] - g[0, 0])
+    q = g[0, 0] + 0.5 * (g[0, 1] - g[0, 0]) + 0.5 * (g[1, 0] - g[0, 0])  # square (1,1): also black
+    h, w = gray.shape
+
+    def sample(pt):
+        x, y = int(round(pt[0])), int(round(pt[1]))
+        if 0 <= x < w and 0 <= y < h:
+            return float(gray[y, x])
+        return None
+
+    a, c = sample(p), sample(q)
+    ref = c if a is None else a
+    if ref is None:
+        return px
+    other = sample(g[0, 0] + 0.5 * (g[0, 1] - g[0, 0]) - 0.5 * (g[1, 0] - g[0, 0]))  # square (1,0): white
+    if other is None:
+        other = 255.0 - ref
+    if ref > other:  # corner 0's diagonal square is the white one: OpenCV started at the far end
+        return px[::-1].copy()
+    return px
+
+
+# ------------------------------------------------------------------------------------------- worker pool
+_WORKER: _Detector | None = None
+
+
+def _init_worker(board_dict: dict, settings: dict):
+    import cv2
+
+    global _WORKER
+    cv2.setNumThreads(1)
+    from bubblebox_cal.calibration.targets import board_from_dict
+
+    _WORKER = _Detector(board_from_dict(board_dict), DetectorSettings(**settings))
+
+
+def _work(task):
+    camera, frame, path = task
+    try:
+        res = _WORKER.detect(Path(path))
+    except Exception as e:  # noqa: BLE001 - one bad image must never stop a session
+        res = {"status": "unreadable", "reason": f"{type(e).__name__}: {e}"}
+    return camera, frame, res
+
+
+def _run_pool(tasks, n_workers, board, settings, record):
+    """Detect in worker processes (forkserver: safe with the threads of tqdm/pytest). If the workers cannot
+    start (e.g. the main script cannot be re-imported), the remaining images run in this process, said on
+    stderr."""
+    import multiprocessing as mp
+    import sys
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    done = set()
+    main_file = getattr(sys.modules.get("__main__"), "__file__", None)
+    # forkserver re-imports the main script in the workers; a script from stdin or `-c` has no file: fork
+    method = "forkserver" if main_file is None or os.path.exists(main_file) else "fork"
+    try:
+        with ProcessPoolExecutor(n_workers, mp_context=mp.get_context(method), initializer=_init_worker,
+                                 initargs=(board.to_dict(), settings.to_dict())) as ex:
+            futures = [ex.submit(_work_batch, tasks[i:i + 4]) for i in range(0, len(tasks), 4)]
+            for fut in as_completed(futures):
+                for c, f, res in fut.result():
+                    record(c, f, res)
+                    done.add((c, f))
+    except (BrokenProcessPool, OSError) as e:
+        print(f"detection: worker processes failed ({type(e).__name__}: {e}); continuing in this process",
+              file=sys.stderr)
+        _init_worker(board.to_dict(), settings.to_dict())
+        for t in tasks:
+            if (t[0], t[1]) not in done:
+                record(*_work(t))
+
+
+def _work_batch(batch):
+    return [_work(t) for t in batch]
+
+
+# ------------------------------------------------------------------------------------------- Detections
+class Detections:
+    """The detections of one board over one session: per camera, per frame, one result dict."""
+
+    def __init__(self, board: Board, session_root: str, cameras: dict, settings: DetectorSettings,
+                 path: Path | None = None, meta: dict | None = None):
+        self.board = board
+        self.session_root = session_root
+        self.cameras = cameras  # name -> {"width", "height", "images": {frame(int): result}}
+        self.settings = settings
+        self.path = path
+        self.meta = meta or {}
+
+    # -- access
+    @property
+    def camera_names(self) -> list[str]:
+        return list(self.cameras)
+
+    def image_size(self, camera: str) -> tuple[int, int]:
+        c = self._cam(camera)
+        return int(c["width"]), int(c["height"])
+
+    def results(self, camera: str) -> dict[int, dict]:
+        return dict(self._cam(camera)["images"])
+
+    def observations(self, camera: str) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """{frame: (corner ids (N,) int, pixels (N,2) float64)} for the images with status `found`."""
+        out = {}
+        for k, r in sorted(self._cam(camera)["images"].items()):
+            if r.get("status") == "found":
+                out[int(k)] = (np.asarray(r["ids"], int), np.asarray(r["pixels"], float).reshape(-1, 2))
+        return out
+
+    def counts(self, camera: str | None = None) -> dict:
+        cams = [camera] if camera else self.camera_names
+        out = {}
+        for c in cams:
+            n = {s: 0 for s in STATUSES}
+            for r in self._cam(c)["images"].values():
+                n[r.get("status", "unreadable")] += 1
+            out[c] = n
+        return out if camera is None else out[camera]
+
+    def problems(self, camera: str) -> list[tuple[int, str, str]]:
+        """(frame, status, reason) of every image that is not `found`."""
+        return [(k, r["status"], r.get("reason", "")) for k, r in sorted(self._cam(camera)["images"].items())
+                if r.get("status") != "found"]
+
+    def _cam(self, camera: str) -> dict:
+        if camera not in self.cameras:
+            raise DetectionError(f"{self.path or self.session_root}: no camera {camera!r}; "
+                                 f"cameras are {self.camera_names}")
+        return self.cameras[camera]
+
+    # -- files
+    def to_dict(self) -> dict:
+        cams = {}
+        for name, c in self.cameras.items():
+            cams[name] = {"width": c["width"], "height": c["height"],
+                          "images": {str(k): v for k, v in sorted(c["images"].items())}}
+        return {"format": FORMAT, "version": VERSION, "session": self.session_root, "target": self.board.spec,
+                "board": self.board.to_dict(), "settings": self.settings.to_dict(),
+                "updated_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "meta": self.meta,
+                "cameras": cams}
+
+    def save(self, path: str | os.PathLike | None = None) -> Path:
+        path = Path(path or self.path)
+        atomic_write_json(path, self.to_dict(), indent=1)
+        self.path = path
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "Detections":
+        from bubblebox_cal.calibration.targets import board_from_dict
+
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise DetectionError(f"{path}: detections file not found; run `bubblebox-cal detect` first") from None
+        except json.JSONDecodeError as e:
+            raise DetectionError(f"{path}: not valid JSON ({e})") from None
+        if d.get("format") != FORMAT:
+            raise DetectionError(f"{path}: field 'format' is {d.get('format')!r}, expected {FORMAT!r}")
+        if d.get("version") != VERSION:
+            raise DetectionError(f"{path}: field 'version' is {d.get('version')!r}; this bubblebox reads "
+                                 f"version {VERSION}")
+        try:
+            board = board_from_dict(d["board"], source=f"{path}: board")
+            cams = {name: {"width": int(c["width"]), "height": int(c["height"]),
+                           "images": {int(k): v for k, v in c["images"].items()}}
+                    for name, c in d["cameras"].items()}
+        except (KeyError, TypeError, ValueError) as e:
+            raise DetectionError(f"{path}: malformed detections file ({type(e).__name__}: {e})") from None
+        settings = DetectorSettings(**{k: v for k, v in d.get("settings", {}).items()
+                                       if k in DetectorSettings.__dataclass_fields__})
+        return cls(board, d.get("session", ""), cams, settings, path=path, meta=d.get("meta", {}))
+
+
+def _as_session(session) -> Session:
+    if isinstance(session, Session):
+        return session
+    try:
+        return open_session(session)
+    except SessionError as e:
+        raise DetectionError(str(e)) from None
+
+
+def default_detections_path(session: Session) -> Path:
+    return Path(session.root) / "detections.json"
+
+
+def detect_session(session, board, *, out: str | os.PathLike | None = None, workers: int | None = None,
+                   resume: bool = True, progress: bool = True, cameras: list[str] | None = None,
+                   settings: DetectorSettings | None = None, save_interval_s: float = 2.0) -> Detections:
+    """Detect `board` in every image of `session` (a Session, a session folder, one or two image folders).
+
+    Writes the detections file `out` (default SESSION/detections.json) atomically every `save_interval_s`
+    and at the end. With `resume`, images already finished in an existing file (same board, same settings)
+    are not redone; unreadable images are retried. `workers`: processes (default: the available cores).
+    """
+    board = load_target(board)
+    settings = settings or DetectorSettings()
+    sess = _as_session(session)
+    cams = list(cameras) if cameras else sess.cameras
+    for c in cams:
+        if c not in sess.cameras:
+            raise DetectionError(f"{sess.root}: no camera {c!r}; cameras are {sess.cameras}")
+    total = sum(len(sess.frames(c)) for c in cams)
+    if total == 0:
+        raise DetectionError(f"{sess.root}: the session has no frames (cameras {cams}); nothing to detect")
+    recorded = (sess.manifest.get("meta") or {}).get("target")
+    if isinstance(recorded, str):
+        try:
+            rec_board = load_target(recorded)
+        except Exception:  # noqa: BLE001 - a free-form meta string that is not a spec is not an error
+            rec_board = None
+        if rec_board is not None and rec_board != board:
+            raise DetectionError(f"{sess.root}/session.json: the session was recorded with target "
+                                 f"{rec_board.spec} but detection was asked for {board.spec}; "
+                                 f"use --target {rec_board.spec} (or fix the session's meta.target)")
+    out = Path(out) if out else default_detections_path(sess)
+    det = None
+    if resume and out.exists():
+        try:
+            det = Detections.load(out)
+        except DetectionError:
+            det = None
+        if det is not None and (det.board != board or det.settings != settings):
+            raise DetectionError(f"{out}: made with target {det.board.spec} and settings "
+                                 f"{det.settings.to_dict()}, not {board.spec} / {settings.to_dict()}; "
+                                 "give another --out, or --no-resume to start over")
+    if det is None:
+        det = Detections(board, str(sess.root), {}, settings, path=out)
+    tasks = []
+    for c in cams:
+        info = sess.camera_info(c)
+        cam = det.cameras.setdefault(c, {"width": info.width, "height": info.height, "images": {}})
+        for rec in sess.frames(c):
+            done = cam["images"].get(rec.frame)
+            if done is not None and done.get("status") in FINISHED and done.get("file") == rec.path.name:
+                continue
+            tasks.append((c, rec.frame, str(rec.path)))
+    n_workers = workers or len(os.sched_getaffinity(0))
+    n_workers = max(1, min(n_workers, len(tasks) or 1))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(tasks), desc=f"detect {board.spec}", unit="img", leave=False)
+    last = time.monotonic()
+    file_of = {(c, f): Path(p).name for c, f, p in tasks}
+
+    def record(c, f, res):
+        nonlocal last
+        res = {"file": file_of[(c, f)], **res}
+        det.cameras[c]["images"][int(f)] = res
+        if res.get("width"):
+            det.cameras[c]["width"], det.cameras[c]["height"] = res["width"], res["height"]
+        if bar is not None:
+            bar.update(1)
+        if time.monotonic() - last > save_interval_s:
+            det.save(out)
+            last = time.monotonic()
+
+    try:
+        if n_workers == 1 or len(tasks) < 4:
+            _init_worker(board.to_dict(), settings.to_dict())
+            for t in tasks:
+                record(*_work(t))
+        elif tasks:
+            _run_pool(tasks, n_workers, board, settings, record)
+    finally:
+        if bar is not None:
+            bar.close()
+        det.save(out)
+    return det

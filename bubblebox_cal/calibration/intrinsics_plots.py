@@ -1,0 +1,84 @@
+"""PNG plots of an intrinsic calibration: residual vectors, residual histogram, coverage, uncertainty."""
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+
+
+def _fig():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(plt, fig, path: Path) -> Path:
+    from bubblebox_core.atomic import atomic_write_bytes
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def write_plots(res, out_dir) -> list[Path]:
+    """Write residuals.png, residual-histogram.png, coverage.png and (if computed) uncertainty.png."""
+    plt = _fig()
+    out = Path(out_dir)
+    w, h = res.image_size
+    px = np.concatenate([res.pixels[f] for f in res.frames])
+    r = np.concatenate([res.residuals[f] for f in res.frames])
+    inl = np.concatenate([res.inlier[f] for f in res.frames])
+    paths = []
+    title = f"{res.backend} {res.model}: RMS {res.rms_px:.3f} px, {len(res.frames)} views"
+
+    fig, ax = plt.subplots(figsize=(8, 8 * h / w))
+    scale = 0.05 * w / max(np.percentile(np.linalg.norm(r[inl], axis=1), 95), 1e-6)
+    ax.quiver(px[inl, 0], px[inl, 1], r[inl, 0], r[inl, 1], angles="xy", scale_units="xy", scale=1 / scale,
+              width=0.002, color="tab:blue")
+    if (~inl).any():
+        ax.plot(px[~inl, 0], px[~inl, 1], "rx", ms=5, label="outliers")
+        ax.legend(loc="upper right")
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)
+    ax.set_aspect("equal")
+    ax.set_title(f"{title}\nresidual vectors (observed - projected) x{scale:.0f}")
+    ax.set_xlabel("u (px)")
+    ax.set_ylabel("v (px)")
+    paths.append(_save(plt, fig, out / "residuals.png"))
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    ax.hist(r[inl].reshape(-1), bins=60, color="tab:blue", alpha=0.8, density=True, label="x and y residuals")
+    s = res.rms_px
+    x = np.linspace(-4 * s, 4 * s, 200)
+    ax.plot(x, np.exp(-0.5 * (x / s) ** 2) / (s * np.sqrt(2 * np.pi)), "k-", lw=1, label=f"Gaussian, sigma {s:.3f}")
+    ax.set_xlabel("residual (px)")
+    ax.set_title(title)
+    ax.legend()
+    paths.append(_save(plt, fig, out / "residual-histogram.png"))
+
+    fig, ax = plt.subplots(figsize=(8, 8 * h / w))
+    cov = res.coverage
+    im = ax.imshow(np.asarray(cov["counts"]), extent=(-0.5, w - 0.5, h - 0.5, -0.5), cmap="viridis",
+                   interpolation="nearest")
+    ax.plot(px[:, 0], px[:, 1], ".", ms=1, color="white", alpha=0.5)
+    fig.colorbar(im, ax=ax, label="corners per cell")
+    ax.set_title(f"coverage: {100 * cov['fraction_cells_covered']:.0f} % of cells have corners")
+    paths.append(_save(plt, fig, out / "coverage.png"))
+
+    if res.uncertainty:
+        u = res.uncertainty
+        fig, ax = plt.subplots(figsize=(8, 8 * h / w))
+        im = ax.contourf(u["grid_u"], u["grid_v"], np.asarray(u["stdev_px"]), levels=20, cmap="magma")
+        ax.plot(px[:, 0], px[:, 1], ".", ms=1, color="cyan", alpha=0.3)
+        ax.set_xlim(-0.5, w - 0.5)
+        ax.set_ylim(h - 0.5, -0.5)
+        ax.set_aspect("equal")
+        fig.colorbar(im, ax=ax, label="worst-direction stdev (px)")
+        ax.set_title(f"mrcal projection uncertainty at {u['distance_m']:g} m (max {u['max_px']:.2f} px)")
+        paths.append(_save(plt, fig, out / "uncertainty.png"))
+    return paths

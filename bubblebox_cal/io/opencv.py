@@ -1,0 +1,238 @@
+"""OpenCV FileStorage files (YAML; XML/JSON by suffix) for single cameras and stereo pairs.
+
+Written and read through cv2.FileStorage, so OpenCV tools (and the calibration samples' readers) read them.
+
+Single camera (the keys OpenCV's calibration sample writes, plus our model name):
+    image_width, image_height, model (COLMAP name), fisheye_model (0/1),
+    camera_matrix (3x3), distortion_coefficients (Nx1: 4, 5 or 8 for OpenCV, 4 for fisheye)
+Stereo pair (the names of cv2.stereoCalibrate's outputs):
+    image_width, image_height, model1, model2, K1, D1, K2, D2, R, T, E, F
+    with x2 = R x1 + T, i.e. (R, T) is `camera2_from_camera1` (metres), E = [T]x R, F = K2^-T E K1^-1.
+Readers also accept the common aliases (K/cameraMatrix/M, D/dist_coeffs/distCoeffs, M1/M2, image_size).
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from bubblebox_cal.geometry.lenses.models import LensModel, LensModelError, PARAM_NAMES
+from bubblebox_core.errors import InputError
+
+
+class OpenCVIOError(InputError):
+    """An OpenCV FileStorage file that cannot be used; the message names the file, the field and the fix."""
+
+
+def _cv2():
+    import cv2
+
+    return cv2
+
+
+def _format_flag(path: Path):
+    cv2 = _cv2()
+    suffix = path.suffix.lower()
+    if suffix == ".xml":
+        return cv2.FILE_STORAGE_FORMAT_XML
+    if suffix == ".json":
+        return cv2.FILE_STORAGE_FORMAT_JSON
+    return cv2.FILE_STORAGE_FORMAT_YAML
+
+
+def _write(path, items: list[tuple[str, object]]) -> Path:
+    from bubblebox_core.atomic import atomic_write_text
+
+    cv2 = _cv2()
+    path = Path(path)
+    fs = cv2.FileStorage(path.name, cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_MEMORY | _format_flag(path))
+    for key, value in items:
+        if isinstance(value, np.ndarray):
+            fs.write(key, np.ascontiguousarray(value, dtype=np.float64))
+        else:
+            fs.write(key, value)
+    return atomic_write_text(path, fs.releaseAndGetString())
+
+
+class _Reader:
+    def __init__(self, path):
+        cv2 = _cv2()
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise OpenCVIOError(f"{self.path}: no such file")
+        try:
+            self.fs = cv2.FileStorage(os.fspath(self.path), cv2.FILE_STORAGE_READ)
+        except (cv2.error, SystemError) as e:  # a parse error surfaces as SystemError in some builds
+            cause = e.__cause__ or e
+            raise OpenCVIOError(f"{self.path}: not an OpenCV FileStorage file "
+                                f"({str(cause).strip().splitlines()[-1]})") from None
+        if not self.fs.isOpened():
+            raise OpenCVIOError(f"{self.path}: not an OpenCV FileStorage file")
+
+    def node(self, *names):
+        for n in names:
+            nd = self.fs.getNode(n)
+            if not nd.empty() and not nd.isNone():
+                return n, nd
+        return None, None
+
+    def mat(self, *names, shape=None, required=True):
+        key, nd = self.node(*names)
+        if nd is None:
+            if not required:
+                return None
+            raise OpenCVIOError(f"{self.path}: missing field {names[0]!r} (also accepted: "
+                                f"{', '.join(names[1:]) or 'none'})")
+        m = nd.mat()
+        if m is None:
+            if nd.isSeq():
+                m = np.array([nd.at(i).real() for i in range(nd.size())], float)
+            else:
+                raise OpenCVIOError(f"{self.path}: field {key!r} must be an opencv-matrix")
+        m = np.asarray(m, float)
+        if shape is not None and m.size != int(np.prod(shape)):
+            raise OpenCVIOError(f"{self.path}: field {key!r} must be {shape[0]}x{shape[1]}, got shape {m.shape}")
+        if not np.all(np.isfinite(m)):
+            raise OpenCVIOError(f"{self.path}: field {key!r} must be finite")
+        return m.reshape(shape) if shape is not None else m
+
+    def string(self, *names):
+        _, nd = self.node(*names)
+        if nd is None:
+            return None
+        if not nd.isString():
+            raise OpenCVIOError(f"{self.path}: field {names[0]!r} must be a string")
+        return nd.string()
+
+    def number(self, *names):
+        key, nd = self.node(*names)
+        if nd is None:
+            return None
+        if not (nd.isInt() or nd.isReal()):
+            raise OpenCVIOError(f"{self.path}: field {key!r} must be a number")
+        return nd.real()
+
+    def image_size(self, suffix=""):
+        w = self.number(f"image_width{suffix}", f"imageWidth{suffix}")
+        h = self.number(f"image_height{suffix}", f"imageHeight{suffix}")
+        if w is None or h is None:
+            size = self.mat(f"image_size{suffix}", f"imageSize{suffix}", required=False)
+            if size is None or size.size != 2:
+                if suffix:
+                    return None
+                raise OpenCVIOError(f"{self.path}: missing image_width/image_height (or image_size [w, h])")
+            w, h = size.reshape(-1)
+        return w, h
+
+
+# ------------------------------------------------------------------------------------------ single camera
+def _lens_items(lens: LensModel, suffix: str = "") -> list:
+    if not isinstance(lens, LensModel):
+        raise OpenCVIOError(f"OpenCV files hold OpenCV lens models; {type(lens).__name__} "
+                            f"{getattr(lens, 'name', '')} cannot be written (use mrcal_io)")
+    return [(f"model{suffix}", lens.name), (f"fisheye_model{suffix}", int(lens.is_fisheye))]
+
+
+def write_opencv_camera(path, lens: LensModel) -> Path:
+    """Write one camera as OpenCV FileStorage (YAML unless the suffix is .xml/.json), atomically."""
+    items = [("image_width", lens.width), ("image_height", lens.height)] + _lens_items(lens)
+    items += [("camera_matrix", lens.camera_matrix()),
+              ("distortion_coefficients", lens.opencv_distortion().reshape(-1, 1))]
+    return _write(path, items)
+
+
+def _lens_from(r: _Reader, K, D, size, model, fisheye_flag, field: str) -> LensModel:
+    w, h = size
+    fisheye = model == "OPENCV_FISHEYE" or bool(fisheye_flag)
+    try:
+        generic = LensModel.from_opencv(K, D, w, h, fisheye=fisheye)
+    except LensModelError as e:
+        raise OpenCVIOError(f"{r.path}: {field}: {e}") from None
+    if model is None:
+        return generic
+    if model not in PARAM_NAMES:
+        raise OpenCVIOError(f"{r.path}: field {field!r} = {model!r} is not a lens model name; use one of "
+                            f"{', '.join(PARAM_NAMES)}")
+    # rebuild the named model and check that it holds K and D exactly
+    fx, fy, cx, cy = generic.intrinsics()
+    d = generic.distortion()
+    candidates = {
+        "SIMPLE_PINHOLE": [fx, cx, cy], "PINHOLE": [fx, fy, cx, cy], "SIMPLE_RADIAL": [fx, cx, cy, d[0]],
+        "RADIAL": [fx, cx, cy, d[0], d[1]], "OPENCV": [fx, fy, cx, cy, *d[:4]],
+        "FULL_OPENCV": [fx, fy, cx, cy, *d], "OPENCV_FISHEYE": [fx, fy, cx, cy, *d[:4]],
+    }
+    try:
+        lens = LensModel(model, candidates[model], w, h)
+    except LensModelError as e:
+        raise OpenCVIOError(f"{r.path}: {e}") from None
+    if lens.is_fisheye != generic.is_fisheye or not (
+            np.array_equal(lens.intrinsics(), generic.intrinsics())
+            and np.array_equal(lens.distortion(), generic.distortion())):
+        raise OpenCVIOError(f"{r.path}: field {field!r} says {model} but the camera matrix / distortion "
+                            f"coefficients do not fit it (e.g. fx != fy or extra coefficients); fix the "
+                            "model name or remove it")
+    return lens
+
+
+def read_opencv_camera(path) -> LensModel:
+    """Read one camera from an OpenCV FileStorage file -> LensModel (the named model if `model` is set)."""
+    r = _Reader(path)
+    K = r.mat("camera_matrix", "K", "cameraMatrix", "M", shape=(3, 3))
+    D = r.mat("distortion_coefficients", "D", "dist_coeffs", "distCoeffs", "distortion")
+    model = r.string("model")
+    flag = r.number("fisheye_model")
+    dm = r.string("distortion_model")
+    if dm in ("equidistant", "fisheye"):
+        flag = 1
+    return _lens_from(r, K, D, r.image_size(), model, flag, "model")
+
+
+# ------------------------------------------------------------------------------------------ stereo
+def _skew(t):
+    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+
+
+def essential_fundamental(lens1: LensModel, lens2: LensModel, camera2_from_camera1) -> tuple:
+    """(E, F) of the pair as cv2.stereoCalibrate defines them: E = [T]x R, F = K2^-T E K1^-1."""
+    T = np.asarray(camera2_from_camera1, float)
+    E = _skew(T[:3, 3]) @ T[:3, :3]
+    F = np.linalg.inv(lens2.camera_matrix()).T @ E @ np.linalg.inv(lens1.camera_matrix())
+    return E, F
+
+
+def write_opencv_stereo(path, lens1: LensModel, lens2: LensModel, camera2_from_camera1) -> Path:
+    """Write a stereo pair (K1, D1, K2, D2, R, T, E, F as cv2.stereoCalibrate returns them), atomically."""
+    T = np.asarray(camera2_from_camera1, float)
+    if T.shape != (4, 4):
+        raise OpenCVIOError(f"camera2_from_camera1 must be a 4x4 matrix, got shape {T.shape}")
+    E, F = essential_fundamental(lens1, lens2, T)
+    items = [("image_width", lens1.width), ("image_height", lens1.height)]
+    if (lens2.width, lens2.height) != (lens1.width, lens1.height):
+        items += [("image_width2", lens2.width), ("image_height2", lens2.height)]
+    items += _lens_items(lens1, "1") + _lens_items(lens2, "2")
+    items += [("K1", lens1.camera_matrix()), ("D1", lens1.opencv_distortion().reshape(-1, 1)),
+              ("K2", lens2.camera_matrix()), ("D2", lens2.opencv_distortion().reshape(-1, 1)),
+              ("R", T[:3, :3]), ("T", T[:3, 3].reshape(3, 1)), ("E", E), ("F", F)]
+    return _write(path, items)
+
+
+def read_opencv_stereo(path) -> tuple[LensModel, LensModel, np.ndarray]:
+    """Read a stereo pair -> (lens1, lens2, camera2_from_camera1 4x4, metres)."""
+    r = _Reader(path)
+    K1 = r.mat("K1", "M1", "cameraMatrix1", shape=(3, 3))
+    D1 = r.mat("D1", "dist_coeffs1", "distCoeffs1")
+    K2 = r.mat("K2", "M2", "cameraMatrix2", shape=(3, 3))
+    D2 = r.mat("D2", "dist_coeffs2", "distCoeffs2")
+    R = r.mat("R", shape=(3, 3))
+    t = r.mat("T", shape=(3, 1)).reshape(3)
+    if abs(np.linalg.det(R) - 1) > 1e-6 or np.abs(R.T @ R - np.eye(3)).max() > 1e-6:
+        raise OpenCVIOError(f"{r.path}: field 'R' is not a rotation matrix (R^T R != I or det != 1)")
+    size1 = r.image_size()
+    size2 = r.image_size("2") or size1
+    lens1 = _lens_from(r, K1, D1, size1, r.string("model1"), r.number("fisheye_model1"), "model1")
+    lens2 = _lens_from(r, K2, D2, size2, r.string("model2"), r.number("fisheye_model2"), "model2")
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return lens1, lens2, T

@@ -1,0 +1,132 @@
+"""The protocol spec, its generated C/Python outputs and the real firmware (in simavr) agree."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from bubblebox_ctrl.trigger import protocol as P
+from firmware_sim import FIRMWARE_DIR, bbsim  # noqa: F401  (fixture)
+
+pytestmark = pytest.mark.firmware
+
+
+def test_generated_outputs_are_up_to_date():
+    r = subprocess.run([sys.executable, str(FIRMWARE_DIR / "gen_protocol.py"), "--check"], capture_output=True,
+                       text=True)
+    assert r.returncode == 0, r.stderr
+
+
+def test_identity_and_spec_hash(bbsim):
+    sim = bbsim()
+    assert sim.banner.startswith(f"!BOOT {P.IDN_MANUFACTURER},{P.IDN_MODEL},")
+    assert "cfg=DEFAULT" in sim.banner          # fresh (erased) EEPROM
+    idn = sim.query("*IDN?").split(",")
+    assert idn[0] == P.IDN_MANUFACTURER and idn[1] == P.IDN_MODEL and idn[3] == P.FIRMWARE_VERSION
+    assert sim.query("SYST:PROT?") == f"{P.PROTOCOL_VERSION},{P.SPEC_HASH}"
+    assert sim.query("SYST:VERS?") == "1999.0"
+    assert sim.query("SYST:ERR?") == '0,"No error"'
+
+
+def test_every_command_known_and_defaults_match_spec(bbsim):
+    sim = bbsim()
+    for short, c in P.COMMANDS.items():
+        long_form = c.header.upper()
+        if c.kind in ("query", "both"):
+            for form in (short, long_form, short.lower()):
+                r = sim.cmd(form + "?")
+                assert not r.startswith("ERR -113"), f"{form}? -> {r}"
+        if c.kind == "both" and c.default is not None:
+            r = sim.query(short + "?")
+            if c.type == "bits":
+                assert r == c.default
+            else:
+                assert float(r) == pytest.approx(float(c.default), abs=1e-9), short
+
+
+def test_limits_from_the_spec_are_enforced(bbsim):
+    """Just beyond each spec limit is -222 (out of range, never clamped); the value is left unchanged."""
+    sim = bbsim()
+    for short, c in P.COMMANDS.items():
+        if c.kind != "both" or c.minimum is None or c.type in ("bits", "bool"):
+            continue
+        before = sim.query(short + "?")
+        step = c.resolution or 1
+        for bad in (c.maximum + step, c.minimum - step):
+            if c.type == "count" and bad < 0:
+                bad = -1
+            r = sim.cmd(f"{short} {bad!r}")
+            assert r.startswith("ERR -222,"), f"{short} {bad} -> {r}"
+        assert sim.query(short + "?") == before
+        assert sim.query("SYST:ERR?").startswith("-222,")
+    sim.ok("*CLS")
+    # the 5 ms hard LED limit, whatever LED:DUTY allows
+    sim.ok("TRIG:FREQ 10")
+    sim.ok("LED:DUTY 0.5")
+    sim.ok("LED:WIDT 5ms")
+    assert sim.cmd("LED:WIDT 5.0005ms").startswith("ERR -222,")
+    assert sim.query("LED:WIDT?") == "0.005"
+
+
+def test_inconsistent_combinations_are_rejected_not_clamped(bbsim):
+    sim = bbsim()
+    sim.ok("LED:WIDT 2ms")                                # 24 % of 8.33 ms, LED:DUTY 0.25
+    r = sim.cmd("TRIG:FREQ 150")                          # would be 30 %
+    assert r.startswith("ERR -221,") and "LED:DUTY" in r
+    assert sim.query("TRIG:FREQ?") == "120" and sim.query("LED:WIDT?") == "0.002"
+    r = sim.cmd("TRIG:WIDT 8.3ms")                        # leaves less than the minimum gap before the next frame
+    assert r.startswith("ERR -221,")
+    r = sim.cmd("LED:DEL 8.3ms")
+    assert r.startswith("ERR -221,")
+    sim.ok("LED:DUTY 0.31")
+    sim.ok("TRIG:FREQ 150")
+    assert sim.query("TRIG:FREQ?") == "150"
+
+
+@pytest.mark.parametrize("text,want", [("100e-6", "0.0001"), ("100us", "0.0001"), ("0.1ms", "0.0001"),
+                                       ("100 US", "0.0001"), ("1.5e-4 s", "0.00015"), ("100.3us", "0.0001005")])
+def test_numbers_with_scpi_suffixes(bbsim, text, want):
+    sim = bbsim()
+    sim.ok(f"TRIG:WIDT {text}")
+    assert sim.query("TRIG:WIDT?") == want            # the applied value (0.5 us ticks)
+
+
+def test_frequency_suffixes_and_keywords(bbsim):
+    sim = bbsim()
+    sim.ok("TRIG:FREQ 0.1kHz")
+    assert sim.query("TRIG:FREQ?") == "100"
+    sim.ok("TRIG:FREQ 29.97Hz")
+    assert sim.query("TRIG:FREQ?") == "29.97"
+    sim.ok("TRIG:FREQ MIN")
+    assert sim.query("TRIG:FREQ?") == "1"
+    sim.ok("TRIG:FREQ DEF")
+    assert sim.query("TRIG:FREQ?") == "120"
+    assert sim.cmd("TRIG:FREQ 10s").startswith("ERR -131,")
+    assert sim.cmd("TRIG:FREQ ten").startswith("ERR -104,")
+    assert sim.cmd("TRIG:BURS 2.5").startswith("ERR -224,")
+    assert sim.cmd("TRIG:FREQ").startswith("ERR -109,")
+    assert sim.cmd("*IDN? now").startswith("ERR -108,")
+    assert sim.cmd("TRIG:STAR?").startswith("ERR -113,")
+
+
+def test_exactly_one_reply_per_command(bbsim):
+    sim = bbsim()
+    cmds = ["*IDN?", "TRIG:FREQ 100", "BOGUS", "TRIG:FREQ?", "", "LED:WIDT 9", "*OPC?", "SYST:ERR?", "\r",
+            "TRIG:FREQ?"] * 3
+    sim.ser.write("".join(c + "\n" for c in cmds).encode())
+    replies = [sim.read_line() for c in cmds if c.strip()]
+    sim.ser.timeout = 0.3
+    assert sim.ser.readline() == b""                  # nothing more
+    want_prefix = ["BUBBLEBOX", "OK", "ERR -113", "100", "ERR -222", "1", "", "100"] * 3
+    for r, w in zip(replies, want_prefix):
+        assert r.startswith(w), (r, w)
+
+
+def test_protocol_doc_lists_every_command():
+    doc = (FIRMWARE_DIR / "PROTOCOL.md").read_text()
+    for short, c in P.COMMANDS.items():
+        name = short + ("?" if c.kind == "query" else "")
+        assert f"`{name}`" in doc, f"firmware/PROTOCOL.md does not document {name}"
+    for code in P.ERRORS:
+        assert code == 0 or f"`{code}`" in doc, code
