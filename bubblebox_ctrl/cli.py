@@ -1,8 +1,8 @@
 """`bubblebox-ctrl`: the instrument side (trigger box, cameras, capture, video sync)."""
 from __future__ import annotations
 
-from . import __version__
-from .cli_common import run_cli
+from bubblebox_ctrl import __version__
+from bubblebox_core.cli import run_cli
 
 # (subcommand, module). Each module: HELP, add_arguments(parser), run(args) -> exit code.
 COMMANDS: list[tuple[str, str]] = [
@@ -21,28 +21,8 @@ COMMANDS: list[tuple[str, str]] = [
 
 
 def main(argv=None) -> int:
-    return quiet_on_closed_pipe(lambda: run_cli(
-        "bubblebox-ctrl", "Bubble Box instrument control: trigger/LED box, GigE cameras, capture.",
-        COMMANDS, __version__, argv))
-
-
-def quiet_on_closed_pipe(fn) -> int:
-    """Run fn(); if the reader of stdout went away (`| head -1`), stop quietly with 141 (128 + SIGPIPE) as
-    Unix tools do, instead of a BrokenPipeError traceback."""
-    import os
-    import sys
-
-    try:
-        rc = fn()
-        sys.stdout.flush()
-        return rc
-    except BrokenPipeError:
-        # stdout is gone: point it at /dev/null so the interpreter's final flush does not complain again
-        try:
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        except (OSError, ValueError):
-            pass
-        return 141
+    return run_cli("bubblebox-ctrl", "Bubble Box instrument control: trigger/LED box, GigE cameras, capture.",
+                   COMMANDS, __version__, argv)
 
 
 if __name__ == "__main__":

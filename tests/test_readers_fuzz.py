@@ -193,16 +193,16 @@ def work():
 
 
 def _flat_camera():
-    from bubblebox_cal.camera import Camera
-    from bubblebox_cal.flat_port import FlatPort
+    from bubblebox_cal.geometry.camera import Camera
+    from bubblebox_cal.geometry.housings.flat import FlatPort
     lens = stereo_rig("OPENCV").cameras["cam0"].lens
     n = np.array([0.01, -0.005, 1.0])
     return Camera(lens, FlatPort(n / np.linalg.norm(n), 0.012, [(0.01, 1.49)], 1.334))
 
 
 def _dome_camera():
-    from bubblebox_cal.camera import Camera
-    from bubblebox_cal.dome_port import DomePort
+    from bubblebox_cal.geometry.camera import Camera
+    from bubblebox_cal.geometry.housings.dome import DomePort
     lens = stereo_rig("OPENCV").cameras["cam0"].lens
     return Camera(lens, DomePort([0.0, 0.0, 0.001], 0.05, 0.01, 1.49, 1.334))
 
@@ -219,8 +219,8 @@ def _use_camera(cam):
 @SLOW
 @given(data=st.data())
 def test_calibmar_yaml(work, data):
-    from bubblebox_cal.calibmar_io import CameraFileError, calibmar_text, read_calibmar_with_pose
-    from bubblebox_cal.camera import load_camera
+    from bubblebox_cal.io.calibmar import CameraFileError, calibmar_text, read_calibmar_with_pose
+    from bubblebox_cal.io.camera_files import load_camera
     T = stereo_rig().rig_from_camera["cam1"]
     seed = yaml.safe_load(calibmar_text(_flat_camera(), camera1_from_camera=T))
     f = write(work / "calibration.yaml", fuzz_text(data, seed, render_yaml, SLOW_DEPTH))
@@ -231,8 +231,8 @@ def test_calibmar_yaml(work, data):
 @FUZZ
 @given(data=st.data())
 def test_camera_json(work, data):
-    from bubblebox_cal.calibmar_io import CameraFileError
-    from bubblebox_cal.camera import camera_file_dict, load_camera
+    from bubblebox_cal.io.calibmar import CameraFileError
+    from bubblebox_cal.io.camera_files import camera_file_dict, load_camera
     cam = _flat_camera() if data.draw(st.booleans(), label="flat") else _dome_camera()
     f = write(work / "c.camera.json", fuzz_text(data, camera_file_dict(cam), render_json))
     check("camera .camera.json", f, lambda: load_camera(f), CameraFileError, _use_camera)
@@ -241,9 +241,9 @@ def test_camera_json(work, data):
 @SLOW
 @given(data=st.data())
 def test_mrcal_cameramodel(work, data):
-    from bubblebox_cal.calibmar_io import CameraFileError
-    from bubblebox_cal.camera import load_camera
-    from bubblebox_cal.mrcal_io import format_cameramodel
+    from bubblebox_cal.io.calibmar import CameraFileError
+    from bubblebox_cal.io.camera_files import load_camera
+    from bubblebox_cal.io.mrcal import format_cameramodel
     text = format_cameramodel(stereo_rig("OPENCV").cameras["cam0"].lens)
     f = write(work / "c.cameramodel", mutate_text(data, text, SLOW_DEPTH))
     check("mrcal .cameramodel", f, lambda: load_camera(f), CameraFileError, _use_camera)
@@ -252,7 +252,7 @@ def test_mrcal_cameramodel(work, data):
 @FUZZ
 @given(data=st.data())
 def test_opencv_yaml(work, data):
-    from bubblebox_cal.opencv_io import (OpenCVIOError, read_opencv_camera, read_opencv_stereo,
+    from bubblebox_cal.io.opencv import (OpenCVIOError, read_opencv_camera, read_opencv_stereo,
                                          write_opencv_camera, write_opencv_stereo)
     rig = stereo_rig("OPENCV")
     lens = rig.cameras["cam0"].lens
@@ -318,7 +318,7 @@ def test_bundle(work, data):
 @FUZZ
 @given(data=st.data())
 def test_rig_toml(work, data):
-    from bubblebox_cal.virtual_tank.rig_file import RigFileError, load_rig, parse_rig, preset_path
+    from bubblebox_cal.simulation.rig_file import RigFileError, load_rig, parse_rig, preset_path
     import tomllib
     text = preset_path("bubblebox-flatport").read_text()
     if data.draw(st.booleans(), label="structural"):
@@ -351,9 +351,9 @@ def test_correspondences(work, data):
 @FUZZ
 @given(data=st.data())
 def test_observations(work, data):
-    from bubblebox_ctrl.cli_common import InputError
+    from bubblebox_core.errors import InputError
     from bubblebox_cal.cli.validate import _check_ids, _observations_file
-    from bubblebox_cal.targets import parse_target
+    from bubblebox_cal.calibration.targets import parse_target
     board = parse_target("checkerboard:9x6:0.02")
     seed = {"target": board.spec, "observations": {
         c: {"0": {"ids": [0, 1, 2], "pixels": [[10.0, 20.0], [30.0, 20.0], [10.0, 40.0]]},
@@ -375,8 +375,8 @@ def test_observations(work, data):
 @FUZZ
 @given(data=st.data())
 def test_detections(work, data):
-    from bubblebox_cal.detection import DetectionError, Detections, DetectorSettings
-    from bubblebox_cal.targets import parse_target
+    from bubblebox_cal.calibration.board_detection import DetectionError, Detections, DetectorSettings
+    from bubblebox_cal.calibration.targets import parse_target
     board = parse_target("checkerboard:9x6:0.02")
     found = {"file": "000000.png", "status": "found", "width": 64, "height": 48, "ids": [0, 1, 2],
              "pixels": [[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]], "quality": {"sharpness": 1.0}}
@@ -402,7 +402,7 @@ def test_detections(work, data):
 @FUZZ
 @given(data=st.data())
 def test_session_manifest_and_frames(work, data):
-    from bubblebox_ctrl.session import SessionError, open_session
+    from bubblebox_core.session import SessionError, open_session
     root = work / "session"
     shutil.rmtree(root, ignore_errors=True)
     manifest = {"format": "bubblebox-session", "version": 1, "source": "test", "medium": "water",
@@ -449,7 +449,7 @@ def test_validation_profile(work, data):
 @FUZZ
 @given(data=st.data())
 def test_board_file(work, data):
-    from bubblebox_cal.targets import TargetSpecError, load_target, parse_target
+    from bubblebox_cal.calibration.targets import TargetSpecError, load_target, parse_target
     board = parse_target("charuco:10x7:0.03:0.022:DICT_5X5_100")
     if data.draw(st.booleans(), label="yaml"):
         f = write(work / "board.yaml", fuzz_text(data, board.to_dict(), render_yaml, SLOW_DEPTH))

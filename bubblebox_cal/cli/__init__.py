@@ -1,9 +1,9 @@
 """`bubblebox-cal`: calibration, validation, deployment and reconstruction."""
 from __future__ import annotations
 
-from bubblebox_ctrl.cli_common import run_cli
+from bubblebox_core.cli import run_cli
 
-from .. import __version__
+from bubblebox_cal import __version__
 
 # (subcommand, module). Each module: HELP, add_arguments(parser), run(args) -> exit code.
 COMMANDS: list[tuple[str, str]] = [
@@ -28,7 +28,4 @@ COMMANDS: list[tuple[str, str]] = [
 
 
 def main(argv=None) -> int:
-    from bubblebox_ctrl.cli import quiet_on_closed_pipe
-
-    return quiet_on_closed_pipe(
-        lambda: run_cli("bubblebox-cal", "Bubble Box calibration workbench.", COMMANDS, __version__, argv))
+    return run_cli("bubblebox-cal", "Bubble Box calibration workbench.", COMMANDS, __version__, argv)
