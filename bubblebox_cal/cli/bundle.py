@@ -1,6 +1,8 @@
 """`bubblebox-cal bundle import|export|show`: build a bundle from camera files, export it, show it."""
 from __future__ import annotations
 
+from bubblebox_core.arg_types import number_in
+
 HELP = "calibration bundles: import from calibmar/bubblebox camera files, export to mrcal/OpenCV/calibmar, show"
 DESCRIPTION = """\
   bubblebox-cal bundle import --camera cam0.yaml --camera cam1.yaml --rig RIG.json --out BUNDLE
@@ -19,7 +21,7 @@ def add_arguments(p):
                    help="calibmar calibration.yaml or *.camera.json, in rig order (repeat)")
     i.add_argument("--rig", help="RIG.json with rig_from_camera (default: calibmar stereo poses)")
     i.add_argument("--out", required=True, help="bundle to write (.json file, or a directory)")
-    i.add_argument("--water-index", type=float, help="refractive index of the calibration water "
+    i.add_argument("--water-index", type=number_in(float, 1, 2), help="refractive index of the calibration water "
                    "(default: the housings' outer index)")
     i.add_argument("--operator", help="who made it (default: the login name)")
     i.add_argument("--notes", help="free text kept in the provenance")

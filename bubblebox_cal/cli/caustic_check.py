@@ -1,6 +1,8 @@
 """`bubblebox-cal caustic-check CAMERA --range NEAR:FAR`: perspective or refractive? (docs/caustic-check.md)"""
 from __future__ import annotations
 
+from bubblebox_core.arg_types import number_in, positive_float
+
 import math
 
 from bubblebox_core.errors import InputError
@@ -28,14 +30,14 @@ def add_arguments(p):
     p.add_argument("camera", metavar="CAMERA", help="camera file, calibmar calibration.yaml, or default:NAME")
     p.add_argument("--range", dest="range", required=True, metavar="NEAR:FAR",
                    help="working range: camera-frame depths in metres, e.g. 0.05:0.30")
-    p.add_argument("--threshold-px", type=float, default=None,
+    p.add_argument("--threshold-px", type=positive_float, default=None,
                    help="verdict threshold on the worst reprojection error, px (default 0.2)")
     p.add_argument("--model", default="OPENCV", choices=["PINHOLE", "RADIAL", "OPENCV", "FULL_OPENCV"],
                    help="perspective lens model fitted (default OPENCV)")
-    p.add_argument("--grid", type=int, default=31, help="pixel grid points along the longer image side (31)")
-    p.add_argument("--depths", type=int, default=7, help="depths sampled over the range (7)")
-    p.add_argument("--bubble-diameter", type=float, default=0.005, help="bubble diameter, m (0.005)")
-    p.add_argument("--bubble-depth", type=float, default=None,
+    p.add_argument("--grid", type=number_in(int, 5, 1000), default=31, help="pixel grid points along the longer image side (31)")
+    p.add_argument("--depths", type=number_in(int, 2, 1000), default=7, help="depths sampled over the range (7)")
+    p.add_argument("--bubble-diameter", type=positive_float, default=0.005, help="bubble diameter, m (0.005)")
+    p.add_argument("--bubble-depth", type=positive_float, default=None,
                    help="bubble depth z, m (default: the middle of the range, i.e. of the corridor)")
     p.add_argument("--deploy-water", default="3:35:1500", metavar="T:S:DEPTH",
                    help="deployment water: °C:PSU:metres (default 3:35:1500); 'none' to skip. The calibration "

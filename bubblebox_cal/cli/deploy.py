@@ -1,6 +1,8 @@
 """`bubblebox-cal deploy BUNDLE --to TARGET` (and `--rollback`): put a validated bundle on the box."""
 from __future__ import annotations
 
+from bubblebox_core.arg_types import number_in
+
 HELP = "deploy a validated bundle to the box (ssh user@host:/path or a mounted directory), or roll back"
 DESCRIPTION = """\
 Deploy a calibration bundle atomically: upload to a temporary name, verify its SHA-256 on the box, then
@@ -43,7 +45,7 @@ def add_arguments(p):
     p.add_argument("--to", required=True, metavar="TARGET",
                    help="user@host:/path, ssh://user@host:port/path, or a local/mounted directory")
     p.add_argument("--force", action="store_true", help="deploy a WARN bundle (never FAIL or NOT_VALIDATED)")
-    p.add_argument("--keep", type=int, default=5, help="bundles kept on the box (default 5)")
+    p.add_argument("--keep", type=number_in(int, 1, 10000), default=5, help="bundles kept on the box (default 5)")
     p.add_argument("--rollback", action="store_true", help="re-activate the bundle active before the current one")
     p.add_argument("--init", action="store_true",
                    help="create the store at TARGET if it does not exist yet (first deploy to a new box); "

@@ -1,6 +1,8 @@
 """`bubblebox-cal detect`: find the board in every image of a session (parallel, resumable)."""
 from __future__ import annotations
 
+from bubblebox_core.arg_types import number_in, positive_float, positive_int
+
 HELP = "detect a checkerboard/ChArUco board in every image of a session, one folder or two folders"
 DESCRIPTION = """Detect the board in every image and write a detections file (docs/detections-format.md).
 
@@ -16,10 +18,10 @@ def add_arguments(p):
     p.add_argument("--target", required=True, help="board spec string or board file (.json/.yaml)")
     p.add_argument("--out", help="detections file (default: SESSION/detections.json)")
     p.add_argument("--camera", action="append", help="only this camera (repeatable)")
-    p.add_argument("--workers", type=int, help="processes (default: all available cores)")
+    p.add_argument("--workers", type=number_in(int, 1, 512), help="processes (default: all available cores)")
     p.add_argument("--no-resume", action="store_true", help="redo every image")
-    p.add_argument("--min-corners", type=int, default=8, help="fewest corners for a usable view (default 8)")
-    p.add_argument("--max-blur", type=float, default=3.0, help="largest edge blur, px sigma (default 3)")
+    p.add_argument("--min-corners", type=positive_int, default=8, help="fewest corners for a usable view (default 8)")
+    p.add_argument("--max-blur", type=positive_float, default=3.0, help="largest edge blur, px sigma (default 3)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

@@ -1,6 +1,8 @@
 """`bubblebox-cal housing SESSION --target SPEC --intrinsics CAM --port flat|dome --out DIR`."""
 from __future__ import annotations
 
+from bubblebox_core.arg_types import nonneg_float, number_in, positive_float
+
 from bubblebox_core.errors import InputError
 from bubblebox_core.cli import emit
 
@@ -18,11 +20,11 @@ def add_arguments(p):
     p.add_argument("--intrinsics", required=True, help="camera file with the in-air lens (and nominal housing)")
     p.add_argument("--port", choices=("flat", "dome"), required=True)
     p.add_argument("--camera", default=None, help="session camera to use (default: the first)")
-    p.add_argument("--distance", type=float, default=0.02, help="flat: nominal port distance, m (0.02)")
-    p.add_argument("--glass-thickness", type=float, default=0.01, help="glass thickness, m (0.01)")
-    p.add_argument("--glass-index", type=float, default=1.49, help="glass refractive index (1.49)")
-    p.add_argument("--water-index", type=float, default=1.333, help="water refractive index (1.333)")
-    p.add_argument("--dome-radius", type=float, default=0.05, help="dome: inner radius, m (0.05)")
+    p.add_argument("--distance", type=positive_float, default=0.02, help="flat: nominal port distance, m (0.02)")
+    p.add_argument("--glass-thickness", type=nonneg_float, default=0.01, help="glass thickness, m (0.01)")
+    p.add_argument("--glass-index", type=number_in(float, 1, 3), default=1.49, help="glass refractive index (1.49)")
+    p.add_argument("--water-index", type=number_in(float, 1, 2), default=1.333, help="water refractive index (1.333)")
+    p.add_argument("--dome-radius", type=positive_float, default=0.05, help="dome: inner radius, m (0.05)")
     p.add_argument("--estimate-intrinsics", action="store_true", help="estimate the lens jointly")
     p.add_argument("--out", required=True, help="output folder")
 

@@ -1,6 +1,8 @@
 """`bubblebox-cal intrinsics`: perspective (in-air) calibration of each camera of a session."""
 from __future__ import annotations
 
+from bubblebox_core.arg_types import number_in, positive_float
+
 HELP = "in-air intrinsic calibration (OpenCV or mrcal backend) from a session or image folders"
 DESCRIPTION = """Detect the board (resuming an existing detections file) and calibrate each camera.
 
@@ -21,8 +23,8 @@ def add_arguments(p):
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--camera", action="append", help="only this camera (repeatable)")
     p.add_argument("--detections", help="detections file (default: DIR/detections.json)")
-    p.add_argument("--uncertainty-distance", type=float, default=1.0, help="metres (default 1)")
-    p.add_argument("--workers", type=int, help="detection processes (default: all available cores)")
+    p.add_argument("--uncertainty-distance", type=positive_float, default=1.0, help="metres (default 1)")
+    p.add_argument("--workers", type=number_in(int, 1, 512), help="detection processes (default: all available cores)")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--no-progress", action="store_true")
 

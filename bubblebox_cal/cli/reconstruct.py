@@ -1,6 +1,8 @@
 """`bubblebox-cal reconstruct`: 3D bubbles, rise speeds and flux from a stereo sequence and a bundle."""
 from __future__ import annotations
 
+from bubblebox_core.arg_types import finite_float, number_in, positive_float
+
 import sys
 
 HELP = "reconstruct 3D bubbles, rise speeds and gas flux from a stereo sequence with a calibration bundle"
@@ -23,16 +25,16 @@ def add_arguments(p):
     p.add_argument("bundle", help="calibration bundle (.json or a folder holding bundle.json)")
     p.add_argument("sequence", nargs="+", help="session folder, or LEFT_DIR RIGHT_DIR")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--fps", type=float, default=None, help="frame rate (Hz) where frames carry no timestamps")
+    p.add_argument("--fps", type=positive_float, default=None, help="frame rate (Hz) where frames carry no timestamps")
     p.add_argument("--allow-unvalidated", action="store_true",
                    help="accept a NOT_VALIDATED bundle (results are flagged as such)")
     p.add_argument("--cameras", default=None, metavar="A,B|A",
                    help="cameras to use: two names for stereo (any pair of the bundle, e.g. cam0,cam2 for the "
                         "small baseline), one name for monocular mode; default the bundle's first two")
-    p.add_argument("--mono-distance-m", type=float, default=None,
+    p.add_argument("--mono-distance-m", type=positive_float, default=None,
                    help="monocular mode: assumed camera-to-bubble distance along the optical axis (m); default "
                         "the camera's distance to the corridor centre")
-    p.add_argument("--flux-plane-z-m", type=float, default=0.0,
+    p.add_argument("--flux-plane-z-m", type=finite_float, default=0.0,
                    help="height (rig frame, m) of the horizontal plane whose crossings give the flux (default 0, "
                         "the corridor centre)")
     p.add_argument("--roi", default="none", metavar="auto|none|X,Y,W,H",
@@ -45,7 +47,7 @@ def add_arguments(p):
                    help="3D size: 'cone' (default: the vertical spheroid tangent to the rays of both contours, the "
                         "intersection of the two viewing cones, sub-pixel edges) or 'moments' (second moments of "
                         "the back-projected silhouettes, ~15 %% faster per sequence)")
-    p.add_argument("--workers", type=int, default=1,
+    p.add_argument("--workers", type=number_in(int, 1, 512), default=1,
                    help="processes for the per-frame work (default 1; frames are independent up to tracking, "
                         "so N cores give ~N times the frames per second, docs/benchmarks.md)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")

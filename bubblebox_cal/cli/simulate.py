@@ -1,6 +1,8 @@
 """`bubblebox-cal simulate`: render a virtual calibration session with exact ground truth."""
 from __future__ import annotations
 
+from bubblebox_core.arg_types import nonneg_float, nonneg_int, number_in
+
 HELP = "render a virtual tank calibration session (images + exact ground truth) from a rig preset or file"
 DESCRIPTION = """Render a virtual calibration session in the layout real capture writes (docs/session-format.md),
 with exact ground truth in DIR/ground_truth/ (docs/virtual-tank.md).
@@ -20,20 +22,20 @@ def add_arguments(p):
                         "description file (.toml); default bubblebox-flatport")
     p.add_argument("--target", default="charuco:10x7:0.030:0.022:DICT_5X5_100",
                    help="board spec (checkerboard:COLSxROWS:SQUARE_M or charuco:SQXxSQY:SQUARE_M:MARKER_M:DICT)")
-    p.add_argument("--poses", type=int, default=40, help="number of frames (board poses), default 40")
+    p.add_argument("--poses", type=number_in(int, 1, 100000), default=40, help="number of frames (board poses), default 40")
     p.add_argument("--out", required=True, help="session folder to create")
-    p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same session); default 0")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="random seed (same seed, same session); default 0")
     p.add_argument("--medium", choices=("water", "air"), default="water",
                    help="water (the rig's water, back-lit plates) or air (in-air intrinsic session)")
     p.add_argument("--housing", choices=("housing", "none"), default="housing",
                    help="in air: keep the housings (their water becomes air) or remove them (bare lenses)")
     p.add_argument("--bad", choices=BAD_KINDS, default=None, help="render a bad session of this kind")
-    p.add_argument("--supersample", type=int, default=3, help="s x s rays per pixel (default 3)")
-    p.add_argument("--noise", type=float, default=1.0, help="read noise, 8-bit digital numbers (default 1.0)")
-    p.add_argument("--blur", type=float, default=0.6, help="lens blur, Gaussian sigma in px (default 0.6)")
+    p.add_argument("--supersample", type=number_in(int, 1, 16), default=3, help="s x s rays per pixel (default 3)")
+    p.add_argument("--noise", type=nonneg_float, default=1.0, help="read noise, 8-bit digital numbers (default 1.0)")
+    p.add_argument("--blur", type=nonneg_float, default=0.6, help="lens blur, Gaussian sigma in px (default 0.6)")
     p.add_argument("--defocus", default=None, metavar="APERTURE_M:FOCUS_M",
                    help="depth of field: entrance-pupil diameter and focus distance in metres, e.g. 0.002:0.2")
-    p.add_argument("--jpeg", type=int, default=None, metavar="QUALITY",
+    p.add_argument("--jpeg", type=number_in(int, 1, 100), default=None, metavar="QUALITY",
                    help="pass the images through JPEG compression at this quality (1-100)")
     p.add_argument("--video", default=None, metavar="FOURCC",
                    help="pass each camera's frames through video compression with this codec (mp4v, MJPG, XVID)")

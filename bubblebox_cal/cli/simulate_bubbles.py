@@ -1,6 +1,8 @@
 """`bubblebox-cal simulate-bubbles`: a back-lit bubble stereo (or 3-camera) sequence with ground truth."""
 from __future__ import annotations
 
+from bubblebox_core.arg_types import nonneg_float, nonneg_int, number_in, positive_float
+
 HELP = "render a simulated sequence of rising bubbles (images + ground truth) through a rig's cameras"
 DESCRIPTION = """Ellipsoid bubbles rising on zig-zag paths in a few plumes, rendered through the rig's real
 camera models (refraction included), back-lit. Writes a session (docs/session-format.md) and the ground truth
@@ -26,29 +28,29 @@ SCENES = ("random", "paper-table1")
 def add_arguments(p):
     p.add_argument("--rig", default="bubblebox-flatport", help="rig preset or description file (.toml)")
     p.add_argument("--scene", default="random", choices=SCENES, help="scene (default random; see above)")
-    p.add_argument("--bubbles", type=int, default=None, help="number of bubbles (default 15; paper-table1: 300)")
-    p.add_argument("--frames", type=int, default=None, help="number of frames (default 12; paper-table1: 100)")
-    p.add_argument("--fps", type=float, default=None, help="frame rate, Hz (default 60; paper-table1: 20)")
-    p.add_argument("--plumes", type=int, default=None, help="number of plumes (default 3)")
+    p.add_argument("--bubbles", type=number_in(int, 0, 100000), default=None, help="number of bubbles (default 15; paper-table1: 300)")
+    p.add_argument("--frames", type=number_in(int, 1, 100000), default=None, help="number of frames (default 12; paper-table1: 100)")
+    p.add_argument("--fps", type=positive_float, default=None, help="frame rate, Hz (default 60; paper-table1: 20)")
+    p.add_argument("--plumes", type=number_in(int, 1, 1000), default=None, help="number of plumes (default 3)")
     p.add_argument("--diameter-mm", default=None, metavar="SPEC",
                    help="equivalent-diameter distribution in mm (default 2:6; paper-table1: lognormal:4.19:0.15 scaled to "
                         "the paper's mean volume 42.62 mm^3)")
     p.add_argument("--cameras", default=None, metavar="LIST",
                    help="comma-separated cameras to render, e.g. cam0,cam1,cam2 (default: every camera of the rig)")
-    p.add_argument("--noise", type=float, default=1.0, help="read noise, 8-bit digital numbers (default 1)")
-    p.add_argument("--supersample", type=int, default=2, help="s x s rays per pixel (default 2)")
-    p.add_argument("--exposure-s", type=float, default=0.0,
+    p.add_argument("--noise", type=nonneg_float, default=1.0, help="read noise, 8-bit digital numbers (default 1)")
+    p.add_argument("--supersample", type=number_in(int, 1, 16), default=2, help="s x s rays per pixel (default 2)")
+    p.add_argument("--exposure-s", type=nonneg_float, default=0.0,
                    help="exposure time for motion blur, s (default 0: none)")
-    p.add_argument("--blur-samples", type=int, default=None,
+    p.add_argument("--blur-samples", type=number_in(int, 1, 1000), default=None,
                    help="sub-exposure renders for motion blur (default: bubbles move <= 0.5 px between them)")
-    p.add_argument("--focus-m", type=float, default=None,
+    p.add_argument("--focus-m", type=positive_float, default=None,
                    help="defocus blur: distance from the camera in focus, m (with --aperture-mm or --f-number)")
-    p.add_argument("--aperture-mm", type=float, default=None, help="defocus blur: entrance pupil diameter, mm")
-    p.add_argument("--f-number", type=float, default=None,
+    p.add_argument("--aperture-mm", type=positive_float, default=None, help="defocus blur: entrance pupil diameter, mm")
+    p.add_argument("--f-number", type=positive_float, default=None,
                    help="defocus blur: f-number N (pupil = focal length / N, focal from --pixel-um)")
-    p.add_argument("--pixel-um", type=float, default=5.5, help="pixel pitch for --f-number, um (default 5.5)")
+    p.add_argument("--pixel-um", type=positive_float, default=5.5, help="pixel pitch for --f-number, um (default 5.5)")
     p.add_argument("--no-ray-cache", action="store_true", help="back-project every ray every frame (slower)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="random seed (default 0)")
     p.add_argument("--out", required=True, help="session folder to create")
     p.add_argument("--overwrite", action="store_true", help="replace an existing session in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

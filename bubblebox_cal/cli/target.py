@@ -1,6 +1,8 @@
 """`bubblebox-cal target`: print-ready boards and board files."""
 from __future__ import annotations
 
+from bubblebox_core.arg_types import number_in
+
 JSON_OUTPUT = False  # --json is on each action
 HELP = "calibration boards: print one at exact scale (PDF/SVG/PNG), write or show a board file"
 DESCRIPTION = """Calibration boards from a spec string or board file.
@@ -19,7 +21,7 @@ def add_arguments(p):
     pr = sub.add_parser("print", help="write a print-ready PDF, SVG or PNG")
     pr.add_argument("spec", metavar="SPEC", help="spec string or board file (.json/.yaml)")
     pr.add_argument("--out", required=True, help="output file: .pdf, .svg or .png")
-    pr.add_argument("--dpi", type=float, default=300.0, help="PNG resolution in dots per inch (default 300)")
+    pr.add_argument("--dpi", type=number_in(float, 10, 2400), default=300.0, help="PNG resolution in dots per inch (default 300)")
     sv = sub.add_parser("save", help="write a board file (.json or .yaml)")
     sv.add_argument("spec", metavar="SPEC")
     sv.add_argument("--out", required=True)

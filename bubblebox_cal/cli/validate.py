@@ -1,6 +1,8 @@
 """`bubblebox-cal validate BUNDLE [--session SESSION --target SPEC]`: the validation gates and the verdict."""
 from __future__ import annotations
 
+from bubblebox_core.arg_types import number_in
+
 HELP = "validate a bundle against a session's board views (or re-check it); exit 0 PASS, 1 WARN/FAIL"
 DESCRIPTION = """\
 Without data: re-check the bundle's integrity (schema, SHA-256) and report its recorded verdict.
@@ -18,7 +20,7 @@ def add_arguments(p):
     p.add_argument("--observations", help="JSON {observations: {camera: {frame: {ids, pixels}}}, target?}")
     p.add_argument("--profile", help="thresholds profile (.json or .toml); default: the built-in profile")
     p.add_argument("--cameras", nargs=2, metavar=("A", "B"), help="the stereo pair to check (default: first two)")
-    p.add_argument("--kfold", type=int, default=None, metavar="K",
+    p.add_argument("--kfold", type=number_in(int, 2, 100), default=None, metavar="K",
                    help="also run K-fold cross-validation (recalibrates the rig and housings K times)")
     p.add_argument("--no-write", action="store_true", help="report only; leave the bundle unchanged")
     p.add_argument("--out", help="write the validated bundle here instead of in place")

@@ -1,6 +1,8 @@
 """`bubblebox-cal water-index`: refractive index of (sea)water for given conditions."""
 from __future__ import annotations
 
+from bubblebox_core.arg_types import finite_float, nonneg_float, number_in, positive_float
+
 HELP = "refractive index of (sea)water from temperature, salinity, depth/pressure and wavelength"
 DESCRIPTION = """Refractive index of (sea)water relative to air.
 
@@ -13,14 +15,14 @@ example:  bubblebox-cal water-index --temperature 3 --salinity 35 --depth 1500 -
 
 
 def add_arguments(p):
-    p.add_argument("--temperature", type=float, required=True, metavar="DEGC", help="temperature, degrees C")
-    p.add_argument("--salinity", type=float, default=0.0, metavar="PSU", help="practical salinity (default 0)")
+    p.add_argument("--temperature", type=finite_float, required=True, metavar="DEGC", help="temperature, degrees C")
+    p.add_argument("--salinity", type=finite_float, default=0.0, metavar="PSU", help="practical salinity (default 0)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--depth", type=float, metavar="M", help="depth below the surface, metres (default 0)")
-    g.add_argument("--pressure", type=float, metavar="DBAR", help="sea (gauge) pressure, decibar")
-    p.add_argument("--wavelength", type=float, default=550.0, metavar="NM",
+    g.add_argument("--depth", type=nonneg_float, metavar="M", help="depth below the surface, metres (default 0)")
+    g.add_argument("--pressure", type=nonneg_float, metavar="DBAR", help="sea (gauge) pressure, decibar")
+    p.add_argument("--wavelength", type=positive_float, default=550.0, metavar="NM",
                    help="vacuum wavelength, nanometres (default 550)")
-    p.add_argument("--latitude", type=float, default=45.0, metavar="DEG",
+    p.add_argument("--latitude", type=number_in(float, -90, 90), default=45.0, metavar="DEG",
                    help="latitude for the depth -> pressure conversion, degrees (default 45)")
     p.add_argument("--extrapolate", action="store_true",
                    help="allow conditions outside the equations' fitted range")

@@ -1,6 +1,8 @@
 """Shared pieces of the trigger-box subcommands (status, set, start, stop, flash, save, console)."""
 from __future__ import annotations
 
+from bubblebox_core.arg_types import nonneg_float, positive_float
+
 import os
 
 from bubblebox_core.errors import InputError
@@ -18,8 +20,8 @@ def add_port(p):
     p.add_argument("--port", default=DEFAULT_PORT,
                    help=f"pyserial URL of the trigger box (default $BUBBLEBOX_TRIGGER or {DEFAULT_PORT}); "
                         "e.g. /dev/ttyUSB0, socket://boxpc:7000, rfc2217://boxpc:7000")
-    p.add_argument("--timeout", type=float, default=1.0, help="reply timeout, s (1)")
-    p.add_argument("--boot-wait", type=float, default=3.0,
+    p.add_argument("--timeout", type=positive_float, default=1.0, help="reply timeout, s (1)")
+    p.add_argument("--boot-wait", type=nonneg_float, default=3.0,
                    help="how long to wait for the boot banner after opening (Arduino reset on open), s (3)")
 
 

@@ -1,6 +1,8 @@
 """`bubblebox-ctrl capture`: synchronized stereo capture into a crash-safe session."""
 from __future__ import annotations
 
+from bubblebox_core.arg_types import finite_float, positive_float, positive_int
+
 import sys
 
 from bubblebox_core.errors import InputError
@@ -26,11 +28,11 @@ def add_arguments(p):
     p.add_argument("--trigger", default="software",
                    help="'software' (host triggers every camera), 'free-run' (cameras run at --rate, paired by "
                         "timestamp; needs a shared clock), or the trigger box's pyserial URL (hardware, Line0)")
-    p.add_argument("--frames", type=int, required=True, help="synchronized sets to capture")
+    p.add_argument("--frames", type=positive_int, required=True, help="synchronized sets to capture")
     p.add_argument("--out", required=True, help="session folder to create")
-    p.add_argument("--rate", type=float, default=10.0, help="trigger rate in Hz (default 10)")
+    p.add_argument("--rate", type=positive_float, default=10.0, help="trigger rate in Hz (default 10)")
     p.add_argument("--exposure", help="exposure time, e.g. 2ms, 500us (default: leave the camera's)")
-    p.add_argument("--gain", type=float, help="gain in the camera's units (Gain dB, or GainRaw)")
+    p.add_argument("--gain", type=finite_float, help="gain in the camera's units (Gain dB, or GainRaw)")
     p.add_argument("--pixel-format", default="Mono8", help="e.g. Mono8 (default), Mono16, RGB8, BayerRG8")
     p.add_argument("--roi", help="region of interest X,Y,WIDTH,HEIGHT in pixels")
     p.add_argument("--target", help="board for live feedback: checkerboard:9x6:0.025 or "
@@ -40,7 +42,7 @@ def add_arguments(p):
                    help="PNG compression level (lossless at any level; 1 = fast, default)")
     p.add_argument("--image-format", default="png", choices=("png", "pgm", "tiff"),
                    help="lossless image format: png (default), pgm (raw, fastest; Mono only), tiff")
-    p.add_argument("--frame-timeout", type=float, help="seconds without a frame before a camera counts as lost")
+    p.add_argument("--frame-timeout", type=positive_float, help="seconds without a frame before a camera counts as lost")
     p.add_argument("--medium", default="water", choices=("water", "air"))
 
 

@@ -1,6 +1,8 @@
 """`bubblebox-ctrl sync-videos LEFT RIGHT --out SESSION`: align two videos on the sync flash, extract pairs."""
 from __future__ import annotations
 
+from bubblebox_core.arg_types import fraction, nonneg_int, number_in, positive_int
+
 import sys
 
 from bubblebox_core.errors import CheckFailed, InputError
@@ -24,18 +26,18 @@ def add_arguments(p):
     p.add_argument("right", help="RIGHT video (becomes cam1)")
     p.add_argument("--out", help="session folder to write the pairs to (required unless --no-extract)")
     p.add_argument("--no-extract", action="store_true", help="only report the offset")
-    p.add_argument("--every", type=int, default=1, help="keep every Nth pair (default 1)")
-    p.add_argument("--start", type=int, default=0, help="first LEFT frame to extract")
-    p.add_argument("--max-pairs", type=int, help="stop after this many pairs")
-    p.add_argument("--readout", type=float, default=1.0,
+    p.add_argument("--every", type=positive_int, default=1, help="keep every Nth pair (default 1)")
+    p.add_argument("--start", type=nonneg_int, default=0, help="first LEFT frame to extract")
+    p.add_argument("--max-pairs", type=positive_int, help="stop after this many pairs")
+    p.add_argument("--readout", type=fraction, default=1.0,
                    help="rolling-shutter readout time as a fraction of the frame period (0 = global shutter; "
                         "default 1.0)")
-    p.add_argument("--bands", type=int, default=64, help="horizontal bands per frame for the sub-frame estimate")
-    p.add_argument("--search-from", type=int, help="search for the flash from this frame (both videos)")
-    p.add_argument("--search-to", type=int, help="search for the flash up to this frame (both videos)")
+    p.add_argument("--bands", type=number_in(int, 1, 10000), default=64, help="horizontal bands per frame for the sub-frame estimate")
+    p.add_argument("--search-from", type=nonneg_int, help="search for the flash from this frame (both videos)")
+    p.add_argument("--search-to", type=nonneg_int, help="search for the flash up to this frame (both videos)")
     p.add_argument("--pattern", help="sync code the trigger box flashes (its SYNC:PATTern, firmware default "
                                      "1111100110101); each flash must show exactly this code")
-    p.add_argument("--min-confidence", type=float, default=0.3, help="fail (exit 1) below this confidence")
+    p.add_argument("--min-confidence", type=fraction, default=0.3, help="fail (exit 1) below this confidence")
 
 
 def run(args) -> int:

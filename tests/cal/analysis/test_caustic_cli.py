@@ -100,8 +100,9 @@ def test_unreadable_camera_exit_two(tmp_path, capsys):
 def test_other_bad_input_exit_two(capsys):
     assert main(["caustic-check", "default:flatport", "--range", "0.01:0.02"]) == 2
     assert "outside the housing" in capsys.readouterr().err
-    assert main(["caustic-check", "default:flatport", "--range", "0.1:0.3", "--threshold-px", "-1"]) == 2
-    assert "--threshold-px" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # refused while parsing the arguments
+        main(["caustic-check", "default:flatport", "--range", "0.1:0.3", "--threshold-px", "-1"])
+    assert e.value.code == 2 and "--threshold-px" in capsys.readouterr().err
     assert main(["caustic-check", "default:flatport", "--range", "0.1:0.3", "--deploy-water", "3:35"]) == 2
     assert "--deploy-water" in capsys.readouterr().err
     assert main(["caustic-check", "default:flatport", "--range", "0.1:0.3", "--roi", "0:0:2000:100"]) == 2

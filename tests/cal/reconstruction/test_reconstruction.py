@@ -341,5 +341,7 @@ def test_two_worker_processes_give_the_same_result(run):
         assert a["frames"] == b["frames"] and a["monocular"] == b["monocular"]
         np.testing.assert_allclose(a["path_m"], b["path_m"], rtol=0, atol=1e-12)
         assert a["volume_m3"] == pytest.approx(b["volume_m3"], rel=1e-12)
-    assert main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(out / "bad"), "--workers", "0",
-                 "--no-progress"]) == 2
+    with pytest.raises(SystemExit) as e:  # refused while parsing the arguments
+        main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(out / "bad"), "--workers", "0",
+              "--no-progress"])
+    assert e.value.code == 2 and not (out / "bad").exists()
