@@ -187,6 +187,20 @@ def test_validate_against_a_session(tmp_path):
     doc, _ = read_bundle(f)
     assert doc["validation"]["verdict"] == "PASS"
     assert any(i["kind"] == "validation-session" for i in doc["provenance"]["inputs"])
+    # a truncated image and one of another size: still PASS on the rest, but each is named, not skipped silently
+    import cv2
+    s = tmp_path / "session"
+    png = (s / "cam1" / "000004.png").read_bytes()
+    (s / "cam1" / "000005.png").write_bytes(png[: len(png) // 2])
+    cv2.imwrite(str(s / "cam0" / "000005.png"), cv2.resize(cv2.imread(str(s / "cam0" / "000004.png")), (320, 256)))
+    for cam in ("cam0", "cam1"):
+        with open(s / cam / "frames.jsonl", "a") as fl:
+            fl.write(json.dumps({"frame": 5, "file": "000005.png"}) + "\n")
+    r = cli("validate", f, "--session", s, "--target", board.spec, "--no-write", "--json", check=0)
+    named = {(u["camera"], u["frame"]) for u in json.loads(r.stdout)["session"]["unusable_images"]}
+    assert named == {("cam0", 5), ("cam1", 5)}
+    r = cli("validate", f, "--session", s, "--target", board.spec, "--no-write", check=0)
+    assert "skipped cam0 frame 5 (000005.png): image is 320x256" in r.stdout and "skipped cam1 frame 5" in r.stdout
     T = rig.rig_from_camera["cam1"].copy()
     T[:3, 3] += [0, 1e-3, 0]
     bad = tmp_path / "bad.json"
