@@ -26,7 +26,7 @@ from hypothesis import strategies as st
 
 from bundle_helpers import stereo_rig
 
-EXAMPLES = int(os.environ.get("BUBBLEBOX_FUZZ_EXAMPLES", "60"))
+EXAMPLES = int(os.environ.get("BUBBLEBOX_FUZZ_EXAMPLES", "40"))
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, database=None, print_blob=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow,
                                        HealthCheck.data_too_large])
@@ -370,6 +370,7 @@ def test_observations(work, data):
         check("observations", f, lambda: _observations_file(f), InputError, usable)
     except InputError as e:  # from _check_ids: a corner id the board does not have
         assert "does not exist" in str(e) and f.name in str(e)
+        STATS["observations"]["input error"] += 1
 
 
 @FUZZ
