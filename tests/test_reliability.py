@@ -208,6 +208,9 @@ def test_session_info_reports_missing_files(tmp_path):
     assert doc["cameras"] == {"cam0": 3, "cam1": 2}
     assert any("cam1/000001.png" in m for m in doc["missing"])
     assert any("manifest says 3 frames were written, 2 are on disk" in m for m in doc["missing"])
+    r = run(CAL, "detect", s, "--target", "checkerboard:9x6:0.02", "--workers", "1", "--no-progress", "--json",
+            "--out", s.parent / "det.json", check=0)
+    assert any("cam1/000001.png" in m for m in json.loads(r.stdout)["missing_files"])
     import shutil
     shutil.rmtree(s / "cam0")
     r = run(CTRL, "session-info", s, check=1)

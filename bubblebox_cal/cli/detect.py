@@ -48,6 +48,8 @@ def run(args) -> int:
             lines.append(f"    frame {f}: {status.replace('_', ' ')}: {reason}")
         if len(probs) > 8:
             lines.append(f"    ... {len(probs) - 8} more (--json lists all)")
+    lines += [f"  missing: {m}" for m in det.missing]
     emit(args, {"detections": str(det.path), "target": det.board.spec, "counts": counts,
-                "problems": {c: det.problems(c) for c in det.camera_names}}, "\n".join(lines))
+                "problems": {c: det.problems(c) for c in det.camera_names},
+                "unusable_images": det.unusable_images(), "missing_files": det.missing}, "\n".join(lines))
     return 0
