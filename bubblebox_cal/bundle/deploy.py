@@ -132,7 +132,8 @@ class SshOptions:
                 shown = {"false": "no", "true": "yes"}.get(shkc, shkc)
                 raise DeployError(f"ssh would run with StrictHostKeyChecking {shown} for {t} (from your -o/-F "
                                   "options or ssh configuration), which accepts unverified host keys; bubblebox "
-                                  f"never deploys that way. {_VERIFY_HINT}")
+                                  f"never deploys that way. {_VERIFY_HINT}; if it comes from your ssh "
+                                  "configuration, -o StrictHostKeyChecking=yes overrides it for this deploy")
             files = " ".join(eff.get("userknownhostsfile", [])).split()
             if "/dev/null" in files:
                 raise DeployError(f"ssh would run with UserKnownHostsFile /dev/null for {t}, which hides the "

@@ -309,6 +309,9 @@ def test_host_key_check_cannot_be_bypassed(sshd, tmp_path, box, how):
     r = cli("deploy", a, "--to", f"box:{box}", "-F", cfg, *extra, "--init", check=1)
     assert "never deploys that way" in r.stderr, r.stderr
     assert not box.exists() and empty.read_text() == ""
+    if not extra:  # from the configuration: an explicit -o StrictHostKeyChecking=yes wins, the unknown key is refused
+        r = cli("deploy", a, "--to", f"box:{box}", "-F", cfg, "-o", "StrictHostKeyChecking=yes", "--init", check=1)
+        assert "has no key for this host" in r.stderr and not box.exists() and empty.read_text() == ""
 
 
 def test_unknown_host_is_refused_with_the_right_hint(sshd, tmp_path, box):
