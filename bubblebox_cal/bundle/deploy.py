@@ -3,9 +3,10 @@
 The work on the target is done by store.py. For an ssh target, canonical.py + store.py + one request are
 piped to `python3 -` on the box through the user's own `ssh` (argument list, no local shell; `-i`, `-o`,
 `-F` and ~/.ssh/config apply). Before connecting, `ssh -G` with the very same arguments tells what ssh will
-do; anything but a verified host key (StrictHostKeyChecking yes or ssh's default ask, which the real
-command turns into yes; no /dev/null known_hosts) is refused, however the option was spelled or wherever it came from (-o, -F, Include, Match). The
-remote command is a constant; paths travel inside the request as data, never through a shell.
+do; anything but a verified host key (StrictHostKeyChecking yes, or ssh's default ask, which the real
+command turns into yes; no /dev/null known_hosts) is refused, however the option was spelled and wherever
+it came from (-o, -F, Include, Match). The remote command is a constant; paths travel inside the request as
+data, never through a shell.
 """
 from __future__ import annotations
 

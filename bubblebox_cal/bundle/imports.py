@@ -1,8 +1,8 @@
 """Build a bundle from camera files (calibmar `calibration.yaml` or bubblebox `*.camera.json`) and a RIG.json.
 
-RIG.json: `{"rig_from_camera": {"cam0": 4x4, "cam1": 4x4}}`, matched to the cameras by name (unknown or missing
-names are refused), or a list of 4x4 in camera order; the
-`result.json` of `bubblebox-cal stereo` has this field. Without RIG.json, calibmar stereo reports' camera poses
+RIG.json: `{"rig_from_camera": {"cam0": 4x4, "cam1": 4x4}}`, matched to the cameras by name (unknown or
+missing names are refused), or a list of 4x4 in camera order; the `result.json` of `bubblebox-cal stereo` has
+this field. Without RIG.json, calibmar stereo reports' camera poses
 (`cam_to_world_*`, the pose in the first camera's frame) are used, with the rig frame = the first camera.
 An imported bundle is NOT_VALIDATED until `bubblebox-cal validate` passes it against a session.
 """

@@ -11,7 +11,8 @@ DESCRIPTION = """\
 
 RIG.json: {"rig_from_camera": {"cam0": 4x4, "cam1": 4x4}} (or a list in --camera order); the result.json of
 `bubblebox-cal stereo` is one. Poses are matched to cameras by name (--camera NAME=FILE, default cam0, cam1,
-...): a name in RIG.json that is not a camera, or a camera without a pose, is refused. Imported bundles are NOT_VALIDATED until `bubblebox-cal validate` passes them.
+...): a name in RIG.json that is not a camera, or a camera without a pose, is refused.
+Imported bundles are NOT_VALIDATED until `bubblebox-cal validate` passes them.
 BUNDLE is a .json file, or a directory that holds bundle.json."""
 
 
