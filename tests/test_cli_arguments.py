@@ -136,3 +136,52 @@ def test_caustic_check_range_and_size(r, diam):
     rc, out, err = _run(["caustic-check", "default:flatport", "--range", r, "--grid", "5", "--depths", "2",
                          "--bubble-diameter", diam, "--json"])
     assert rc in (0, 2) and "Traceback" not in err, err
+
+
+# ------------------------------------------------------------------------------------------- paths
+def _paths(tmp):
+    (tmp / "dir").mkdir(exist_ok=True)
+    (tmp / "empty.json").write_bytes(b"")
+    (tmp / "binary.json").write_bytes(bytes(range(256)) * 4)
+    (tmp / "text.json").write_text("hello\n")
+    return {"missing": tmp / "nope.json", "directory": tmp / "dir", "empty": tmp / "empty.json",
+            "binary": tmp / "binary.json", "not json": tmp / "text.json", "/dev/null": "/dev/null"}
+
+
+def _good_bundle(tmp):
+    from bubblebox_cal.bundle.format import make_bundle, with_validation, write_bundle
+    from bundle_helpers import stereo_rig
+    doc = with_validation(make_bundle(stereo_rig(), water=1.0, method="test", bundle_id="P"),
+                          {"verdict": "PASS", "reason": "t", "checks": [], "validated_utc": "2026-01-01T00:00:00Z",
+                           "profile": {"name": "t"}})
+    return write_bundle(doc, tmp / "good.json")
+
+
+PATH_COMMANDS = {
+    "bundle show": lambda p, g: ["bundle", "show", p],
+    "bundle export": lambda p, g: ["bundle", "export", p, "--format", "opencv", "--out", g.parent / "exp"],
+    "bundle import --camera": lambda p, g: ["bundle", "import", "--camera", p, "--out", g.parent / "imp.json",
+                                            "--water-index", "1.0"],
+    "validate": lambda p, g: ["validate", p],
+    "validate --observations": lambda p, g: ["validate", g, "--observations", p, "--no-write"],
+    "validate --profile": lambda p, g: ["validate", g, "--observations", p, "--profile", p, "--no-write"],
+    "deployed --on": lambda p, g: ["deployed", "--on", p],
+    "deploy BUNDLE": lambda p, g: ["deploy", p, "--to", g.parent / "box", "--init"],
+    "caustic-check CAMERA": lambda p, g: ["caustic-check", p, "--range", "0.1:0.3"],
+    "detect SESSION": lambda p, g: ["detect", p, "--target", "checkerboard:9x6:0.02", "--no-progress"],
+    "detect --target FILE": lambda p, g: ["detect", g.parent / "dir", "--target", p, "--no-progress"],
+    "reconstruct SESSION": lambda p, g: ["reconstruct", g, p, "--out", g.parent / "rec", "--no-progress"],
+}
+
+
+@pytest.mark.parametrize("command", list(PATH_COMMANDS))
+def test_bad_paths_are_input_errors(tmp_path, command):
+    """A missing file, a folder, an empty, binary or non-JSON file, /dev/null: exit 1 or 2 with a message,
+    never an internal error; nothing written next to the inputs."""
+    good = _good_bundle(tmp_path)
+    for kind, p in _paths(tmp_path).items():
+        before = sorted(x.name for x in tmp_path.iterdir())
+        rc, out, err = _run([str(a) for a in PATH_COMMANDS[command](p, good)])
+        assert rc in (1, 2) and (err.strip() or out.strip()) and "Traceback" not in err, (kind, rc, err)
+        assert "internal error" not in err, (kind, err)
+        assert sorted(x.name for x in tmp_path.iterdir()) == before, (kind, "wrote files")
