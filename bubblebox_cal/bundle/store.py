@@ -277,6 +277,10 @@ def deploy(req):
 
 
 def rollback(req):
+    t = os.path.abspath(os.path.expanduser(req["target"]))
+    if not os.path.isdir(os.path.join(t, BUNDLES)):
+        raise StoreError("%s is not a bundle store (nothing was ever deployed there); nothing to roll back. "
+                         "Check the path (is the medium mounted?)" % t)
     target = _prepare(req["target"])
     with _Lock(target):
         active = _active_name(target)

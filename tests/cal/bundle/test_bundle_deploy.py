@@ -64,6 +64,8 @@ def test_deploy_rollback_and_status_over_ssh(sshd, tmp_path, box):
     to = f"box:{box}"
     r = cli("deploy", a, "--to", to, *ssh_args(sshd), check=1)
     assert "does not exist" in r.stderr and "--init" in r.stderr and not box.exists()
+    r = cli("deploy", "--rollback", "--to", to, *ssh_args(sshd), check=1)
+    assert "nothing to roll back" in r.stderr and "--init" not in r.stderr and not box.exists()
     cli("deploy", a, "--to", to, *ssh_args(sshd), "--init", check=0)
     assert active_sha(box) == sha_a
     assert os.readlink(box / "active").startswith("bundles/000001-" + sha_a[:12])
