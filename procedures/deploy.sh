@@ -5,7 +5,8 @@
 #   procedures/deploy.sh --rollback user@box:/opt/bubblebox/calibration
 #
 # Over OpenSSH with the user's own host-key checking; the switch on the box is atomic and the last bundles are
-# kept for rollback. FAIL and unvalidated bundles are refused; WARN needs --force (pass it as a third argument).
+# kept for rollback. FAIL and unvalidated bundles are refused; WARN needs --force, and the first deploy to a new
+# box needs --init (pass them after the target).
 set -euo pipefail
 CAL=${BUBBLEBOX_CAL:-bubblebox-cal}
 if [ "${1:-}" = "--rollback" ]; then
@@ -15,5 +16,5 @@ if [ "${1:-}" = "--rollback" ]; then
   exit 0
 fi
 [ $# -ge 2 ] || { sed -n '2,9p' "$0"; exit 2; }
-"$CAL" deploy "$1" --to "$2" ${3:-}
+"$CAL" deploy "$1" --to "$2" "${@:3}"
 "$CAL" deployed --on "$2"

@@ -41,6 +41,8 @@ def test_tank_calibration_health_check_and_deploy(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     box = tmp_path / "box"
     r = run("deploy.sh", bundle, box)
+    assert r.returncode == 1 and "--init" in r.stderr and not box.exists()  # not a store yet
+    r = run("deploy.sh", bundle, box, "--init")
     assert r.returncode == 0, r.stdout + r.stderr
     assert (box / "active").exists()
     r = run("deploy.sh")
