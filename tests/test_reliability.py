@@ -256,6 +256,7 @@ def test_closed_stdout_cameras_settings(fake_cameras):
     assert p.returncode in (0, 141) and p.stderr == "", (p.returncode, p.stderr)
 
 
+@pytest.mark.xdist_group("bbsim-client")
 def test_closed_stdout_trigger_status(bbsim):
     sim = bbsim(connect=False)
     p = _closed_stdout(CTRL + ["status", "--port", sim.port, "--boot-wait", "0.2"])
