@@ -7,7 +7,7 @@ STAMP := $(VENV)/.bubblebox-installed
 PYTEST_ARGS ?= -n 2 --dist loadgroup
 MRCAL_VERSION ?= 2.5.2.post1
 
-.PHONY: all setup apt venv firmware test test-python test-firmware demo bench clean distclean
+.PHONY: all setup apt venv firmware lint test test-python test-firmware demo bench clean distclean
 
 all: setup
 
@@ -37,7 +37,10 @@ test-firmware: firmware
 test-python: setup
 	$(PY) -m pytest $(PYTEST_ARGS) tests
 
-test: test-firmware test-python
+lint: venv
+	$(VENV)/bin/ruff check .
+
+test: lint test-firmware test-python
 
 demo: setup
 	$(VENV)/bin/bubblebox-cal demo --out demo-output

@@ -15,8 +15,8 @@ import numpy as np
 
 from bubblebox_cal.calibration.board_detection import detect_session
 from bubblebox_cal.calibration.targets import parse_target
-from bubblebox_cal.simulation.rig_file import load_rig
 from bubblebox_cal.simulation.board_sessions import load_ground_truth, simulate_session
+from bubblebox_cal.simulation.rig_file import load_rig
 
 
 def main():

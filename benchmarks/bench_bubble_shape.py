@@ -10,9 +10,9 @@ import time
 import cv2
 import numpy as np
 
+from bubblebox_cal.geometry.triangulation import triangulate_pixels
 from bubblebox_cal.reconstruction import shape
 from bubblebox_cal.simulation import bubbles as simulator
-from bubblebox_cal.geometry.triangulation import triangulate_pixels
 from bubblebox_cal.simulation.rig_file import load_rig
 
 

@@ -50,7 +50,7 @@ def main():
                        for p in sorted((Path(tmp) / "cached").glob("cam*/*.png")))
             print(f"images identical (cached vs uncached): {same}")
     n = a.frames * len(cams)
-    print(f"| mode | frames x cameras | wall s | CPU s | camera-frames/s (CPU) | cache tiles | cache MiB |")
+    print("| mode | frames x cameras | wall s | CPU s | camera-frames/s (CPU) | cache tiles | cache MiB |")
     print("|---|---|---|---|---|---|---|")
     for m, wall, cpu, tiles, mb, sm in rows:
         print(f"| {m} | {a.frames} x {len(cams)} | {wall:.1f} | {cpu:.1f} | {n / cpu:.2f} | {tiles} | {mb:.0f} |")

@@ -18,13 +18,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import calib_scenes as S  # noqa: E402
-
-from bubblebox_cal.geometry import poses  # noqa: E402
 from bubblebox_cal.calibration import workflows as W  # noqa: E402
+from bubblebox_cal.geometry import poses  # noqa: E402
 from bubblebox_cal.geometry.camera import Camera  # noqa: E402
-from bubblebox_cal.simulation.default_cameras import bubblebox_dome_camera, bubblebox_flatport_camera, gopro_flat_camera  # noqa: E402
 from bubblebox_cal.geometry.lenses.models import LensModel  # noqa: E402
 from bubblebox_cal.geometry.triangulation import triangulate_midpoint  # noqa: E402
+from bubblebox_cal.simulation.default_cameras import bubblebox_dome_camera, bubblebox_flatport_camera, gopro_flat_camera  # noqa: E402
 
 
 def distance_rms(cameras, rig_from_camera, exact, n_frames, board):

@@ -22,8 +22,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bubblebox_ctrl.cameras.aravis import CameraSettings, open_camera  # noqa: E402
-from bubblebox_ctrl.capture import CaptureOptions, StereoCapture  # noqa: E402
 from bubblebox_ctrl.cameras.fake import ADDRESSES, FakeCamera, ensure_loopback_addresses  # noqa: E402
+from bubblebox_ctrl.capture import CaptureOptions, StereoCapture  # noqa: E402
 
 
 def single_camera_ceiling(size, rate, seconds):

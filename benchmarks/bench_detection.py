@@ -21,12 +21,11 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from ti_synth import random_poses, render_view  # noqa: E402
-
 from bubblebox_cal.calibration.board_detection import detect_session  # noqa: E402
 from bubblebox_cal.calibration.intrinsics import calibrate_intrinsics, opencv_inputs  # noqa: E402
 from bubblebox_cal.calibration.targets import parse_target  # noqa: E402
 from bubblebox_core.session import CameraInfo, SessionWriter  # noqa: E402
+from ti_synth import random_poses, render_view  # noqa: E402
 
 SPEC = "charuco:10x7:0.03:0.022:DICT_5X5_100"
 

@@ -5,7 +5,7 @@ and vectorized the same way as ours (numpy, same blocks), so the ratio measures 
 
     .venv/bin/python benchmarks/bench_flat_port.py [--n 1000000] [--repeat 5] [--json]
 
-Targets (issue 2): flat port <= 5x the pinhole cost, >= 20x faster than the numeric-Newton reference.
+Targets: flat port <= 5x the pinhole cost, >= 20x faster than the numeric-Newton reference.
 """
 from __future__ import annotations
 

@@ -36,11 +36,10 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bubblebox_core.session import open_session  # noqa: E402
-
 from bubblebox_cal.reconstruction import pipeline  # noqa: E402
 from bubblebox_cal.simulation.bubbles import random_bubbles, simulate_sequence  # noqa: E402
 from bubblebox_cal.simulation.rig_file import load_rig  # noqa: E402
+from bubblebox_core.session import open_session  # noqa: E402
 
 CAMERA_MODEL = "camera model (rig.backproject / rig.project)"
 
@@ -152,7 +151,7 @@ def pin_one_core():
 
 def reference_detect(img, *, min_area_px=12, threshold=None, dark_level=26.0):
     """detection.detect as it was before this benchmark (git 9a5fca8): np.median, numpy threshold, a zeroed
-    full-size mask allocated per contour. Same output (tests/test_reconstruction_speed.py)."""
+    full-size mask allocated per contour. Same output (tests/cal/reconstruction/test_reconstruction_speed.py)."""
     Detection = pipeline.detection.Detection
     bg = float(np.median(img[::4, ::4]))
     thr = threshold if threshold is not None else 0.5 * (bg + dark_level)

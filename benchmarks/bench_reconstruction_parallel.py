@@ -17,12 +17,11 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import cv2  # noqa: E402
 
-from bubblebox_core.session import open_session  # noqa: E402
-
-from bubblebox_cal.reconstruction import pipeline  # noqa: E402
 from bubblebox_cal.geometry.ray_cache import CachedRig  # noqa: E402
+from bubblebox_cal.reconstruction import pipeline  # noqa: E402
 from bubblebox_cal.simulation.bubbles import random_bubbles, simulate_sequence  # noqa: E402
 from bubblebox_cal.simulation.rig_file import load_rig  # noqa: E402
+from bubblebox_core.session import open_session  # noqa: E402
 
 IMAGES = []     # filled before the pool forks: the workers share the decoded frames
 _RIG = None

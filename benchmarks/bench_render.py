@@ -8,7 +8,7 @@ backdrop, sensor effects; `render_board_view(..., rays=...)`), the median of --r
 
     .venv/bin/python benchmarks/bench_render.py [--supersample 4] [--repeat 3] [--json]
 
-Target (issue 3): <= 1 s per image through the flat-port stack.
+Target: <= 1 s per image through the flat-port stack.
 """
 from __future__ import annotations
 
@@ -20,11 +20,11 @@ import time
 
 import numpy as np
 
+from bubblebox_cal.calibration.targets import parse_target
 from bubblebox_cal.geometry import poses
 from bubblebox_cal.geometry.camera import Camera
-from bubblebox_cal.simulation.default_cameras import bubblebox_flatport_camera
 from bubblebox_cal.geometry.lenses.models import LensModel
-from bubblebox_cal.calibration.targets import parse_target
+from bubblebox_cal.simulation.default_cameras import bubblebox_flatport_camera
 from bubblebox_cal.simulation.render import camera_rays, render_board_view
 
 

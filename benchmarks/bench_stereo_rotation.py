@@ -24,7 +24,6 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import calib_scenes as S  # noqa: E402
-
 from bubblebox_cal.calibration import workflows as W  # noqa: E402
 from bubblebox_cal.geometry.camera import Camera  # noqa: E402
 from bubblebox_cal.simulation.default_cameras import bubblebox_dome_camera, bubblebox_flatport_camera  # noqa: E402

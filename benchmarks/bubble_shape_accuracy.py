@@ -8,11 +8,10 @@ edges, both priors. Prints a markdown table.
 import cv2
 import numpy as np
 
+from bubblebox_cal.geometry.triangulation import triangulate_pixels
 from bubblebox_cal.reconstruction import shape
 from bubblebox_cal.simulation import bubbles as simulator
-from bubblebox_cal.geometry.triangulation import triangulate_pixels
 from bubblebox_cal.simulation.rig_file import load_rig
-
 
 PAIRS = {90: ("cam0", "cam1"), 20: ("cam0", "cam2")}
 

@@ -13,15 +13,14 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from bundle_helpers import board_poses, rot, stereo_rig, synthetic_observations  # noqa: E402
-
 from bubblebox_cal.bundle import load_bundle  # noqa: E402
 from bubblebox_cal.bundle.deploy import deploy, parse_target  # noqa: E402
 from bubblebox_cal.bundle.format import make_bundle, with_validation, write_bundle  # noqa: E402
 from bubblebox_cal.bundle.validation import validate_observations  # noqa: E402
-from bubblebox_cal.geometry.rig import Rig  # noqa: E402
 from bubblebox_cal.calibration.targets import parse_target as board_spec  # noqa: E402
+from bubblebox_cal.geometry.rig import Rig  # noqa: E402
 from bubblebox_core.atomic import atomic_write_bytes  # noqa: E402
+from bundle_helpers import board_poses, rot, stereo_rig, synthetic_observations  # noqa: E402
 
 
 def best(f, n=20):

@@ -13,10 +13,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from bubblebox_core.session import open_session  # noqa: E402
-
 import recon_table1_scene as T  # noqa: E402
 from bubblebox_cal.reconstruction import pipeline  # noqa: E402
+from bubblebox_core.session import open_session  # noqa: E402
 
 PAPER = {"Truth": (12785.72, 42.62, 35.94, 300), "WB": (11391.93, 39.83, 36.00, 286),
          "SB": (18823.21, 66.04, 36.16, 285), "Mono": (15028.2, 52.18, None, 288)}

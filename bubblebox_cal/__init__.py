@@ -1,6 +1,8 @@
 """bubblebox_cal — the geometry side of bubblebox: camera and housing models, calibration, bundle, pipeline."""
 from bubblebox_core import __version__
 
+__all__ = ["__version__", "load_bundle", "load_camera", "save_camera"]
+
 # lazy exports: keep `import bubblebox_cal` light (the box imports only the bundle loader)
 _LAZY = {
     "load_bundle": "bubblebox_cal.bundle.loader",

@@ -1,4 +1,8 @@
-"""Atomic, durable file writes: temp file in the same folder + fsync + rename + fsync of the folder."""
+"""Atomic, durable file writes: temp file in the same folder + fsync + rename + fsync of the folder.
+
+Files get the mode an ordinary `open(path, "w")` would give them (0666 less the umask), so colleagues on a
+shared workstation can read sessions, plots and bundles; the temporary file itself starts private (mkstemp).
+"""
 from __future__ import annotations
 
 import json
@@ -16,6 +20,20 @@ def fsync_dir(path: str | os.PathLike) -> None:
         os.close(fd)
 
 
+def current_umask() -> int:
+    """The process umask, read without changing it (Linux /proc; elsewhere set and restored at once)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, durable: bool = True) -> Path:
     """Write `data` to `path` so that readers see either the old file or the whole new one, never a part."""
     path = Path(path)
@@ -23,6 +41,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, durable: bool = 
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
+            os.fchmod(f.fileno(), 0o666 & ~current_umask())
             f.write(data)
             f.flush()
             if durable:

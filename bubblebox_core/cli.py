@@ -18,6 +18,7 @@ from typing import Sequence
 
 from bubblebox_core.errors import EXIT_CHECK_FAILED, EXIT_INTERNAL, EXIT_OK, EXIT_USAGE, BubbleboxError
 
+
 def build_parser(prog: str, description: str, commands: Sequence[tuple[str, str]], version: str):
     parser = argparse.ArgumentParser(prog=prog, description=description)
     parser.add_argument("--version", action="version", version=f"{prog} {version}")

@@ -45,7 +45,7 @@ def check_header(doc, source: str, fmt: str, versions: int | Iterable[int], *,
     if doc.get("version") not in allowed:
         readable = " or ".join(str(v) for v in allowed)
         raise error(f"{source}: field 'version' is {doc.get('version')!r}; this bubblebox reads version "
-                    f"{readable}")
+                    f"{readable} (a newer file needs a newer bubblebox)")
     return doc
 
 

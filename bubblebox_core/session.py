@@ -27,6 +27,7 @@ from typing import Iterable, Sequence
 
 from bubblebox_core.atomic import append_line_durable, atomic_write_bytes, atomic_write_json, sync_filesystem
 from bubblebox_core.errors import InputError
+from bubblebox_core.jsonio import check_header, parse_json_text
 
 FORMAT = "bubblebox-session"
 VERSION = 1
@@ -185,7 +186,7 @@ class SessionWriter:
 
     def close(self, state: str = "complete", error: str | None = None) -> None:
         if state not in STATES:
-            raise ValueError(f"state must be one of {STATES}")
+            raise InputError(f"state must be one of {STATES}")
         if not self._files:
             return
         with self._lock:
@@ -300,15 +301,8 @@ def open_session(paths: str | os.PathLike | Sequence[str | os.PathLike]) -> Sess
 
 def _read_session_dir(root: Path) -> Session:
     mpath = root / MANIFEST
-    try:
-        manifest = json.loads(mpath.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
-        raise SessionError(f"{mpath}: not valid JSON ({e}); the session manifest is damaged") from None
-    if manifest.get("format") != FORMAT:
-        raise SessionError(f"{mpath}: field 'format' is {manifest.get('format')!r}, expected {FORMAT!r}")
-    if manifest.get("version") != VERSION:
-        raise SessionError(f"{mpath}: field 'version' is {manifest.get('version')!r}; this bubblebox reads "
-                           f"version {VERSION} (upgrade bubblebox to read newer sessions)")
+    manifest = check_header(parse_json_text(mpath.read_text(encoding="utf-8"), f"{mpath}", error=SessionError),
+                            str(mpath), FORMAT, VERSION, error=SessionError)
     cams = manifest.get("cameras")
     if not isinstance(cams, list) or not cams or not all(isinstance(c, dict) and "name" in c for c in cams):
         raise SessionError(f"{mpath}: field 'cameras' must be a non-empty list of objects with 'name'")

@@ -26,9 +26,19 @@ from typing import Callable
 
 import numpy as np
 
-from bubblebox_ctrl.cameras.aravis import CameraError, CameraLost, CameraSettings, FrameIdUnwrapper, GigECamera, discover, open_camera
-from bubblebox_core.session import CameraInfo, SessionWriter
 from bubblebox_core.errors import HardwareError
+from bubblebox_core.session import CameraInfo, SessionWriter
+from bubblebox_ctrl.board_feedback import Coverage
+from bubblebox_ctrl.cameras.aravis import (
+    CameraError,
+    CameraLost,
+    CameraSettings,
+    FrameIdUnwrapper,
+    GigECamera,
+    discover,
+    open_camera,
+)
+from bubblebox_ctrl.trigger.box import TriggerBox, TriggerBoxError
 
 FIRST_FRAME_TIMEOUT_S = 5.0
 
@@ -451,7 +461,6 @@ class StereoCapture:
                             self._latest.pop(key, None)
 
     def _board_loop(self, finder, applied) -> None:
-        from bubblebox_ctrl.board_feedback import Coverage
 
         cov = {st.name: Coverage(applied[i]["width"], applied[i]["height"]) for i, st in enumerate(self.states)}
         self.board_results = {}
@@ -524,13 +533,11 @@ class StereoCapture:
 
 # ---------------------------------------------------------------- hardware trigger box
 def _trigger_box_class():
-    from bubblebox_ctrl.trigger.box import TriggerBox
 
     return TriggerBox
 
 
 def _open_trigger_box(cls, url):
-    from bubblebox_ctrl.trigger.box import TriggerBoxError
 
     try:
         return cls(url)

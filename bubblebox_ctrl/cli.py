@@ -1,8 +1,8 @@
 """`bubblebox-ctrl`: the instrument side (trigger box, cameras, capture, video sync)."""
 from __future__ import annotations
 
-from bubblebox_ctrl import __version__
 from bubblebox_core.cli import run_cli
+from bubblebox_ctrl import __version__
 
 # (subcommand, module). Each module: HELP, add_arguments(parser), run(args) -> exit code.
 COMMANDS: list[tuple[str, str]] = [

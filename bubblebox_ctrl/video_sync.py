@@ -22,7 +22,9 @@ import math
 from pathlib import Path
 
 import numpy as np
+
 from bubblebox_core.errors import CheckFailed, InputError
+from bubblebox_core.session import CameraInfo, SessionWriter
 
 
 class VideoSyncError(CheckFailed):
@@ -269,7 +271,7 @@ def synchronize(left: Brightness, right: Brightness, *, readout: float = 1.0, pa
     fr = find_flash(right, readout=readout, **kw)
     c_pattern = 1.0
     if pattern:
-        (pl, rl), (pr, rr) = check_pattern(fl, pattern, left.path), check_pattern(fr, pattern, right.path)
+        (_, rl), (_, rr) = check_pattern(fl, pattern, left.path), check_pattern(fr, pattern, right.path)
         c_pattern = math.exp(-((max(rl, rr) / 0.15) ** 2))
     el, er = fl.edges, fr.edges
     if len(el) == len(er) and len(fl.rising) == len(fr.rising):
@@ -302,8 +304,6 @@ def extract_pairs(left_path, right_path, sync: SyncResult, out, *, every: int = 
     Session frame index = LEFT frame index. Frames of the flash itself are skipped unless skip_flash=False.
     """
     import cv2
-
-    from bubblebox_core.session import CameraInfo, SessionWriter
 
     k = sync.pair_offset
     caps = [cv2.VideoCapture(str(left_path)), cv2.VideoCapture(str(right_path))]

@@ -172,7 +172,7 @@ def gen_py(spec: dict, h: str) -> str:
         f"CPU_HZ = {clk['cpu_hz']}",
         f"TIMER_PRESCALER = {clk['timer_prescaler']}",
         f"TICKS_PER_SECOND = {clk['ticks_per_second']}",
-        f"TICK = 1.0 / TICKS_PER_SECOND  # s",
+        "TICK = 1.0 / TICKS_PER_SECOND  # s",
         f"MIN_EDGE_GAP = {lim['min_edge_gap']!r}  # s",
         f"LED_WIDTH_ABS_MAX = {lim['led_width_abs_max']!r}  # s",
         f"START_LEAD = {lim['start_lead']!r}  # s",

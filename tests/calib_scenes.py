@@ -5,13 +5,12 @@ law and Fermat's principle in the housing tests) and 0.3 px Gaussian noise is ad
 """
 import numpy as np
 
-from bubblebox_cal.geometry import poses
 from bubblebox_cal.calibration.adjustment import View
-from bubblebox_cal.geometry.camera import Camera
+from bubblebox_cal.calibration.targets import parse_target
+from bubblebox_cal.geometry import poses
 from bubblebox_cal.geometry.housings.dome import DomePort
 from bubblebox_cal.geometry.housings.flat import FlatPort
 from bubblebox_cal.geometry.lenses.models import LensModel
-from bubblebox_cal.calibration.targets import parse_target
 
 LENS = LensModel("OPENCV", [720, 720, 512, 512, -0.05, 0.01, 0.0, 0.0], 1024, 1024)
 BOARD = parse_target("charuco:14x10:0.014:0.010:DICT_5X5_250")  # 19.6 x 14 cm: the largest that fits the corridor

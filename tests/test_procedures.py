@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from bubblebox_cal.calibration.targets import parse_target
-from bubblebox_cal.simulation.rig_file import load_rig
 from bubblebox_cal.simulation.board_sessions import simulate_session
+from bubblebox_cal.simulation.rig_file import load_rig
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET = "charuco:10x7:0.020:0.015:DICT_5X5_100"

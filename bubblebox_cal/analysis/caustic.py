@@ -31,6 +31,7 @@ from scipy.optimize import least_squares
 
 from bubblebox_cal.geometry.camera import Camera
 from bubblebox_cal.geometry.lenses.models import LensModel
+from bubblebox_core.errors import InputError
 
 PERSPECTIVE_OK = "perspective-ok"
 REFRACTIVE_REQUIRED = "refractive-required"
@@ -56,7 +57,7 @@ def image_box(width: int, height: int, roi=None) -> tuple[float, float, float, f
         return 0.0, 0.0, width - 1.0, height - 1.0
     u0, v0, u1, v1 = (float(x) for x in roi)
     if not (0 <= u0 < u1 <= width - 1 and 0 <= v0 < v1 <= height - 1):
-        raise ValueError(f"region of interest {u0:g}:{v0:g}:{u1:g}:{v1:g} px must satisfy 0 <= u0 < u1 <= "
+        raise InputError(f"region of interest {u0:g}:{v0:g}:{u1:g}:{v1:g} px must satisfy 0 <= u0 < u1 <= "
                          f"{width - 1} and 0 <= v0 < v1 <= {height - 1}")
     return u0, v0, u1, v1
 
@@ -189,7 +190,7 @@ def caustic(camera: Camera, n: int = 41, step_px: float = 0.25, roi=None) -> Cau
     X[~real] = np.nan
 
     if valid.sum() < 3:
-        raise ValueError(f"caustic: only {int(valid.sum())} of {N} grid pixels have a ray in the outer medium "
+        raise InputError(f"caustic: only {int(valid.sum())} of {N} grid pixels have a ray in the outer medium "
                          "(total internal reflection or the lens model fails everywhere)")
     p, l, rms = ray_axis(o0[valid], d0[valid])
     foot = p                                                         # the axis point closest to the centre
@@ -320,7 +321,7 @@ def fit_perspective(camera: Camera, z_range: tuple[float, float], model: str = "
     it does; `prior_px` records the weight used (0: the plain least-squares optimum).
     """
     if model not in FIT_MODELS:
-        raise ValueError(f"perspective model {model!r} unknown; use one of {', '.join(FIT_MODELS)}")
+        raise InputError(f"perspective model {model!r} unknown; use one of {', '.join(FIT_MODELS)}")
     if samples is None:
         px, X, _, ok = points_at_depths(camera, pixel_grid(camera.width, camera.height, n),
                                         np.linspace(z_range[0], z_range[1], n_depths))
@@ -328,7 +329,7 @@ def fit_perspective(camera: Camera, z_range: tuple[float, float], model: str = "
     else:
         px, X = (np.asarray(s, float) for s in samples)
     if len(px) < 12:
-        raise ValueError(f"only {len(px)} valid samples in the working range {z_range} m: the range must lie "
+        raise InputError(f"only {len(px)} valid samples in the working range {z_range} m: the range must lie "
                          "outside the housing, in front of the camera")
     W, H = camera.width, camera.height
     for prior_px in PRIOR_STEPS_PX:
@@ -535,14 +536,14 @@ def check(camera: Camera, z_range: tuple[float, float], threshold_px: float = DE
     """
     z0, z1 = float(z_range[0]), float(z_range[1])
     if not (math.isfinite(z0) and math.isfinite(z1) and 0 < z0 < z1):
-        raise ValueError(f"working range {z0}:{z1} m: need 0 < near < far")
+        raise InputError(f"working range {z0}:{z1} m: need 0 < near < far")
     if not threshold_px > 0:
-        raise ValueError(f"threshold {threshold_px} px: must be > 0")
+        raise InputError(f"threshold {threshold_px} px: must be > 0")
     box = image_box(camera.width, camera.height, roi)
     grid = pixel_grid(camera.width, camera.height, n, roi)
     px, X, _, ok = points_at_depths(camera, grid, np.linspace(z0, z1, n_depths))
     if ok.sum() < 12:
-        raise ValueError(f"working range {z0}:{z1} m: fewer than 12 of {ok.size} samples lie outside the "
+        raise InputError(f"working range {z0}:{z1} m: fewer than 12 of {ok.size} samples lie outside the "
                          "housing; start the range beyond the port")
     fit = fit_perspective(camera, (z0, z1), model=model, samples=(px[ok], X[ok]))
     e_px, e_3d = evaluate(fit, px, X)

@@ -6,9 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bubblebox_core.atomic import atomic_write_bytes
-
 from bubblebox_cal.analysis.caustic import CausticCheck
+from bubblebox_core.atomic import atomic_write_bytes
 
 
 def plot_check(result: CausticCheck, path, title: str = "") -> Path:

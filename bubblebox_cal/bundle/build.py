@@ -1,10 +1,15 @@
-"""One call for the calibration (issue 7) and `make demo`: rig + observations -> validated, written bundle.
+"""One call for the calibration workflows and `make demo`: rig + observations -> validated, written bundle.
 
     doc, path = build_bundle(rig, out="demo-output/bundle", water=WaterConditions.tank_fresh_20c(),
                              method="calibration", observations=obs, board=board, session="SESSION")
     # then: deploy.deploy(path, deploy.parse_target("demo-output/box"))
 """
 from __future__ import annotations
+
+from bubblebox_cal.bundle.format import make_bundle, water_section, with_validation, write_bundle
+from bubblebox_cal.bundle.provenance import acquisition_from_session, session_fingerprint
+from bubblebox_cal.bundle.validation import load_profile, validate_observations
+from bubblebox_core.errors import InputError
 
 
 def build_bundle(rig, *, out, water, method: str, observations: dict | None = None, board=None,
@@ -13,9 +18,6 @@ def build_bundle(rig, *, out, water, method: str, observations: dict | None = No
     """Make a bundle of `rig`, validate it against `observations` of `board` when given (else it stays
     NOT_VALIDATED), record `session`'s fingerprint and acquisition settings, write it atomically to `out`.
     Returns (document, file path). `water`: refractive index, dict or WaterConditions."""
-    from bubblebox_cal.bundle.format import make_bundle, water_section, with_validation, write_bundle
-    from bubblebox_cal.bundle.provenance import acquisition_from_session, session_fingerprint
-    from bubblebox_cal.bundle.validation import load_profile, validate_observations
 
     inputs = list(inputs or [])
     if session is not None:
@@ -27,7 +29,7 @@ def build_bundle(rig, *, out, water, method: str, observations: dict | None = No
                       notes=notes)
     if observations is not None:
         if board is None:
-            raise ValueError("build_bundle: observations need the board they show")
+            raise InputError("build_bundle: observations need the board they show")
         v = validate_observations(rig, observations, board, profile if isinstance(profile, dict)
                                   else load_profile(profile))
         if session is not None:

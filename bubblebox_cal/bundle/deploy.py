@@ -199,7 +199,7 @@ def deploy(bundle_path, target: Target, *, force: bool = False, keep: int = 5,
     data = f.read_bytes()
     try:
         user = getpass.getuser()
-    except Exception:
+    except (KeyError, OSError):  # no login name and no passwd entry (containers)
         user = None
     req = {"action": "deploy", "data_b64": base64.b64encode(data).decode("ascii"),
            "sha256": hashlib.sha256(data).hexdigest(), "keep": keep, "force": force, "deployed_by": user,

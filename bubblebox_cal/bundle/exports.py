@@ -9,6 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from bubblebox_cal.bundle.errors import BundleError
+from bubblebox_cal.geometry.poses import invert
+from bubblebox_cal.io.calibmar import CameraFileError, write_calibmar
+from bubblebox_cal.io.mrcal import MrcalIOError, write_cameramodel
+from bubblebox_cal.io.opencv import OpenCVIOError, write_opencv_camera, write_opencv_stereo
 
 FORMATS = ("calibmar", "opencv", "mrcal")
 
@@ -24,8 +28,6 @@ def _refuse_refractive(rig, fmt: str):
 def export_calibmar(rig, out_dir) -> list[Path]:
     """One `<name>.calibration.yaml` per camera; cameras after the first carry their pose in the first
     camera's frame (calibmar's cam_to_world_* fields)."""
-    from bubblebox_cal.io.calibmar import CameraFileError, write_calibmar
-    from bubblebox_cal.geometry.poses import invert
 
     out = Path(out_dir)
     first = rig.names[0]
@@ -43,8 +45,6 @@ def export_opencv(rig, out_dir) -> list[Path]:
     """`stereo.yaml` (first two cameras): K1 D1 K2 D2 R T E F with x2 = R x1 + T (camera2_from_camera1, metres),
     as cv2.stereoCalibrate returns them; `<name>.yaml` per camera (camera_matrix, distortion_coefficients).
     Written by opencv_io."""
-    from bubblebox_cal.io.opencv import OpenCVIOError, write_opencv_camera, write_opencv_stereo
-    from bubblebox_cal.geometry.poses import invert
 
     _refuse_refractive(rig, "OpenCV's K, D")
     out = Path(out_dir)
@@ -64,8 +64,6 @@ def export_opencv(rig, out_dir) -> list[Path]:
 
 def export_mrcal(rig, out_dir) -> list[Path]:
     """One `<name>.cameramodel` per camera (mrcal_io), extrinsics = camera_from_rig (mrcal's reference = rig)."""
-    from bubblebox_cal.io.mrcal import MrcalIOError, write_cameramodel
-    from bubblebox_cal.geometry.poses import invert
 
     _refuse_refractive(rig, "mrcal's .cameramodel")
     out = Path(out_dir)

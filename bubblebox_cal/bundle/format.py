@@ -18,6 +18,9 @@ from pathlib import Path
 from bubblebox_cal.bundle import canonical
 from bubblebox_cal.bundle.errors import BundleCorruptError, BundleError, BundleVersionError
 from bubblebox_cal.bundle.migrations import CURRENT_VERSION, MIGRATIONS, detect_version
+from bubblebox_cal.geometry.rig import Rig
+from bubblebox_core import __version__
+from bubblebox_core.atomic import atomic_write_bytes
 
 FORMAT = "bubblebox-calibration-bundle"
 FILE_NAME = "bundle.json"
@@ -85,7 +88,6 @@ def make_bundle(rig, *, water, method: str, acquisition: dict | None = None, inp
     calibrated in). inputs: [{"kind": "session"|"calibmar-camera"|..., "path": ..., "sha256": ...}].
     validation: a validation section (see validation.py); default NOT_VALIDATED.
     """
-    from bubblebox_cal import __version__
 
     now = utc_now()
     if isinstance(water, (int, float)):
@@ -97,7 +99,7 @@ def make_bundle(rig, *, water, method: str, acquisition: dict | None = None, inp
         rig_d["description"] = rig_description
     try:
         op = operator if operator is not None else getpass.getuser()
-    except Exception:
+    except (KeyError, OSError):  # no login name and no passwd entry (containers)
         op = None
     doc = {
         "format": FORMAT,
@@ -150,7 +152,6 @@ def bundle_file(path: str | os.PathLike) -> Path:
 def write_bundle(doc: dict, path: str | os.PathLike) -> Path:
     """Write a sealed bundle atomically. `path` ending in .json is the file; otherwise a directory gets
     `bundle.json`. Returns the file written."""
-    from bubblebox_core.atomic import atomic_write_bytes
 
     problem = canonical.checksum_problem(doc)
     if problem:
@@ -221,7 +222,6 @@ def read_bundle(path: str | os.PathLike) -> tuple[dict, Path]:
 
 def rig_of(doc: dict, source: str = "bundle"):
     """The `Rig` of a checked bundle document."""
-    from bubblebox_cal.geometry.rig import Rig
 
     try:
         return Rig.from_dict({"cameras": doc["rig"]["cameras"]}, source=f"{source}: rig")

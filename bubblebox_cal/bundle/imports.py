@@ -14,6 +14,11 @@ from pathlib import Path
 import numpy as np
 
 from bubblebox_cal.bundle.errors import BundleError
+from bubblebox_cal.bundle.format import make_bundle
+from bubblebox_cal.geometry.poses import check_pose
+from bubblebox_cal.geometry.rig import Rig
+from bubblebox_cal.io.calibmar import CameraFileError, read_calibmar_with_pose
+from bubblebox_cal.io.camera_files import load_camera
 
 
 def _sha(path: Path) -> str:
@@ -22,7 +27,6 @@ def _sha(path: Path) -> str:
 
 def read_rig_json(path, names: list[str]) -> dict:
     """{name: rig_from_camera 4x4} for `names` (camera order) from a RIG.json file."""
-    from bubblebox_cal.geometry.poses import check_pose
 
     p = Path(path)
     try:
@@ -61,10 +65,6 @@ def read_rig_json(path, names: list[str]) -> dict:
 def import_bundle(cameras: list[tuple[str | None, str]], rig_json=None, *, water_index: float | None = None,
                   operator: str | None = None, notes: str | None = None, session=None) -> dict:
     """cameras: [(name or None, camera file)] in rig order -> a sealed, NOT_VALIDATED bundle document."""
-    from bubblebox_cal.io.calibmar import CameraFileError, read_calibmar_with_pose
-    from bubblebox_cal.io.camera_files import load_camera
-    from bubblebox_cal.geometry.rig import Rig
-    from bubblebox_cal.bundle.format import make_bundle
 
     if not cameras:
         raise BundleError("give at least one --camera file")

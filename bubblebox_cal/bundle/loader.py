@@ -9,9 +9,10 @@ import dataclasses
 import os
 from pathlib import Path
 
-from bubblebox_cal.geometry.rig import Rig
 from bubblebox_cal.bundle.errors import BundleNotValidatedError
 from bubblebox_cal.bundle.format import read_bundle, rig_of
+from bubblebox_cal.geometry.rig import Rig
+from bubblebox_core.errors import InputError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,7 +58,7 @@ class BundleRig(Rig):
                                 f"{type(water).__name__}")
             n = float(attr() if callable(attr) else attr)
         if not 1.0 <= n <= 2.0:
-            raise ValueError(f"with_water: refractive index {n} is outside [1, 2]")
+            raise InputError(f"with_water: refractive index {n} is outside [1, 2]")
         cams = {k: c.with_outer_index(n) for k, c in self.cameras.items()}
         return dataclasses.replace(self, cameras=cams, water_index=n, water=water)
 

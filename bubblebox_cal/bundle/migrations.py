@@ -9,6 +9,9 @@ from __future__ import annotations
 import hashlib
 import json
 
+from bubblebox_cal.geometry.poses import invert
+from bubblebox_core import __version__
+
 CURRENT_VERSION = 1
 
 
@@ -35,9 +38,6 @@ def migrate_v0_to_v1(doc: dict) -> dict:
     """v0: cameras as a mapping with 16-number row-major `pose` = camera_from_rig, `size` = [w, h],
     `water_index`, boolean `validated` (no thresholds kept, so it becomes NOT_VALIDATED)."""
     import numpy as np
-
-    from bubblebox_cal import __version__
-    from bubblebox_cal.geometry.poses import invert
 
     cams = []
     for name, c in doc["cameras"].items():

@@ -1,7 +1,7 @@
 """Provenance helpers: fingerprints of input sessions and the acquisition settings they were recorded with.
 
-Used by `bundle import --session` and `validate --session`, and meant for the calibration of issue 7 (which will
-pass a session's acquisition and fingerprint to `format.make_bundle`).
+Used by `bundle import --session`, `validate --session` and the calibration workflows (which pass a session's
+acquisition and fingerprint to `format.make_bundle`).
 """
 from __future__ import annotations
 
@@ -9,13 +9,13 @@ import hashlib
 import statistics
 from pathlib import Path
 
+from bubblebox_cal.bundle.errors import BundleError
+from bubblebox_core.session import SessionError, open_session
+
 
 def session_fingerprint(path) -> dict:
     """{kind: "session", path, sha256, files, bytes}: SHA-256 over the session's manifest, frame lists and the
     bytes of every image they name (relative path + NUL + content, sorted), so any changed frame changes it."""
-    from bubblebox_core.session import SessionError, open_session
-
-    from bubblebox_cal.bundle.errors import BundleError
 
     try:
         s = open_session(path)
@@ -41,7 +41,6 @@ def session_fingerprint(path) -> dict:
 def acquisition_from_session(path) -> dict:
     """The bundle's `acquisition` section from a session: trigger settings from its `meta.trigger`, and per
     camera the median `exposure_s` / `gain_db` of the frames that recorded them."""
-    from bubblebox_core.session import open_session
 
     s = open_session(path)
     acq: dict = {}

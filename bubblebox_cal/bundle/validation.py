@@ -14,7 +14,8 @@ two rays (`Rig.backproject`, midpoint of the common perpendicular, rig frame, me
 | uncertainty_centre_m | 1-sigma worst-axis triangulation error at the corridor centre for `pixel_sigma_px` | weak geometry |
 | kfold_holdout_px | mean reprojection RMS of held-out frames after recalibrating without them (profile `kfold_folds` > 0; 0 = not run) | overfitting, an unstable or under-determined rig |
 
-Thresholds live in a profile (JSON or TOML, see docs/bundle-format.md); `DEFAULT_PROFILE` is documented there.
+Thresholds live in a profile (JSON or TOML, see docs/bundle-format.md); the shipped ones are data files in
+`bundle/profiles/` (`DEFAULT_PROFILE` = `bubblebox-default-v1.json`).
 """
 from __future__ import annotations
 
@@ -23,27 +24,28 @@ import json
 from pathlib import Path
 
 import numpy as np
-from bubblebox_core.errors import InputError
 
-DEFAULT_PROFILE = {
-    "name": "bubblebox-default-v1",
-    "pixel_sigma_px": 0.3,
-    # corridor centre in the rig frame (m); null = the point nearest to the cameras' principal rays
-    "corridor_centre_rig_m": None,
-    "coverage_grid": [10, 10],
-    "min_points": 50,
-    # k-fold cross-validation: recalibrate (rig + housings) without each fold's frames; 0 = not run (it costs a
-    # calibration per fold)
-    "kfold_folds": 0,
-    "thresholds": {
-        "kfold_holdout_px": {"warn_above": 0.6, "fail_above": 1.0},
-        "reprojection_rms_px": {"warn_above": 0.35, "fail_above": 0.6},
-        "epipolar_rms_m": {"warn_above": 0.15e-3, "fail_above": 0.3e-3},
-        "scale_error": {"warn_above": 0.0008, "fail_above": 0.0015},
-        "coverage": {"warn_below": 0.3, "fail_below": 0.1},
-        "uncertainty_centre_m": {"warn_above": 0.2e-3, "fail_above": 0.5e-3},
-    },
-}
+from bubblebox_cal.bundle.format import utc_now
+from bubblebox_cal.geometry.triangulation import corridor_centre, triangulate_pixels
+from bubblebox_core.errors import InputError
+from bubblebox_core.jsonio import read_versioned_json
+
+PROFILE_DIR = Path(__file__).with_name("profiles")
+PROFILE_FORMAT = "bubblebox-validation-profile"
+DEFAULT_PROFILE_NAME = "bubblebox-default-v1"
+
+
+def shipped_profiles() -> dict[str, Path]:
+    """The profiles shipped with bubblebox (`bundle/profiles/NAME.json`): the registry of named profiles."""
+    return {p.stem: p for p in sorted(PROFILE_DIR.glob("*.json"))}
+
+
+def _shipped(name: str) -> dict:
+    d = read_versioned_json(shipped_profiles()[name], PROFILE_FORMAT, 1, error=ProfileError,
+                            what="validation profile")
+    return {k: v for k, v in d.items() if k not in ("format", "version", "comment")}
+
+
 RANK = {"PASS": 0, "NOT_RUN": 0, "WARN": 1, "FAIL": 2}
 
 
@@ -51,11 +53,17 @@ class ProfileError(InputError):
     """A validation profile file that cannot be used; the message names the file and the field."""
 
 
+DEFAULT_PROFILE = _shipped(DEFAULT_PROFILE_NAME)
+
+
 def load_profile(path=None, overrides: dict | None = None) -> dict:
-    """DEFAULT_PROFILE, updated from a JSON or TOML file (only the keys it gives), then `overrides`."""
+    """DEFAULT_PROFILE, updated from a shipped profile name or a JSON or TOML file (only the keys it gives),
+    then `overrides`."""
     prof = copy.deepcopy(DEFAULT_PROFILE)
     sources = []
-    if path is not None:
+    if path is not None and str(path) in shipped_profiles():
+        sources.append((str(path), _shipped(str(path))))
+    elif path is not None:
         p = Path(path)
         try:
             text = p.read_text(encoding="utf-8")
@@ -68,7 +76,7 @@ def load_profile(path=None, overrides: dict | None = None) -> dict:
                 d = tomllib.loads(text)
             else:
                 d = json.loads(text)
-        except Exception as e:
+        except (ValueError, RecursionError) as e:  # tomllib.TOMLDecodeError and JSONDecodeError are ValueErrors
             raise ProfileError(f"{p}: not valid {'TOML' if p.suffix.lower() == '.toml' else 'JSON'} ({e})") from None
         sources.append((str(p), d))
     if overrides:
@@ -97,7 +105,6 @@ def load_profile(path=None, overrides: dict | None = None) -> dict:
 
 
 # ---------------------------------------------------------------------------------------- geometry
-from bubblebox_cal.geometry.triangulation import corridor_centre, triangulate_midpoint, triangulate_pixels  # noqa: E402,F401
 
 
 def centre_uncertainty(rig, cam_a: str, cam_b: str, X, sigma_px: float, step_px: float = 0.05):
@@ -202,16 +209,15 @@ def _coverage(observations, cam, lens, grid):
 def validate_observations(rig, observations: dict, board, profile: dict | None = None,
                           cameras: tuple[str, str] | None = None) -> dict:
     """Run the gates on board observations -> a bundle `validation` section (verdict, reason, checks)."""
-    from bubblebox_cal.bundle.format import utc_now
 
     prof = profile or load_profile()
     th = prof["thresholds"]
     cam_a, cam_b = cameras or tuple(rig.names[:2])
     if len(rig.names) < 2:
-        raise ValueError("validation needs a rig of at least two cameras")
+        raise InputError("validation needs a rig of at least two cameras")
     for c in (cam_a, cam_b):
         if c not in observations:
-            raise ValueError(f"no observations for camera {c!r} (have: {', '.join(map(str, observations))})")
+            raise InputError(f"no observations for camera {c!r} (have: {', '.join(map(str, observations))})")
     frames, ids, pa, pb = _pairs(observations, cam_a, cam_b)
     X, dist, ok = triangulate_pixels(rig, cam_a, pa, cam_b, pb)
     n_ok = int(ok.sum())

@@ -23,6 +23,7 @@ from threadpoolctl import threadpool_limits
 
 from bubblebox_cal.geometry import poses
 from bubblebox_cal.geometry.camera import Camera
+from bubblebox_core.errors import InputError
 
 INVALID_RESIDUAL_PX = 100.0
 
@@ -43,7 +44,7 @@ class View:
         P = np.asarray(self.object_points, float).reshape(-1, 3)
         u = np.asarray(self.pixels, float).reshape(-1, 2)
         if P.shape[0] != u.shape[0]:
-            raise ValueError(f"view {self.camera}/{self.frame}: {P.shape[0]} object points but {u.shape[0]} pixels")
+            raise InputError(f"view {self.camera}/{self.frame}: {P.shape[0]} object points but {u.shape[0]} pixels")
         object.__setattr__(self, "object_points", P)
         object.__setattr__(self, "pixels", u)
 
@@ -104,7 +105,7 @@ class Adjustment:
         self.frames = sorted({v.frame for v in views})
         missing = [f for f in self.frames if f not in rig_from_target]
         if missing:
-            raise ValueError(f"no starting target pose for frames {missing[:10]}")
+            raise InputError(f"no starting target pose for frames {missing[:10]}")
         self.rig_from_target0 = {f: np.asarray(rig_from_target[f], float) for f in self.frames}
         self.estimate = estimate
         # observations grouped per camera
@@ -122,7 +123,7 @@ class Adjustment:
             }
         unknown = [v.camera for v in views if v.camera not in self.cameras0]
         if unknown:
-            raise ValueError(f"views reference unknown cameras {sorted(set(unknown))}")
+            raise InputError(f"views reference unknown cameras {sorted(set(unknown))}")
         self._build_layout()
 
     # -- parameter layout
@@ -133,7 +134,7 @@ class Adjustment:
             lens_names = tuple(self.estimate.lens.get(c) or ())
             bad = [n for n in lens_names if n not in cam.lens.param_names]
             if bad:
-                raise ValueError(f"camera {c}: lens {cam.lens.name} has no parameters {bad}; "
+                raise InputError(f"camera {c}: lens {cam.lens.name} has no parameters {bad}; "
                                  f"it has {cam.lens.param_names}")
             if lens_names:
                 blocks.append(Block("lens", c, lens_names, k))
@@ -142,10 +143,10 @@ class Adjustment:
             h_names = tuple(self.estimate.housing.get(c) or ())
             if h_names:
                 if cam.housing is None:
-                    raise ValueError(f"camera {c} has no housing; cannot estimate {list(h_names)}")
+                    raise InputError(f"camera {c} has no housing; cannot estimate {list(h_names)}")
                 bad = [n for n in h_names if n not in cam.housing.param_names]
                 if bad:
-                    raise ValueError(f"camera {c}: housing has no parameters {bad}; it has "
+                    raise InputError(f"camera {c}: housing has no parameters {bad}; it has "
                                      f"{cam.housing.param_names}")
                 blocks.append(Block("housing", c, h_names, k))
                 x0 += [0.0] * len(h_names)
@@ -267,7 +268,7 @@ class Adjustment:
               verbose: int = 0) -> AdjustmentResult:
         n_res = sum(2 * len(o["frame_idx"]) for o in self.obs.values())
         if n_res < self.x0.size:
-            raise ValueError(f"{n_res} residuals cannot determine {self.x0.size} parameters: too few views")
+            raise InputError(f"{n_res} residuals cannot determine {self.x0.size} parameters: too few views")
         if self.x0.size == 0:
             x = self.x0
             res = None

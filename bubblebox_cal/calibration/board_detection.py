@@ -9,18 +9,17 @@ finished images. Per image: status `found` / `not_found` / `rejected` (with a re
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import time
 from pathlib import Path
 
 import numpy as np
 
+from bubblebox_cal.calibration.targets import Board, board_from_dict, load_target
 from bubblebox_core.atomic import atomic_write_json
-from bubblebox_core.session import Session, SessionError, open_session
-
-from bubblebox_cal.calibration.targets import Board, load_target
 from bubblebox_core.errors import InputError
+from bubblebox_core.jsonio import read_versioned_json
+from bubblebox_core.session import Session, SessionError, open_session
 
 FORMAT = "bubblebox-detections"
 VERSION = 1
@@ -184,7 +183,6 @@ class _Detector:
         return ids, _refine(gray, b, ids, px, 0.35), None
 
     def _charuco(self, gray):
-        import cv2
 
         corners, ids, mcorners, mids = self.detector.detectBoard(gray)
         nm = 0 if mids is None else len(mids)
@@ -373,7 +371,6 @@ def _init_worker(board_dict: dict, settings: dict):
 
     global _WORKER
     cv2.setNumThreads(1)
-    from bubblebox_cal.calibration.targets import board_from_dict
 
     _WORKER = _Detector(board_from_dict(board_dict), DetectorSettings(**settings))
 
@@ -494,20 +491,10 @@ class Detections:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Detections":
-        from bubblebox_cal.calibration.targets import board_from_dict
-
         path = Path(path)
-        try:
-            d = json.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise DetectionError(f"{path}: detections file not found; run `bubblebox-cal detect` first") from None
-        except json.JSONDecodeError as e:
-            raise DetectionError(f"{path}: not valid JSON ({e})") from None
-        if d.get("format") != FORMAT:
-            raise DetectionError(f"{path}: field 'format' is {d.get('format')!r}, expected {FORMAT!r}")
-        if d.get("version") != VERSION:
-            raise DetectionError(f"{path}: field 'version' is {d.get('version')!r}; this bubblebox reads "
-                                 f"version {VERSION}")
+        if not path.exists():
+            raise DetectionError(f"{path}: detections file not found; run `bubblebox-cal detect` first")
+        d = read_versioned_json(path, FORMAT, VERSION, error=DetectionError, what="detections file")
         try:
             board = board_from_dict(d["board"], source=f"{path}: board")
             cams = {name: {"width": int(c["width"]), "height": int(c["height"]),

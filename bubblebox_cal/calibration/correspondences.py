@@ -17,34 +17,26 @@ camera file (`*.camera.json` or calibmar `calibration.yaml`) or an inline camera
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
-from bubblebox_cal.geometry.camera import Camera
 from bubblebox_cal.calibration.adjustment import View
+from bubblebox_cal.geometry.camera import Camera
+from bubblebox_cal.io.camera_files import load_camera
 from bubblebox_core.errors import InputError
+from bubblebox_core.jsonio import read_versioned_json
 
 FORMAT = "bubblebox-correspondences"
 
 
 class CorrespondenceError(InputError):
-    pass
+    """A correspondence file that cannot be used; the message names the file and the field."""
 
 
 def load_correspondences(path) -> tuple[dict[str, Camera], list[View]]:
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CorrespondenceError(f"{path}: no such file") from None
-    except json.JSONDecodeError as e:
-        raise CorrespondenceError(f"{path}: not valid JSON ({e})") from None
-    if doc.get("format") != FORMAT:
-        raise CorrespondenceError(f"{path}: field 'format' must be {FORMAT!r}, got {doc.get('format')!r}")
-    if doc.get("version") != 1:
-        raise CorrespondenceError(f"{path}: field 'version' must be 1, got {doc.get('version')!r}")
+    doc = read_versioned_json(path, FORMAT, 1, error=CorrespondenceError, what="correspondence file")
     cams_doc = doc.get("cameras")
     if not isinstance(cams_doc, dict) or not cams_doc:
         raise CorrespondenceError(f"{path}: field 'cameras' must map camera names to camera files or objects")
@@ -52,8 +44,6 @@ def load_correspondences(path) -> tuple[dict[str, Camera], list[View]]:
     for name, c in cams_doc.items():
         try:
             if isinstance(c, str):
-                from bubblebox_cal import load_camera
-
                 cameras[name] = load_camera(path.parent / c)
             else:
                 cameras[name] = Camera.from_dict(c, source=f"{path}: cameras.{name}")

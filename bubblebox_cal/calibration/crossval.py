@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from bubblebox_cal.calibration.targets import Board
 from bubblebox_cal.calibration.adjustment import Adjustment, Estimate, View
 from bubblebox_cal.calibration.initialization import initial_poses
+from bubblebox_cal.calibration.targets import Board
 from bubblebox_cal.calibration.workflows import calibrate_stereo
+from bubblebox_core.errors import InputError
 
 
 def kfold_holdout(rig, observations: dict, board: Board, *, folds: int = 4, refine_housings: bool = True,
@@ -22,7 +23,7 @@ def kfold_holdout(rig, observations: dict, board: Board, *, folds: int = 4, refi
              for c in names for f, (ids, px) in observations[c].items() if len(ids) >= 6]
     frames = sorted({v.frame for v in views})
     if len(frames) < 2 * folds:
-        raise ValueError(f"k-fold with {folds} folds needs at least {2 * folds} frames, got {len(frames)}")
+        raise InputError(f"k-fold with {folds} folds needs at least {2 * folds} frames, got {len(frames)}")
     order = np.random.default_rng(0).permutation(frames)
     per_fold = []
     for k in range(folds):

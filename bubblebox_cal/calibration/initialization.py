@@ -7,16 +7,15 @@
 """
 from __future__ import annotations
 
-from typing import Mapping, Sequence
-
 import dataclasses
+from typing import Mapping, Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from bubblebox_cal.calibration.adjustment import Adjustment, Estimate, View
 from bubblebox_cal.geometry import poses
 from bubblebox_cal.geometry.camera import Camera
-from bubblebox_cal.calibration.adjustment import Adjustment, Estimate, View
 from bubblebox_core.errors import InputError
 
 

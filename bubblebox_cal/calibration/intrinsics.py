@@ -17,12 +17,17 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 
+from bubblebox_cal.calibration.reproducible import opencv_single_thread
+from bubblebox_cal.calibration.targets import Board
+from bubblebox_cal.geometry.camera import Camera
 from bubblebox_cal.geometry.lenses.models import LensModel
 from bubblebox_cal.geometry.poses import matrix_from_rt, rt_from_matrix
-from bubblebox_cal.calibration.targets import Board
+from bubblebox_cal.io.camera_files import camera_file_dict
+from bubblebox_core.atomic import atomic_write_bytes, atomic_write_json
 from bubblebox_core.errors import InputError
 
 BACKENDS = ("opencv", "mrcal")
@@ -182,6 +187,7 @@ def calibrate_intrinsics(observations: dict, board: Board, image_size, *, backen
 
 
 # ----------------------------------------------------------------------------------------------- OpenCV
+@opencv_single_thread()
 def _calibrate_opencv(obs, board, image_size, model, outlier_sigma, reject_outliers) -> IntrinsicsResult:
     import cv2
 
@@ -493,11 +499,6 @@ def write_camera_file(res: IntrinsicsResult, path, *, source: str = "") -> "Path
     block (backend, model, RMS, views, source) that readers ignore."""
     from pathlib import Path
 
-    from bubblebox_core.atomic import atomic_write_json
-
-    from bubblebox_cal.geometry.camera import Camera
-    from bubblebox_cal.io.camera_files import camera_file_dict
-
     meta = {"backend": res.backend, "model": res.model, "rms_px": res.rms_px, "views": len(res.frames),
             "source": source}
     return atomic_write_json(Path(path), camera_file_dict(Camera(res.lens)) | {"calibration": meta})
@@ -511,8 +512,6 @@ def write_outputs(res: IntrinsicsResult, out_dir, *, name: str = "camera", sourc
     """
     import io
     from pathlib import Path
-
-    from bubblebox_core.atomic import atomic_write_bytes, atomic_write_json
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bubblebox_core.atomic import atomic_write_bytes
+
 
 def _fig():
     import matplotlib
@@ -17,7 +19,6 @@ def _fig():
 
 
 def _save(plt, fig, path: Path) -> Path:
-    from bubblebox_core.atomic import atomic_write_bytes
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)

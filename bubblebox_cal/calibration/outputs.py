@@ -6,11 +6,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bubblebox_core.atomic import atomic_write_json
-
+from bubblebox_cal.calibration.workflows import CalibrationReport
 from bubblebox_cal.geometry import poses
 from bubblebox_cal.io.camera_files import save_camera
-from bubblebox_cal.calibration.workflows import CalibrationReport
+from bubblebox_core.atomic import atomic_write_bytes, atomic_write_json
 
 
 def write_outputs(report: CalibrationReport, out_dir, *, plots: bool = True, extra: dict | None = None) -> dict:
@@ -50,10 +49,9 @@ def _residual_plots(report: CalibrationReport, out: Path) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from bubblebox_core.atomic import atomic_write_bytes
     import io
+
+    import matplotlib.pyplot as plt
 
     written = []
     r = report.result

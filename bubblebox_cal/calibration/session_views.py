@@ -1,15 +1,14 @@
 """Views for the adjustment from a capture session: detect the board (resumable), one View per found image."""
 from __future__ import annotations
 
-from bubblebox_cal.calibration.targets import Board
 from bubblebox_cal.calibration.adjustment import View
+from bubblebox_cal.calibration.board_detection import detect_session
+from bubblebox_cal.calibration.targets import Board
+from bubblebox_core.session import open_session
 
 
 def views_from_session(session, board: Board, *, progress: bool = True, min_corners: int = 6) -> tuple[list, list]:
     """(session camera names, views) — detection results are cached in the session's detections file."""
-    from bubblebox_core.session import open_session
-
-    from bubblebox_cal.calibration.board_detection import detect_session
 
     sess = open_session(session) if not hasattr(session, "cameras") else session
     det = detect_session(sess, board, progress=progress)

@@ -16,15 +16,12 @@ a spec string or such a file. `print_board` writes a print-ready PDF/SVG (exact 
 from __future__ import annotations
 
 import dataclasses
-import re
+from pathlib import Path
 
 import numpy as np
 
-KINDS = ("checkerboard", "charuco")
-
-
-class TargetSpecError(ValueError):
-    """A board spec string or file that cannot be understood; the message gives the expected form."""
+from bubblebox_core.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
+from bubblebox_core.target_spec import TargetSpecError, check_target, parse_target_spec
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,21 +35,8 @@ class Board:
     dictionary: str | None = None
 
     def __post_init__(self):
-        if self.kind not in KINDS:
-            raise TargetSpecError(f"board kind {self.kind!r} unknown; use one of {KINDS}")
-        if self.squares_x < 3 or self.squares_y < 3:
-            raise TargetSpecError(f"board needs at least 3 x 3 squares, got {self.squares_x} x {self.squares_y}")
-        if not (0 < self.square_size < 10):
-            raise TargetSpecError(f"square size must be in metres (0 < s < 10), got {self.square_size}")
-        if self.kind == "charuco":
-            if self.marker_size is None or not (0 < self.marker_size < self.square_size):
-                raise TargetSpecError(f"ChArUco marker size must be > 0 and < the square size "
-                                      f"{self.square_size} m, got {self.marker_size}")
-            import cv2
-
-            if not self.dictionary or not hasattr(cv2.aruco, self.dictionary):
-                raise TargetSpecError(f"unknown ArUco dictionary {self.dictionary!r}; use an OpenCV name "
-                                      "such as DICT_4X4_50, DICT_5X5_100, DICT_6X6_250")
+        check_target(self.kind, self.squares_x, self.squares_y, self.square_size, self.marker_size,
+                     self.dictionary)
 
     # -- identity
     @property
@@ -121,23 +105,10 @@ class Board:
         return {k: v for k, v in dataclasses.asdict(self).items() if v is not None} | {"spec": self.spec}
 
 
-_NUM = r"([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)"
-
-
 def parse_target(spec: str) -> Board:
-    """Parse a board spec string (see module docstring)."""
-    s = spec.strip()
-    m = re.fullmatch(rf"checkerboard:(\d+)x(\d+):{_NUM}", s)
-    if m:
-        cols, rows, sq = int(m[1]), int(m[2]), float(m[3])
-        return Board("checkerboard", cols + 1, rows + 1, sq)
-    m = re.fullmatch(rf"charuco:(\d+)x(\d+):{_NUM}:{_NUM}:(DICT_\w+)", s)
-    if m:
-        return Board("charuco", int(m[1]), int(m[2]), float(m[3]), float(m[4]), m[5])
-    raise TargetSpecError(
-        f"board spec {spec!r} not understood; expected 'checkerboard:COLSxROWS:SQUARE_M' (inner corners, "
-        "e.g. checkerboard:9x6:0.025) or 'charuco:SQXxSQY:SQUARE_M:MARKER_M:DICT' "
-        "(e.g. charuco:10x7:0.030:0.022:DICT_5X5_100)")
+    """Parse a board spec string (`bubblebox_core.target_spec`)."""
+    t = parse_target_spec(spec)
+    return Board(t.kind, t.squares_x, t.squares_y, t.square_size, t.marker_size, t.dictionary)
 
 
 def board_from_dict(d: dict, source: str = "board") -> Board:
@@ -196,8 +167,6 @@ def save_target(board: Board, path) -> "Path":
     """Write a board file (.json or .yaml) atomically."""
     from pathlib import Path
 
-    from bubblebox_core.atomic import atomic_write_json, atomic_write_text
-
     path = Path(path)
     if path.suffix.lower() == ".json":
         return atomic_write_json(path, board.to_dict())
@@ -224,8 +193,6 @@ def print_board(board: Board, out, *, dpi: float = 300.0, px_per_mm: float | Non
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from bubblebox_core.atomic import atomic_write_bytes
 
     out = Path(out)
     fmt = out.suffix.lower().lstrip(".")

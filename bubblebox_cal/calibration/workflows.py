@@ -10,11 +10,14 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from bubblebox_cal.calibration.adjustment import Adjustment, AdjustmentResult, Estimate, View
+from bubblebox_cal.calibration.initialization import initial_poses
+from bubblebox_cal.calibration.reproducible import opencv_single_thread
 from bubblebox_cal.geometry import poses
 from bubblebox_cal.geometry.camera import Camera
-from bubblebox_cal.calibration.adjustment import Adjustment, AdjustmentResult, Estimate, View
+from bubblebox_cal.geometry.lenses.models import LensModel
+from bubblebox_cal.geometry.rig import Rig
 from bubblebox_cal.geometry.triangulation import corridor_centre, triangulate_midpoint
-from bubblebox_cal.calibration.initialization import InitializationError, initial_poses
 from bubblebox_core.errors import InputError
 
 MIN_VIEWS = 4
@@ -129,14 +132,13 @@ def _unsync_check(result: AdjustmentResult, views: Sequence[View], independent_r
                         "board?); consider dropping them")
 
 
+@opencv_single_thread()
 def _perspective_fit(cameras: Mapping[str, Camera], views: Sequence[View], rig_from_camera, rig_from_target,
                      estimate_camera_poses: Sequence[str]) -> dict:
     """Best perspective model on the same data, by OpenCV: cv2.calibrateCamera (rational model, start from the
     in-air lens with the focal length scaled by n_water for flat ports) per camera, then cv2.stereoCalibrate with
     those intrinsics fixed over the synchronized views. Planar targets only (z = 0 in the target frame)."""
     import cv2
-
-    from bubblebox_cal.geometry.lenses.models import LensModel
 
     if any(np.ptp(v.object_points[:, 2]) > 1e-9 or abs(v.object_points[0, 2]) > 1e-9 for v in views):
         return {"rms_px": None, "error": "perspective comparison needs a planar target"}
@@ -204,10 +206,10 @@ def calibrate_housing(camera: Camera, views: Sequence[View], *, housing_params: 
                       lens_params: Sequence[str] = (), compare_perspective: bool = True) -> CalibrationReport:
     """Housing parameters of one camera from underwater views, in-air intrinsics given (or `lens_params` too)."""
     if camera.housing is None:
-        raise ValueError("the camera has no housing to calibrate; give the nominal port (flat or dome)")
+        raise InputError("the camera has no housing to calibrate; give the nominal port (flat or dome)")
     name = views[0].camera if views else "cam0"
     if any(v.camera != name for v in views):
-        raise ValueError("calibrate_housing takes the views of one camera")
+        raise InputError("calibrate_housing takes the views of one camera")
     _check_views(views, [name])
     hp = tuple(housing_params or camera.housing.default_free_params)
     cams = {name: camera}
@@ -231,7 +233,7 @@ def calibrate_stereo(cameras: Mapping[str, Camera], views: Sequence[View], *, re
     """`rig_from_camera` of every camera (the first is the rig frame) from synchronized views of one target."""
     names = list(cameras)
     if len(names) < 2:
-        raise ValueError("stereo calibration needs two or more cameras")
+        raise InputError("stereo calibration needs two or more cameras")
     _check_views(views, names)
     warnings: list[str] = []
     st = initial_poses(cameras, views, reference=names[0])
@@ -263,10 +265,10 @@ def solve_correspondences(cameras: Mapping[str, Camera], views: Sequence[View], 
     allowed = {"intrinsics", "housing", "pose"}
     bad = set(estimate) - allowed
     if bad:
-        raise ValueError(f"--estimate takes {sorted(allowed)}, got {sorted(bad)}")
+        raise InputError(f"--estimate takes {sorted(allowed)}, got {sorted(bad)}")
     names = [k for k in cameras if any(v.camera == k for v in views)]
     if not names:
-        raise ValueError("no image refers to a camera in the file")
+        raise InputError("no image refers to a camera in the file")
     warnings: list[str] = []
     st = initial_poses({k: cameras[k] for k in names}, views, reference=names[0])
     views = _usable(st, warnings)
@@ -286,7 +288,6 @@ def solve_correspondences(cameras: Mapping[str, Camera], views: Sequence[View], 
 
 def rig_corridor_centre(cameras: Mapping[str, Camera], rig_from_camera: Mapping[str, np.ndarray]) -> np.ndarray:
     """The rig-frame point nearest to the principal rays of the first two cameras: where they look together."""
-    from bubblebox_cal.geometry.rig import Rig
 
     names = list(cameras)[:2]
     return corridor_centre(Rig({k: cameras[k] for k in names}, {k: rig_from_camera[k] for k in names}), *names)

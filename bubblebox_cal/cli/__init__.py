@@ -1,9 +1,8 @@
 """`bubblebox-cal`: calibration, validation, deployment and reconstruction."""
 from __future__ import annotations
 
-from bubblebox_core.cli import run_cli
-
 from bubblebox_cal import __version__
+from bubblebox_core.cli import run_cli
 
 # (subcommand, module). Each module: HELP, add_arguments(parser), run(args) -> exit code.
 COMMANDS: list[tuple[str, str]] = [
@@ -29,3 +28,4 @@ COMMANDS: list[tuple[str, str]] = [
 
 def main(argv=None) -> int:
     return run_cli("bubblebox-cal", "Bubble Box calibration workbench.", COMMANDS, __version__, argv)
+__all__ = ["COMMANDS", "main"]

@@ -37,54 +37,49 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from bubblebox_core.errors import InputError
-    from bubblebox_core.cli import emit
-
-    from bubblebox_cal.bundle.errors import BundleError
     from bubblebox_cal.bundle.format import read_bundle, rig_of, short_id, write_bundle
+    from bubblebox_core.cli import emit
+    from bubblebox_core.errors import InputError
 
-    try:
-        if args.bundle_command == "import":
-            from bubblebox_cal.bundle.imports import import_bundle
+    if args.bundle_command == "import":
+        from bubblebox_cal.bundle.imports import import_bundle
 
-            cams = []
-            for c in args.camera:
-                name, sep, f = c.partition("=")
-                cams.append((name, f) if sep else (None, c))
-            from pathlib import Path
+        cams = []
+        for c in args.camera:
+            name, sep, f = c.partition("=")
+            cams.append((name, f) if sep else (None, c))
+        from pathlib import Path
 
-            dest = Path(args.out) if args.out.endswith(".json") else Path(args.out) / "bundle.json"
-            if dest.exists() and not args.force:
-                raise InputError(f"{dest} exists; choose another --out or pass --force")
-            doc = import_bundle(cams, args.rig, water_index=args.water_index, operator=args.operator,
-                                notes=args.notes, session=args.session)
-            f = write_bundle(doc, args.out)
-            emit(args, {"bundle": str(f), "bundle_id": doc["bundle_id"], "sha256": doc["checksum"]["sha256"],
-                        "verdict": doc["validation"]["verdict"], "cameras": [c["name"] for c in doc["rig"]["cameras"]]},
-                 f"wrote {f} ({doc['bundle_id']}, sha {short_id(doc)}), verdict NOT_VALIDATED: run "
-                 f"`bubblebox-cal validate {f} --session SESSION --target SPEC`")
-            return 0
-        doc, f = read_bundle(args.bundle)
-        if args.bundle_command == "export":
-            from bubblebox_cal.bundle.exports import export_bundle
-
-            files = export_bundle(rig_of(doc, str(f)), args.format, args.out)
-            emit(args, {"bundle": str(f), "format": args.format, "files": [str(x) for x in files]},
-                 "\n".join(f"wrote {x}" for x in files))
-            return 0
-        v = doc["validation"]
-        lines = [f"{f}: bundle {doc['bundle_id']} (format v{doc['version']}, sha256 {doc['checksum']['sha256']})",
-                 f"created {doc['created_utc']} by {doc['provenance'].get('operator')} with "
-                 f"{doc['provenance']['software']['name']} {doc['provenance']['software']['version']} "
-                 f"({doc['provenance']['method']})",
-                 f"water at calibration: n = {doc['water']['refractive_index']}",
-                 f"verdict: {v['verdict']} — {v['reason']}"]
-        for c in doc["rig"]["cameras"]:
-            h = c.get("housing", {}).get("kind", "none")
-            t = c["rig_from_camera"]
-            lines.append(f"  {c['name']}: {c['lens']['model']} {c['lens']['width']}x{c['lens']['height']}, "
-                         f"housing {h}, position in rig [{t[0][3]:.4f}, {t[1][3]:.4f}, {t[2][3]:.4f}] m")
-        emit(args, doc, "\n".join(lines))
+        dest = Path(args.out) if args.out.endswith(".json") else Path(args.out) / "bundle.json"
+        if dest.exists() and not args.force:
+            raise InputError(f"{dest} exists; choose another --out or pass --force")
+        doc = import_bundle(cams, args.rig, water_index=args.water_index, operator=args.operator,
+                            notes=args.notes, session=args.session)
+        f = write_bundle(doc, args.out)
+        emit(args, {"bundle": str(f), "bundle_id": doc["bundle_id"], "sha256": doc["checksum"]["sha256"],
+                    "verdict": doc["validation"]["verdict"], "cameras": [c["name"] for c in doc["rig"]["cameras"]]},
+             f"wrote {f} ({doc['bundle_id']}, sha {short_id(doc)}), verdict NOT_VALIDATED: run "
+             f"`bubblebox-cal validate {f} --session SESSION --target SPEC`")
         return 0
-    except BundleError as e:
-        raise InputError(str(e)) from None
+    doc, f = read_bundle(args.bundle)
+    if args.bundle_command == "export":
+        from bubblebox_cal.bundle.exports import export_bundle
+
+        files = export_bundle(rig_of(doc, str(f)), args.format, args.out)
+        emit(args, {"bundle": str(f), "format": args.format, "files": [str(x) for x in files]},
+             "\n".join(f"wrote {x}" for x in files))
+        return 0
+    v = doc["validation"]
+    lines = [f"{f}: bundle {doc['bundle_id']} (format v{doc['version']}, sha256 {doc['checksum']['sha256']})",
+             f"created {doc['created_utc']} by {doc['provenance'].get('operator')} with "
+             f"{doc['provenance']['software']['name']} {doc['provenance']['software']['version']} "
+             f"({doc['provenance']['method']})",
+             f"water at calibration: n = {doc['water']['refractive_index']}",
+             f"verdict: {v['verdict']} — {v['reason']}"]
+    for c in doc["rig"]["cameras"]:
+        h = c.get("housing", {}).get("kind", "none")
+        t = c["rig_from_camera"]
+        lines.append(f"  {c['name']}: {c['lens']['model']} {c['lens']['width']}x{c['lens']['height']}, "
+                     f"housing {h}, position in rig [{t[0][3]:.4f}, {t[1][3]:.4f}, {t[2][3]:.4f}] m")
+    emit(args, doc, "\n".join(lines))
+    return 0

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import math
 
-from bubblebox_core.errors import InputError
 from bubblebox_core.cli import emit
+from bubblebox_core.errors import InputError
 
 HELP = "is this housing's caustic small enough for a perspective model? (verdict, heat map)"
 DESCRIPTION = """\
@@ -108,10 +108,7 @@ def load_camera_arg(spec: str):
         return default_camera(name), spec
     from bubblebox_cal import load_camera
 
-    try:
-        return load_camera(spec), spec
-    except (ValueError, KeyError, TypeError) as e:
-        raise InputError(str(e)) from None
+    return load_camera(spec), spec
 
 
 def describe_housing(camera) -> str:
@@ -181,7 +178,7 @@ def run_check(camera, z_range, *, threshold_px=None, model="OPENCV", grid=31, de
         return caustic.check(camera, z_range, threshold_px=threshold_px, model=model, n=grid, n_depths=depths,
                              bubble_depth=bubble_depth, bubble_diameter=bubble_diameter, deploy_index=n_deploy,
                              roi=roi)
-    except ValueError as e:
+    except InputError as e:
         raise InputError(f"--roi: {e}" if str(e).startswith("region of interest") else str(e)) from None
 
 

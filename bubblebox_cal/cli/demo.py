@@ -1,8 +1,8 @@
-"""`bubblebox-cal demo`: the main job on the built-in Bubble Box (grows with each issue).
+"""`bubblebox-cal demo`: the main job on the built-in Bubble Box, end to end on the virtual tank.
 
 The demo is a list of steps (`STEPS`): each is (name, function(ctx) -> one-line summary), run in order with a
-shared context (`ctx["out"]` the output folder, `ctx["json"]`, results stored under the step's name). Later
-issues append steps (render a virtual tank session, calibrate, validate, deploy, reconstruct).
+shared context (`ctx["out"]` the output folder, `ctx["json"]`, results stored under the step's name): render
+the virtual tank sessions, caustic checks, calibrate, validate, write the bundle and deploy it.
 """
 from __future__ import annotations
 
@@ -26,9 +26,9 @@ def add_arguments(p):
 
 def _caustic_step(default_name: str):
     def step(ctx) -> str:
-        from bubblebox_cal.simulation.default_cameras import DEEP_SEA_WATER, default_camera
         from bubblebox_cal.analysis.caustic_plot import plot_check
         from bubblebox_cal.cli.caustic_check import report_text, run_check
+        from bubblebox_cal.simulation.default_cameras import DEEP_SEA_WATER, default_camera
 
         cam = default_camera(default_name)
         r = run_check(cam, CORRIDOR_RANGE_M, deploy=DEEP_SEA_WATER)
@@ -57,8 +57,8 @@ def _session_step(medium: str, n_poses: int):
     in water through the ports and the acrylic corridor wall (for the housings and the rig)."""
     def step(ctx) -> str:
         from bubblebox_cal.calibration.targets import parse_target
-        from bubblebox_cal.simulation.rig_file import load_rig
         from bubblebox_cal.simulation.board_sessions import simulate_session
+        from bubblebox_cal.simulation.rig_file import load_rig
 
         out: Path = ctx["out"] / f"{medium}-session"
         vrig = load_rig(DEMO_RIG)
@@ -74,12 +74,11 @@ def _session_step(medium: str, n_poses: int):
 
 def _intrinsics_step(ctx) -> str:
     """Detect the board in the in-air session and calibrate each lens (OpenCV backend, OPENCV model)."""
-    from bubblebox_core.session import open_session
-
     from bubblebox_cal.calibration.board_detection import detect_session
     from bubblebox_cal.calibration.intrinsics import calibrate_intrinsics
     from bubblebox_cal.calibration.targets import parse_target
     from bubblebox_cal.simulation.board_sessions import load_ground_truth
+    from bubblebox_core.session import open_session
 
     path = ctx["air-session"]["session"]
     sess = open_session(path)
@@ -102,11 +101,11 @@ def _intrinsics_step(ctx) -> str:
 def _stereo_step(ctx) -> str:
     """Housings + rig from the water session, from nominal ports (design sizes, normal along the optical axis)."""
     from bubblebox_cal.calibration.session_views import views_from_session
+    from bubblebox_cal.calibration.targets import parse_target
     from bubblebox_cal.calibration.workflows import calibrate_stereo
     from bubblebox_cal.geometry.camera import Camera
     from bubblebox_cal.geometry.housings.flat import FlatPort
     from bubblebox_cal.geometry.poses import invert, rt_from_matrix
-    from bubblebox_cal.calibration.targets import parse_target
     from bubblebox_cal.simulation.board_sessions import load_ground_truth
 
     path = ctx["water-session"]["session"]
@@ -141,8 +140,8 @@ def _bundle_step(ctx) -> str:
     """Validate the calibrated rig on the water session, write the bundle, deploy it to a local 'box' folder."""
     from bubblebox_cal.bundle import deploy as deploy_mod
     from bubblebox_cal.bundle.build import build_bundle
-    from bubblebox_cal.geometry.rig import Rig
     from bubblebox_cal.calibration.targets import parse_target
+    from bubblebox_cal.geometry.rig import Rig
 
     r = ctx["stereo"].result
     rig = Rig(dict(r.cameras), dict(r.rig_from_camera))
@@ -171,8 +170,8 @@ def _bundle_step(ctx) -> str:
 def _gopro_step(ctx) -> str:
     """The paper's GoPro remark (§2.2.2): perspective is fine in the central bubble area, not in the corners."""
     from bubblebox_cal.analysis.caustic_plot import plot_check
-    from bubblebox_cal.simulation.default_cameras import gopro_flat_camera
     from bubblebox_cal.cli.caustic_check import run_check
+    from bubblebox_cal.simulation.default_cameras import gopro_flat_camera
 
     cam = gopro_flat_camera()
     rng = (0.15, 0.35)  # the gopro-tank scene, ~25 cm from the cameras
@@ -202,8 +201,8 @@ STEPS += [("intrinsics from the in-air session", _intrinsics_step),
 
 
 def run(args) -> int:
-    from bubblebox_core.errors import InputError
     from bubblebox_core.cli import emit
+    from bubblebox_core.errors import InputError
 
     out = Path(args.out)
     try:

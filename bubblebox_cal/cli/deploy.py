@@ -71,10 +71,8 @@ def print_status(args, res: dict, headline: str | None = None) -> None:
 def run(args) -> int:
     import sys
 
-    from bubblebox_core.errors import InputError
-
     from bubblebox_cal.bundle.deploy import DeployError, DeployRefused, deploy, parse_target, rollback
-    from bubblebox_cal.bundle.errors import BundleError
+    from bubblebox_core.errors import InputError
 
     try:
         target = parse_target(args.to)
@@ -87,8 +85,6 @@ def run(args) -> int:
             if not args.bundle:
                 raise InputError("give the BUNDLE to deploy (or --rollback)")
             res = deploy(args.bundle, target, force=args.force, keep=args.keep, ssh=ssh)
-    except BundleError as e:
-        raise InputError(str(e)) from None
     except DeployRefused as e:
         print(f"bubblebox-cal deploy: refused: {e}", file=sys.stderr)
         return 1

@@ -24,19 +24,13 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from bubblebox_core.errors import InputError
+    from bubblebox_cal.calibration.board_detection import DetectorSettings, detect_session
     from bubblebox_core.cli import emit
 
-    from bubblebox_cal.calibration.board_detection import DetectionError, DetectorSettings, detect_session
-    from bubblebox_cal.calibration.targets import TargetSpecError
-
-    try:
-        det = detect_session(args.session if len(args.session) > 1 else args.session[0], args.target,
-                             out=args.out, workers=args.workers, resume=not args.no_resume,
-                             progress=not args.no_progress, cameras=args.camera,
-                             settings=DetectorSettings(min_corners=args.min_corners, max_blur_px=args.max_blur))
-    except (DetectionError, TargetSpecError) as e:
-        raise InputError(str(e)) from None
+    det = detect_session(args.session if len(args.session) > 1 else args.session[0], args.target,
+                         out=args.out, workers=args.workers, resume=not args.no_resume,
+                         progress=not args.no_progress, cameras=args.camera,
+                         settings=DetectorSettings(min_corners=args.min_corners, max_blur_px=args.max_blur))
     counts = det.counts()
     lines = [f"{det.path}: {det.board.spec}"]
     for cam, n in counts.items():

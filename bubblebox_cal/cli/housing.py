@@ -1,7 +1,6 @@
 """`bubblebox-cal housing SESSION --target SPEC --intrinsics CAM --port flat|dome --out DIR`."""
 from __future__ import annotations
 
-from bubblebox_core.errors import InputError
 from bubblebox_core.cli import emit
 
 HELP = "calibrate a camera's housing (flat-port normal + distance, or dome centre) from underwater views"
@@ -31,32 +30,28 @@ def run(args) -> int:
     import numpy as np
 
     from bubblebox_cal import load_camera
-    from bubblebox_cal.calibration.initialization import InitializationError
     from bubblebox_cal.calibration.outputs import write_outputs
     from bubblebox_cal.calibration.session_views import views_from_session
-    from bubblebox_cal.calibration.workflows import DegenerateInputError, calibrate_housing
+    from bubblebox_cal.calibration.targets import load_target
+    from bubblebox_cal.calibration.workflows import calibrate_housing
     from bubblebox_cal.geometry.camera import Camera
-    from bubblebox_cal.calibration.targets import TargetSpecError, load_target
 
-    try:
-        board = load_target(args.target)
-        cam = load_camera(args.intrinsics)
-        if cam.housing is None or cam.housing.kind != args.port:
-            if args.port == "flat":
-                from bubblebox_cal.geometry.housings.flat import FlatPort
+    board = load_target(args.target)
+    cam = load_camera(args.intrinsics)
+    if cam.housing is None or cam.housing.kind != args.port:
+        if args.port == "flat":
+            from bubblebox_cal.geometry.housings.flat import FlatPort
 
-                h = FlatPort([0, 0, 1], args.distance, [(args.glass_thickness, args.glass_index)], args.water_index)
-            else:
-                from bubblebox_cal.geometry.housings.dome import DomePort
+            h = FlatPort([0, 0, 1], args.distance, [(args.glass_thickness, args.glass_index)], args.water_index)
+        else:
+            from bubblebox_cal.geometry.housings.dome import DomePort
 
-                h = DomePort([0, 0, 0], args.dome_radius, args.glass_thickness, args.glass_index, args.water_index)
-            cam = Camera(cam.lens, h)
-        names, views = views_from_session(args.session, board, progress=not args.json)
-        name = args.camera or names[0]
-        views = [v for v in views if v.camera == name]
-        rep = calibrate_housing(cam, views, lens_params=cam.lens.param_names if args.estimate_intrinsics else ())
-    except (TargetSpecError, InitializationError, DegenerateInputError, ValueError, OSError) as e:
-        raise InputError(str(e)) from None
+            h = DomePort([0, 0, 0], args.dome_radius, args.glass_thickness, args.glass_index, args.water_index)
+        cam = Camera(cam.lens, h)
+    names, views = views_from_session(args.session, board, progress=not args.json)
+    name = args.camera or names[0]
+    views = [v for v in views if v.camera == name]
+    rep = calibrate_housing(cam, views, lens_params=cam.lens.param_names if args.estimate_intrinsics else ())
     doc = write_outputs(rep, args.out)
     h = rep.result.cameras[name].housing
     lines = [f"housing ({args.port}) of {name}: RMS {doc['rms_px']:.3f} px over {len(views)} views -> {args.out}"]

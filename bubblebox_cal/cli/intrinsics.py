@@ -30,37 +30,33 @@ def add_arguments(p):
 def run(args) -> int:
     from pathlib import Path
 
-    from bubblebox_core.errors import InputError
+    from bubblebox_cal.calibration.board_detection import detect_session
+    from bubblebox_cal.calibration.intrinsics import (
+        CalibrationError,
+        calibrate_intrinsics,
+        normalize_model,
+        write_outputs,
+    )
     from bubblebox_core.cli import emit
-
-    from bubblebox_cal.calibration.board_detection import DetectionError, detect_session
-    from bubblebox_cal.calibration.intrinsics import CalibrationError, calibrate_intrinsics, normalize_model, write_outputs
-    from bubblebox_cal.calibration.targets import TargetSpecError
 
     out = Path(args.out)
     sess = args.session if len(args.session) > 1 else args.session[0]
-    try:
-        normalize_model(args.backend, args.model)
-        det = detect_session(sess, args.target, out=args.detections or out / "detections.json",
-                             workers=args.workers, progress=not args.no_progress, cameras=args.camera)
-    except (DetectionError, TargetSpecError, CalibrationError) as e:
-        raise InputError(str(e)) from None
+    normalize_model(args.backend, args.model)
+    det = detect_session(sess, args.target, out=args.detections or out / "detections.json",
+                         workers=args.workers, progress=not args.no_progress, cameras=args.camera)
     doc, lines = {"detections": str(det.path), "cameras": {}}, []
     for cam in (args.camera or det.camera_names):
         obs = det.observations(cam)
         counts = det.counts(cam)
         src = f"session {det.session_root}, camera {cam}"
-        try:
-            if not obs:
-                raise CalibrationError(
-                    f"{src}: no usable board detections ({', '.join(f'{v} {k}' for k, v in counts.items())}); "
-                    f"check --target {det.board.spec} against the printed board's label. Reasons: " +
-                    "; ".join(sorted({r for _, _, r in det.problems(cam)})[:3]))
-            res = calibrate_intrinsics(obs, det.board, det.image_size(cam), backend=args.backend,
-                                       model=args.model, source=src,
-                                       uncertainty_distance_m=args.uncertainty_distance)
-        except CalibrationError as e:
-            raise InputError(str(e)) from None
+        if not obs:
+            raise CalibrationError(
+                f"{src}: no usable board detections ({', '.join(f'{v} {k}' for k, v in counts.items())}); "
+                f"check --target {det.board.spec} against the printed board's label. Reasons: " +
+                "; ".join(sorted({r for _, _, r in det.problems(cam)})[:3]))
+        res = calibrate_intrinsics(obs, det.board, det.image_size(cam), backend=args.backend,
+                                   model=args.model, source=src,
+                                   uncertainty_distance_m=args.uncertainty_distance)
         files = write_outputs(res, out / cam, name=cam, source=src, plots=not args.no_plots)
         doc["cameras"][cam] = res.summary() | {"files": files, "detections": counts}
         lines.append(f"{cam}: {res.backend} {res.model}, {len(res.frames)} views, RMS {res.rms_px:.3f} px, "

@@ -39,28 +39,22 @@ def _fmt(path, given, what):
 def run(args) -> int:
     import numpy as np
 
-    from bubblebox_core.errors import InputError
+    from bubblebox_cal.io.mrcal import read_cameramodel, write_cameramodel
+    from bubblebox_cal.io.opencv import read_opencv_camera, write_opencv_camera
     from bubblebox_core.cli import emit
-
-    from bubblebox_cal.geometry.lenses.models import LensModelError
-    from bubblebox_cal.io.mrcal import MrcalIOError, read_cameramodel, write_cameramodel
-    from bubblebox_cal.io.opencv import OpenCVIOError, read_opencv_camera, write_opencv_camera
 
     src, dst = _fmt(args.input, args.from_fmt, "input"), _fmt(args.output, args.to_fmt, "output")
     notes = []
-    try:
-        if src == "mrcal":
-            lens, pose = read_cameramodel(args.input)
-        else:
-            lens, pose = read_opencv_camera(args.input), None
-        if dst == "mrcal":
-            write_cameramodel(args.output, lens, pose, note=f"converted from {args.input} by bubblebox-cal")
-        else:
-            if pose is not None and not np.allclose(pose, np.eye(4)):
-                notes.append("the mrcal pose (rt_cam_ref) is not part of an OpenCV camera file and was dropped")
-            write_opencv_camera(args.output, lens)
-    except (MrcalIOError, OpenCVIOError, LensModelError) as e:
-        raise InputError(str(e)) from None
+    if src == "mrcal":
+        lens, pose = read_cameramodel(args.input)
+    else:
+        lens, pose = read_opencv_camera(args.input), None
+    if dst == "mrcal":
+        write_cameramodel(args.output, lens, pose, note=f"converted from {args.input} by bubblebox-cal")
+    else:
+        if pose is not None and not np.allclose(pose, np.eye(4)):
+            notes.append("the mrcal pose (rt_cam_ref) is not part of an OpenCV camera file and was dropped")
+        write_opencv_camera(args.output, lens)
     doc = {"input": args.input, "output": args.output, "from": src, "to": dst, "model": lens.name,
            "parameters": lens.params.tolist(), "width": lens.width, "height": lens.height, "notes": notes}
     text = f"{args.input} ({src}) -> {args.output} ({dst}): {lens.name} {lens.width}x{lens.height}"

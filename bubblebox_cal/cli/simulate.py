@@ -44,13 +44,12 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from bubblebox_core.errors import InputError
-    from bubblebox_core.cli import emit
-    from bubblebox_core.session import SessionError
-
-    from bubblebox_cal.calibration.targets import TargetSpecError, parse_target
-    from bubblebox_cal.simulation.rig_file import RigFileError, load_rig
+    from bubblebox_cal.calibration.targets import parse_target
     from bubblebox_cal.simulation.board_sessions import simulate_session
+    from bubblebox_cal.simulation.rig_file import load_rig
+    from bubblebox_core.cli import emit
+    from bubblebox_core.errors import InputError
+    from bubblebox_core.session import SessionError
 
     if args.poses < 1:
         raise InputError(f"--poses {args.poses}: give at least 1 pose")
@@ -62,11 +61,8 @@ def run(args) -> int:
         raise InputError("--noise and --blur must be >= 0")
     if args.housing == "none" and args.medium == "water":
         raise InputError("--housing none is for in-air sessions: add --medium air")
-    try:
-        board = parse_target(args.target)
-        vrig = load_rig(args.rig)
-    except (TargetSpecError, RigFileError) as e:
-        raise InputError(str(e)) from None
+    board = parse_target(args.target)
+    vrig = load_rig(args.rig)
     defocus = None
     if args.defocus:
         from bubblebox_cal.simulation.render import Defocus
@@ -85,9 +81,9 @@ def run(args) -> int:
                                    noise_sigma=args.noise, blur_sigma_px=args.blur, realistic=not args.ideal,
                                    jpeg_quality=args.jpeg, video_codec=args.video, defocus=defocus, overwrite=args.overwrite,
                                    progress=not args.no_progress and not args.json)
-    except SessionError as e:
-        raise InputError(str(e)) from None
-    except ValueError as e:
+    except SessionError:
+        raise
+    except InputError as e:
         raise InputError(f"--rig {args.rig} --target {args.target}: {e}") from None
     doc = {"session": str(args.out), "rig": vrig.name, "target": board.spec, "medium": args.medium,
            "kind": kind, "seed": args.seed, **summary}

@@ -67,12 +67,10 @@ def _defaults(args):
 
 
 def run(args) -> int:
-    from bubblebox_core.errors import InputError
-    from bubblebox_core.cli import emit
-    from bubblebox_core.session import SessionError
-
     from bubblebox_cal.simulation import bubbles as S
-    from bubblebox_cal.simulation.rig_file import RigFileError, load_rig
+    from bubblebox_cal.simulation.rig_file import load_rig
+    from bubblebox_core.cli import emit
+    from bubblebox_core.errors import InputError
 
     _defaults(args)
     if args.bubbles < 0 or args.frames < 1 or args.plumes < 1 or args.fps <= 0:
@@ -91,10 +89,7 @@ def run(args) -> int:
         raise InputError(f"--exposure-s {args.exposure_s}: give 0 .. 1 s")
     if args.blur_samples is not None and not 1 <= args.blur_samples <= 256:
         raise InputError(f"--blur-samples {args.blur_samples}: use 1..256")
-    try:
-        vrig = load_rig(args.rig)
-    except RigFileError as e:
-        raise InputError(str(e)) from None
+    vrig = load_rig(args.rig)
     rig = vrig.rig("water")
     if args.cameras:
         cams = tuple(c.strip() for c in args.cameras.split(",") if c.strip())
@@ -121,10 +116,10 @@ def run(args) -> int:
             aperture_m = S.focal_px(rig, cams[0]) * args.pixel_um * 1e-6 / args.f_number
     blur = S.Blur(exposure_s=args.exposure_s, samples=args.blur_samples, focus_m=args.focus_m,
                   aperture_m=aperture_m)
+    if args.scene == "paper-table1" and args.plumes != 3:
+        raise InputError("--plumes: the paper-table1 scene has its three plume sources; leave --plumes out")
     try:
         if args.scene == "paper-table1":
-            if args.plumes != 3:
-                raise InputError("--plumes: the paper-table1 scene has its three plume sources; leave --plumes out")
             bubbles = S.paper_table1_bubbles(args.seed, n=args.bubbles, frames=args.frames, fps=args.fps,
                                              diameter_m=diameter)
         else:
@@ -132,7 +127,7 @@ def run(args) -> int:
                                        fps=args.fps, frames=args.frames)
     except S.DiameterSpecError as e:
         raise InputError(f"--diameter-mm: {e}") from None
-    except ValueError as e:
+    except InputError as e:
         raise InputError(f"--scene {args.scene}: {e}") from None
     bar = None
     if not args.no_progress and not args.json:
@@ -146,8 +141,6 @@ def run(args) -> int:
                                     scene_meta={"diameter_spec_m": list(diameter) if kind == "uniform" else diameter,
                                                 "plumes": args.plumes, "seed": args.seed},
                                     progress=(lambda f: bar.update(1)) if bar else None)
-    except SessionError as e:
-        raise InputError(str(e)) from None
     finally:
         if bar:
             bar.close()

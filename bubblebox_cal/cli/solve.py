@@ -1,7 +1,6 @@
 """`bubblebox-cal solve CORRESPONDENCES.json --estimate housing,pose --out DIR`."""
 from __future__ import annotations
 
-from bubblebox_core.errors import InputError
 from bubblebox_core.cli import emit
 
 HELP = "calibrate from a correspondence file (2D pixels + 3D target points, any target)"
@@ -20,17 +19,13 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from bubblebox_cal.calibration.correspondences import CorrespondenceError, load_correspondences
-    from bubblebox_cal.calibration.initialization import InitializationError
+    from bubblebox_cal.calibration.correspondences import load_correspondences
     from bubblebox_cal.calibration.outputs import write_outputs
-    from bubblebox_cal.calibration.workflows import DegenerateInputError, solve_correspondences
+    from bubblebox_cal.calibration.workflows import solve_correspondences
 
     estimate = [e.strip() for e in args.estimate.split(",") if e.strip()]
-    try:
-        cameras, views = load_correspondences(args.correspondences)
-        rep = solve_correspondences(cameras, views, estimate)
-    except (CorrespondenceError, InitializationError, DegenerateInputError, ValueError) as e:
-        raise InputError(str(e)) from None
+    cameras, views = load_correspondences(args.correspondences)
+    rep = solve_correspondences(cameras, views, estimate)
     doc = write_outputs(rep, args.out, plots=not args.no_plots)
     lines = [f"solve: RMS {doc['rms_px']:.4f} px over {len(views)} images -> {args.out}"]
     for n, p in doc["parameters"].items():

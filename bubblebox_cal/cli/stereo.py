@@ -1,8 +1,8 @@
 """`bubblebox-cal stereo SESSION --target SPEC --cameras CAM0,CAM1 --out DIR`."""
 from __future__ import annotations
 
-from bubblebox_core.errors import InputError
 from bubblebox_core.cli import emit
+from bubblebox_core.errors import InputError
 
 HELP = "calibrate rig_from_camera of a stereo rig (optionally refining the housings) from synchronized views"
 DESCRIPTION = """Wide-baseline stereo extrinsics through the full refractive models: synchronized views of one board
@@ -24,22 +24,18 @@ def run(args) -> int:
     import numpy as np
 
     from bubblebox_cal import load_camera
-    from bubblebox_cal.calibration.initialization import InitializationError
     from bubblebox_cal.calibration.outputs import write_outputs
     from bubblebox_cal.calibration.session_views import views_from_session
-    from bubblebox_cal.calibration.workflows import DegenerateInputError, calibrate_stereo
-    from bubblebox_cal.calibration.targets import TargetSpecError, load_target
+    from bubblebox_cal.calibration.targets import load_target
+    from bubblebox_cal.calibration.workflows import calibrate_stereo
 
     files = [f for f in args.cameras.split(",") if f]
-    try:
-        board = load_target(args.target)
-        cams = [load_camera(f) for f in files]
-        names, views = views_from_session(args.session, board, progress=not args.json)
-        if len(names) != len(cams):
-            raise ValueError(f"the session has cameras {names} but --cameras gives {len(cams)} files")
-        rep = calibrate_stereo(dict(zip(names, cams)), views, refine_housings=args.refine_housings)
-    except (TargetSpecError, InitializationError, DegenerateInputError, ValueError, OSError) as e:
-        raise InputError(str(e)) from None
+    board = load_target(args.target)
+    cams = [load_camera(f) for f in files]
+    names, views = views_from_session(args.session, board, progress=not args.json)
+    if len(names) != len(cams):
+        raise InputError(f"the session has cameras {names} but --cameras gives {len(cams)} files")
+    rep = calibrate_stereo(dict(zip(names, cams)), views, refine_housings=args.refine_housings)
     doc = write_outputs(rep, args.out)
     lines = [f"stereo: RMS {doc['rms_px']:.3f} px over {len(views)} views -> {args.out}"]
     for k, T in rep.result.rig_from_camera.items():

@@ -30,29 +30,24 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from bubblebox_core.errors import InputError
+    from bubblebox_cal.calibration.targets import load_target, print_board, save_target
     from bubblebox_core.cli import emit
 
-    from bubblebox_cal.calibration.targets import TargetSpecError, load_target, print_board, save_target
-
-    try:
-        board = load_target(args.spec)
-        if args.action == "print":
-            path = print_board(board, args.out, dpi=args.dpi)
-            w, h = board.size_m
-            emit(args, {"board": board.to_dict(), "out": str(path)},
-                 f"{path}: {board.spec}, grid {w * 1000:g} x {h * 1000:g} mm; print at 100 % and check the "
-                 "100 mm bar")
-        elif args.action == "save":
-            path = save_target(board, args.out)
-            emit(args, {"board": board.to_dict(), "out": str(path)}, f"{path}: {board.spec}")
-        else:
-            w, h = board.size_m
-            emit(args, {"board": board.to_dict(), "inner_corners": [board.inner_x, board.inner_y],
-                        "size_m": [w, h]},
-                 f"{board.spec}: {board.kind}, {board.squares_x} x {board.squares_y} squares of "
-                 f"{board.square_size * 1000:g} mm, {board.inner_x} x {board.inner_y} inner corners, "
-                 f"grid {w * 1000:g} x {h * 1000:g} mm")
-    except TargetSpecError as e:
-        raise InputError(str(e)) from None
+    board = load_target(args.spec)
+    if args.action == "print":
+        path = print_board(board, args.out, dpi=args.dpi)
+        w, h = board.size_m
+        emit(args, {"board": board.to_dict(), "out": str(path)},
+             f"{path}: {board.spec}, grid {w * 1000:g} x {h * 1000:g} mm; print at 100 % and check the "
+             "100 mm bar")
+    elif args.action == "save":
+        path = save_target(board, args.out)
+        emit(args, {"board": board.to_dict(), "out": str(path)}, f"{path}: {board.spec}")
+    else:
+        w, h = board.size_m
+        emit(args, {"board": board.to_dict(), "inner_corners": [board.inner_x, board.inner_y],
+                    "size_m": [w, h]},
+             f"{board.spec}: {board.kind}, {board.squares_x} x {board.squares_y} squares of "
+             f"{board.square_size * 1000:g} mm, {board.inner_x} x {board.inner_y} inner corners, "
+             f"grid {w * 1000:g} x {h * 1000:g} mm")
     return 0

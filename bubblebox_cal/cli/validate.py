@@ -55,15 +55,10 @@ def _print(args, v, f, written):
 def run(args) -> int:
     import hashlib
 
+    from bubblebox_cal.bundle.format import read_bundle, rig_of, with_validation, write_bundle
     from bubblebox_core.errors import InputError
 
-    from bubblebox_cal.bundle.errors import BundleError
-    from bubblebox_cal.bundle.format import read_bundle, rig_of, with_validation, write_bundle
-
-    try:
-        doc, f = read_bundle(args.bundle)
-    except BundleError as e:
-        raise InputError(str(e)) from None
+    doc, f = read_bundle(args.bundle)
     if not (args.session or args.observations):
         v = doc["validation"]
         _print(args, v, f, None)
@@ -71,17 +66,14 @@ def run(args) -> int:
     if not args.no_write and not args.out and (f.parent / "deployed.json").exists():
         raise InputError(f"{f} is a deployed copy on a box (next to deployed.json); it is never rewritten in "
                          "place — use --no-write to check it, or --out NEW_BUNDLE and deploy that")
-    from bubblebox_cal.bundle.validation import ProfileError, load_profile, validate_observations
-    from bubblebox_cal.calibration.targets import TargetSpecError, load_target
+    from bubblebox_cal.bundle.validation import load_profile, validate_observations
+    from bubblebox_cal.calibration.targets import load_target
 
-    try:
-        profile = load_profile(args.profile)
-        if args.kfold is not None:
-            if args.kfold < 2:
-                raise InputError(f"--kfold {args.kfold}: give at least 2 folds")
-            profile["kfold_folds"] = args.kfold
-    except ProfileError as e:
-        raise InputError(str(e)) from None
+    profile = load_profile(args.profile)
+    if args.kfold is not None:
+        if args.kfold < 2:
+            raise InputError(f"--kfold {args.kfold}: give at least 2 folds")
+        profile["kfold_folds"] = args.kfold
     session_info = {}
     if args.observations:
         obs, spec = _observations_file(args.observations)
@@ -92,24 +84,18 @@ def run(args) -> int:
         spec = args.target
     if not spec:
         raise InputError("give --target SPEC (the board in the session, e.g. checkerboard:9x6:0.025)")
-    try:
-        board = load_target(spec)
-    except (TargetSpecError, ValueError, OSError) as e:
-        raise InputError(str(e)) from None
+    board = load_target(spec)
     if args.session:
-        from bubblebox_cal.calibration.board_detection import DetectionError, detect_session
+        from bubblebox_cal.calibration.board_detection import detect_session
 
-        try:
-            det = detect_session(args.session, board, progress=True)
-        except DetectionError as e:
-            raise InputError(str(e)) from None
+        det = detect_session(args.session, board, progress=True)
         obs = {c: det.observations(c) for c in det.camera_names}
         session_info = {"session": str(args.session), "detections": str(det.path) if det.path else None,
                         "counts": det.counts()}
     rig = rig_of(doc, str(f))
     try:
         v = validate_observations(rig, obs, board, profile, tuple(args.cameras) if args.cameras else None)
-    except ValueError as e:
+    except InputError as e:
         raise InputError(f"{f}: {e}") from None
     v["session"] = session_info
     written = None

@@ -27,10 +27,16 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from bubblebox_core.errors import InputError
+    from bubblebox_cal.geometry.water import (
+        WaterConditions,
+        WaterError,
+        depth_from_pressure,
+        pressure_term,
+        quan_fry_index,
+        seawater_index,
+    )
     from bubblebox_core.cli import emit
-
-    from bubblebox_cal.geometry.water import WaterConditions, WaterError, depth_from_pressure, pressure_term, quan_fry_index, seawater_index
+    from bubblebox_core.errors import InputError
 
     try:
         lam = args.wavelength * 1e-9

@@ -13,6 +13,7 @@ import numpy as np
 
 from bubblebox_cal.geometry.housings import Housing, housing_from_dict
 from bubblebox_cal.geometry.lenses import LensModel, lens_from_dict
+from bubblebox_core.errors import InputError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,7 +60,7 @@ class Camera:
         port's normal rotated by its tangent-plane angles)."""
         delta = np.asarray(delta, float).reshape(-1)
         if delta.size != len(self.param_names):
-            raise ValueError(f"camera update needs {len(self.param_names)} values {self.param_names}, "
+            raise InputError(f"camera update needs {len(self.param_names)} values {self.param_names}, "
                              f"got {delta.size}")
         k = len(self.lens.param_names)
         lens = self.lens.with_params(self.lens.params + delta[:k])
@@ -133,7 +134,7 @@ class Camera:
     def from_dict(cls, d: dict, source: str = "camera") -> "Camera":
         """Inverse of `to_dict`; `source` (a file name) is used in error messages."""
         if "lens" not in d:
-            raise ValueError(f"{source}: missing field 'lens'")
+            raise InputError(f"{source}: missing field 'lens'")
         lens = lens_from_dict(d["lens"], source=f"{source}: lens")
         h = d.get("housing")
         if h is None:

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from bubblebox_core.errors import InputError
+
 
 def matrix_from_rt(rvec, tvec) -> np.ndarray:
     """4x4 `a_from_b` from a rotation vector (rad) and translation (m)."""
@@ -51,10 +53,10 @@ def check_pose(T, name: str = "pose") -> np.ndarray:
     """Return T as a 4x4 float64 rigid transform or raise ValueError naming `name`."""
     T = np.asarray(T, dtype=float)
     if T.shape != (4, 4):
-        raise ValueError(f"{name}: expected a 4x4 matrix, got shape {T.shape}")
+        raise InputError(f"{name}: expected a 4x4 matrix, got shape {T.shape}")
     if not np.allclose(T[3], [0, 0, 0, 1]):
-        raise ValueError(f"{name}: last row must be [0, 0, 0, 1]")
+        raise InputError(f"{name}: last row must be [0, 0, 0, 1]")
     R = T[:3, :3]
     if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-        raise ValueError(f"{name}: upper-left 3x3 is not a rotation (orthonormal, det +1)")
+        raise InputError(f"{name}: upper-left 3x3 is not a rotation (orthonormal, det +1)")
     return T

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from bubblebox_core.errors import InputError
 
 SUBPIXEL_MODES = ("exact", "bilinear")
 MEMO_MAX_BATCH = 256      # sub-pixel batches up to this size go through the memo
@@ -36,9 +37,9 @@ class CachedRig:
 
     def __init__(self, rig, *, tile: int = 32, subpixel: str = "exact"):
         if tile < 1:
-            raise ValueError(f"CachedRig: tile must be a positive number of pixels, got {tile}")
+            raise InputError(f"CachedRig: tile must be a positive number of pixels, got {tile}")
         if subpixel not in SUBPIXEL_MODES:
-            raise ValueError(f"CachedRig: subpixel={subpixel!r}: use one of {SUBPIXEL_MODES}")
+            raise InputError(f"CachedRig: subpixel={subpixel!r}: use one of {SUBPIXEL_MODES}")
         self.rig = rig
         self.tile = int(tile)
         self.subpixel = subpixel

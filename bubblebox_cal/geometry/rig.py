@@ -7,6 +7,7 @@ import numpy as np
 
 from bubblebox_cal.geometry import poses
 from bubblebox_cal.geometry.camera import Camera
+from bubblebox_core.errors import InputError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -17,7 +18,7 @@ class Rig:
 
     def __post_init__(self):
         if list(self.cameras) != list(self.rig_from_camera):
-            raise ValueError(f"rig: cameras {list(self.cameras)} and poses {list(self.rig_from_camera)} differ")
+            raise InputError(f"rig: cameras {list(self.cameras)} and poses {list(self.rig_from_camera)} differ")
         fixed = {k: poses.check_pose(T, f"rig_from_camera[{k}]") for k, T in self.rig_from_camera.items()}
         object.__setattr__(self, "rig_from_camera", fixed)
 
@@ -56,5 +57,5 @@ class Rig:
             cams[name] = Camera.from_dict(c, source=f"{source}: cameras[{i}]")
             T[name] = np.asarray(c["rig_from_camera"], float)
         if not cams:
-            raise ValueError(f"{source}: field 'cameras' is empty")
+            raise InputError(f"{source}: field 'cameras' is empty")
         return cls(cams, T)

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from bubblebox_core.errors import InputError
+
 
 def triangulate_midpoint(o0, d0, o1, d1):
     """Midpoints of the common perpendiculars of rays (o0 + s d0), (o1 + t d1) (N,3 each, unit d).
@@ -43,6 +45,6 @@ def corridor_centre(rig, cam_a: str, cam_b: str) -> np.ndarray:
     pp = {c: rig.cameras[c].lens.intrinsics()[2:4][None, :] for c in (cam_a, cam_b)}
     X, _, ok = triangulate_pixels(rig, cam_a, pp[cam_a], cam_b, pp[cam_b])
     if not ok[0]:
-        raise ValueError(f"the principal rays of {cam_a} and {cam_b} do not meet in front of both cameras; "
+        raise InputError(f"the principal rays of {cam_a} and {cam_b} do not meet in front of both cameras; "
                          "give corridor_centre_rig_m in the profile")
     return X[0]

@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+
 from bubblebox_core.errors import InputError
 
 # Quan & Fry (1995), λ in nm

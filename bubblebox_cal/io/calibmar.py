@@ -22,7 +22,8 @@ import yaml
 from bubblebox_cal.geometry.camera import Camera
 from bubblebox_cal.geometry.housings.dome import DomePort
 from bubblebox_cal.geometry.housings.flat import FlatPort
-from bubblebox_cal.geometry.lenses.models import LensModel, MODEL_NAMES
+from bubblebox_cal.geometry.lenses.models import MODEL_NAMES, LensModel
+from bubblebox_core.atomic import atomic_write_text
 from bubblebox_core.errors import InputError
 
 # calibmar prints the normal with a few decimals; within this tolerance it is renormalized on read.
@@ -182,7 +183,6 @@ def calibmar_text(camera: Camera, source: str = "calibration.yaml", camera1_from
 
 def write_calibmar(camera: Camera, path: str | os.PathLike, camera1_from_camera=None) -> Path:
     """Write a calibmar `calibration.yaml` atomically."""
-    from bubblebox_core.atomic import atomic_write_text
 
     path = Path(path)
     text = calibmar_text(camera, str(path), camera1_from_camera)

@@ -13,10 +13,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
-from bubblebox_core.atomic import atomic_write_json
-from bubblebox_core.jsonio import check_header, parse_json_text
 from bubblebox_cal.geometry.camera import Camera
 from bubblebox_cal.io.calibmar import CameraFileError, _load_yaml_text, camera_from_calibmar_dict, write_calibmar
+from bubblebox_cal.io.mrcal import MrcalIOError, read_cameramodel
+from bubblebox_core.atomic import atomic_write_json
+from bubblebox_core.jsonio import check_header, parse_json_text
 
 CAMERA_FILE_FORMAT = "bubblebox-camera"
 CAMERA_FILE_VERSION = 1
@@ -28,7 +29,6 @@ def camera_file_dict(camera: Camera) -> dict:
 
 
 def _read_mrcal(path: Path, text: str | None) -> Camera:
-    from bubblebox_cal.io.mrcal import MrcalIOError, read_cameramodel  # mrcal is optional and heavy
 
     try:
         return Camera(read_cameramodel(path)[0])

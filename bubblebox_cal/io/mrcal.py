@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from bubblebox_cal.geometry.lenses.models import LensModel, LensModelError
-from bubblebox_cal.geometry.lenses.mrcal_lens import MrcalLens, _mrcal, mrcal_param_names
+from bubblebox_cal.geometry.lenses.mrcal_lens import MrcalLens, _mrcal
+from bubblebox_core.atomic import atomic_write_text
 from bubblebox_core.errors import InputError
 
 
@@ -105,7 +106,7 @@ def read_cameramodel(path) -> tuple:
     mrcal = _mrcal()
     try:
         model = mrcal.cameramodel(os.fspath(path))
-    except Exception as e:  # mrcal raises several types with a parse message
+    except Exception as e:  # noqa: BLE001 - mrcal raises several types with a parse message
         raise MrcalIOError(f"{path}: not a readable mrcal .cameramodel file ({type(e).__name__}: {e})") from None
     return from_cameramodel(model, source=str(path))
 
@@ -116,7 +117,6 @@ def write_cameramodel(path, lens, camera_from_ref=None, note: str | None = None)
     Numbers are written with full float64 precision (mrcal's own writer rounds to 10 digits); the text is
     parsed back by mrcal before it replaces `path`.
     """
-    from bubblebox_core.atomic import atomic_write_text
 
     text = format_cameramodel(lens, camera_from_ref, note)
     return atomic_write_text(path, text)
@@ -152,6 +152,6 @@ def format_cameramodel(lens, camera_from_ref=None, note: str | None = None) -> s
     text = "\n".join(lines)
     try:
         mrcal.cameramodel(io.StringIO(text))
-    except Exception as e:  # pragma: no cover - would be a bug in this writer
+    except Exception as e:  # noqa: BLE001 - would be a bug in this writer
         raise MrcalIOError(f"internal error: mrcal cannot parse the model we wrote ({e})") from None
     return text

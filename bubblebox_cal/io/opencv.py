@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bubblebox_cal.geometry.lenses.models import LensModel, LensModelError, PARAM_NAMES
+from bubblebox_cal.geometry.lenses.models import PARAM_NAMES, LensModel, LensModelError
+from bubblebox_core.atomic import atomic_write_text
 from bubblebox_core.errors import InputError
 
 
@@ -42,7 +43,6 @@ def _format_flag(path: Path):
 
 
 def _write(path, items: list[tuple[str, object]]) -> Path:
-    from bubblebox_core.atomic import atomic_write_text
 
     cv2 = _cv2()
     path = Path(path)

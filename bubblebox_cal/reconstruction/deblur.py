@@ -23,6 +23,7 @@ import numpy as np
 import scipy.fft as sfft
 import scipy.ndimage as ndi
 import scipy.optimize as sopt
+
 from bubblebox_core.errors import InputError
 
 KINDS = ("auto", "defocus", "gaussian", "motion")
@@ -37,7 +38,7 @@ class DeblurError(InputError):
 def _odd(size: int) -> int:
     size = int(size)
     if size < 3 or size % 2 == 0:
-        raise ValueError(f"PSF size must be odd and >= 3, got {size}")
+        raise InputError(f"PSF size must be odd and >= 3, got {size}")
     return size
 
 
@@ -174,7 +175,7 @@ def deconvolve(img: np.ndarray, psf: np.ndarray, *, method: str = "wiener", nsr:
         return wiener(img, psf, nsr=nsr)
     if method in ("richardson-lucy", "rl"):
         return richardson_lucy(img, psf, iterations=iterations)
-    raise ValueError(f"deconvolution method {method!r}: use 'wiener' or 'richardson-lucy'")
+    raise InputError(f"deconvolution method {method!r}: use 'wiener' or 'richardson-lucy'")
 
 
 # ---------------------------------------------------------------- blind estimate
@@ -303,7 +304,7 @@ def fit_psf(images, *, size: int = 15, kind: str = "auto", max_blobs: int = 8, n
     blurred and must not vote."""
     size = _odd(size)
     if kind not in KINDS:
-        raise ValueError(f"PSF kind {kind!r}: use one of {KINDS}")
+        raise InputError(f"PSF kind {kind!r}: use one of {KINDS}")
     imgs = [images] if isinstance(images, np.ndarray) and images.ndim == 2 else list(images)
     crops, bg, thr = _crops(imgs, size, max_blobs, mask)
     obj = _Objective(crops, bg, thr, nsr)
@@ -343,7 +344,7 @@ class Deblurrer:
 
     def __init__(self, fit: PsfFit, *, method: str = "wiener", nsr: float = 1e-2, iterations: int = 30):
         if method not in ("wiener", "richardson-lucy", "rl"):
-            raise ValueError(f"deconvolution method {method!r}: use 'wiener' or 'richardson-lucy'")
+            raise InputError(f"deconvolution method {method!r}: use 'wiener' or 'richardson-lucy'")
         self.psf_fit, self.method, self.nsr, self.iterations = fit, method, nsr, iterations
         self._filters = {}
 
@@ -384,7 +385,7 @@ class Deblurrer:
         elif kind == "none":
             k = disc_psf(0.0, size)
         else:
-            raise ValueError(f"PSF kind {kind!r} in the JSON: expected none, defocus, gaussian or motion")
+            raise InputError(f"PSF kind {kind!r} in the JSON: expected none, defocus, gaussian or motion")
         fit = PsfFit(kind, k, radius_px=p.get("radius_px"), length_px=p.get("length_px"),
                      angle_rad=None if p.get("angle_deg") is None else float(np.radians(p["angle_deg"])),
                      sigma_px=p.get("sigma_px"), residual=p.get("residual_rms", float("nan")),

@@ -8,7 +8,6 @@ import math
 import cv2
 import numpy as np
 
-
 DARK_LEVEL = 26.0   # 8-bit level of a back-lit bubble's rim (the silhouette threshold is halfway to the back-light)
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from bubblebox_cal.reconstruction import statistics
+from bubblebox_core.errors import InputError
 
 BUBBLES_FORMAT = "bubblebox-bubbles"
 BUBBLES_VERSION = 1
@@ -144,7 +145,7 @@ def merged_summary(result, *, bins=statistics.DEFAULT_BIN_WIDTH_M) -> dict:
     summary = dict(result["summary"])
     duration = summary.get("duration_s")
     if duration is None:
-        raise ValueError("outputs: the result's summary has no 'duration_s' (s): the statistics need the "
+        raise InputError("outputs: the result's summary has no 'duration_s' (s): the statistics need the "
                          "sequence duration")
     stats = statistics.stream_statistics(result["rows"], duration, bins=bins)
     merged = {**summary, **{k: v for k, v in stats.items() if k not in summary}}
@@ -165,7 +166,7 @@ def _truth_lists(truth):
         d = [float(b["equivalent_diameter_m"]) for b in bubbles]
         s = [float(b["rise_speed_m_s"]) for b in bubbles if b.get("rise_speed_m_s") is not None]
     except (KeyError, TypeError) as e:
-        raise ValueError("truth: expected the simulator's ground truth (bubbles with equivalent_diameter_m "
+        raise InputError("truth: expected the simulator's ground truth (bubbles with equivalent_diameter_m "
                          f"and rise_speed_m_s): {e}") from None
     return d, s
 
@@ -209,7 +210,8 @@ def frame_overlay(rig, images: dict, frame_result: dict, cams=("cam0", "cam1"), 
 
     A pair is recovered from the result itself: each stereo bubble's centre is projected into both views
     and taken by the detection whose ellipse holds it (nearest centre)."""
-    from bubblebox_cal.reconstruction import detection, plots as P
+    from bubblebox_cal.reconstruction import detection
+    from bubblebox_cal.reconstruction import plots as P
 
     a, b = cams
     dets = {c: [d for d in detection.detect(images[c]) if not d.touches_edge] for c in cams}

@@ -12,10 +12,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from bubblebox_cal.geometry.ray_cache import CachedRig
 from bubblebox_cal.geometry.triangulation import triangulate_midpoint
 from bubblebox_cal.reconstruction import detection, matching, shape, tracking
 from bubblebox_cal.reconstruction import roi as _roi
-from bubblebox_cal.geometry.ray_cache import CachedRig
 from bubblebox_core.errors import InputError
 
 
@@ -156,7 +156,7 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
     silhouette, the prior) or "cone" (`shape.ellipsoids_from_silhouettes`: a vertical spheroid tangent to the
     rays of both contours, sub-pixel edges from the images)."""
     if shape_method not in SHAPE_METHODS:
-        raise ValueError(f"shape_method {shape_method!r}: use one of {SHAPE_METHODS}")
+        raise InputError(f"shape_method {shape_method!r}: use one of {SHAPE_METHODS}")
     dets, n_edge = {}, 0
     for c in cams:
         ds = detection.detect(images[c])

@@ -8,6 +8,7 @@ import io
 import numpy as np
 
 from bubblebox_cal.reconstruction import statistics
+from bubblebox_core.errors import InputError
 
 FIGSIZE_IN = (8.0, 6.0)
 DPI = 100                    # -> 800 x 600 px PNGs
@@ -176,12 +177,12 @@ def detection_overlay(images, detections, pairs=(), *, epipolar_b=None, thicknes
     for img in images:
         img = np.asarray(img)
         if img.dtype != np.uint8:
-            raise ValueError(f"detection_overlay: images must be 8-bit, got {img.dtype}")
+            raise InputError(f"detection_overlay: images must be 8-bit, got {img.dtype}")
         tiles.append(cv2.cvtColor(img, cv2.COLOR_GRAY2RGB) if img.ndim == 2 else img.copy())
     offsets = np.cumsum([0] + [t.shape[1] for t in tiles[:-1]])
     canvas = np.concatenate(tiles, axis=1) if len({t.shape[0] for t in tiles}) == 1 else None
     if canvas is None:
-        raise ValueError("detection_overlay: the views must have the same height")
+        raise InputError("detection_overlay: the views must have the same height")
     colour_of = [dict() for _ in tiles]
     for k, (i, j) in enumerate(pairs):
         colour_of[0][i] = colour_of[1][j] = (PAIR_COLOURS[k % len(PAIR_COLOURS)], k)

@@ -16,6 +16,7 @@ import numpy as np
 
 from bubblebox_cal.reconstruction import deblur as _deblur
 from bubblebox_cal.reconstruction import roi as _roi
+from bubblebox_core.errors import InputError
 
 
 class Preprocessor:
@@ -43,14 +44,14 @@ class Preprocessor:
         the ROI of the first `psf_frames` frames (static structure is not motion blurred), or of all frames
         when those hold no bubble. No bubble at all: DeblurError for deblur=True, a note for "auto"."""
         if deblur not in (False, True, "auto"):
-            raise ValueError(f"deblur={deblur!r}: use False, True or 'auto'")
+            raise InputError(f"deblur={deblur!r}: use False, True or 'auto'")
         if not (roi in ("auto", None) or isinstance(roi, dict)):
-            raise ValueError(f"roi={roi!r}: use 'auto', None or {{camera: (x, y, w, h)}}")
+            raise InputError(f"roi={roi!r}: use 'auto', None or {{camera: (x, y, w, h)}}")
         rois, debl, heat, bgs, sizes, notes = {}, {}, {}, {}, {}, {}
         for cam, frames in frames_by_camera.items():
             frames = [np.asarray(f) for f in frames]
             if not frames:
-                raise ValueError(f"Preprocessor.fit: no frames for camera {cam}")
+                raise InputError(f"Preprocessor.fit: no frames for camera {cam}")
             H, W = frames[0].shape[:2]
             sizes[cam] = (W, H)
             notes[cam] = []
@@ -58,7 +59,7 @@ class Preprocessor:
             r = None
             if roi == "auto":
                 if len(frames) < 3:
-                    raise ValueError(f"Preprocessor.fit: camera {cam} has {len(frames)} frames; an automatic "
+                    raise InputError(f"Preprocessor.fit: camera {cam} has {len(frames)} frames; an automatic "
                                      "ROI needs at least 3 (give more frames or roi=None)")
                 heat[cam] = _roi.motion_heat_map(frames, method=roi_method)
                 r = _roi.roi_from_heat_map(heat[cam], margin_px=margin_px, min_fraction=min_fraction)
@@ -66,11 +67,11 @@ class Preprocessor:
                     notes[cam].append("no motion found in the fit frames: ROI = whole image")
             elif isinstance(roi, dict):
                 if cam not in roi:
-                    raise ValueError(f"Preprocessor.fit: roi dict has no entry for camera {cam} (has {list(roi)})")
+                    raise InputError(f"Preprocessor.fit: roi dict has no entry for camera {cam} (has {list(roi)})")
                 r = tuple(int(v) for v in roi[cam])
                 x, y, w, h = r
                 if w <= 0 or h <= 0 or x < 0 or y < 0 or x + w > W or y + h > H:
-                    raise ValueError(f"ROI {r} of camera {cam} is not inside its {W}x{H} image")
+                    raise InputError(f"ROI {r} of camera {cam} is not inside its {W}x{H} image")
             rois[cam] = r
             if deblur:
                 mask = None if r is None else _roi.roi_mask((H, W), r)
@@ -115,7 +116,7 @@ class Preprocessor:
         img = np.asarray(img)
         W, H = self.sizes[cam]
         if img.shape[:2] != (H, W):
-            raise ValueError(f"camera {cam}: frame is {img.shape[1]}x{img.shape[0]}, fitted on {W}x{H}")
+            raise InputError(f"camera {cam}: frame is {img.shape[1]}x{img.shape[0]}, fitted on {W}x{H}")
         x, y, w, h = r = self.roi(cam)
         full = (w, h) == (W, H)
         out = img if full else np.empty_like(img)
@@ -158,7 +159,7 @@ class Preprocessor:
     def from_json(cls, doc: dict) -> "Preprocessor":
         """A Preprocessor from `to_json()`: the same ROIs and PSFs (fit on deck, apply on the box)."""
         if doc.get("format") != "bubblebox-preprocessing":
-            raise ValueError(f"not a preprocessing document (format {doc.get('format')!r}, expected "
+            raise InputError(f"not a preprocessing document (format {doc.get('format')!r}, expected "
                              "'bubblebox-preprocessing')")
         rois, debl, sizes, notes = {}, {}, {}, {}
         for cam, c in doc["cameras"].items():
@@ -174,6 +175,7 @@ class Preprocessor:
         """out_dir/roi_heat_<cam>.png (heat map + ROI), roi_heat.png (all cameras side by side, half size) and,
         for cameras with a PSF, psf_<cam>.png (the kernel, scaled to its maximum, 8x); atomic writes."""
         import cv2
+
         from bubblebox_core.atomic import atomic_write_bytes
 
         out_dir = Path(out_dir)

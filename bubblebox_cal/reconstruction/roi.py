@@ -13,6 +13,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from bubblebox_core.errors import InputError
+
 METHODS = ("flow", "background")
 
 
@@ -62,11 +64,11 @@ def motion_heat_map(frames, *, method: str = "background", stride: int = 1, max_
     residual (MAD over the image). Both run on images scaled by `scale` (speed) and use at most `max_frames`
     frames."""
     if method not in METHODS:
-        raise ValueError(f"heat-map method {method!r}: use one of {METHODS}")
+        raise InputError(f"heat-map method {method!r}: use one of {METHODS}")
     it = iter(frames)
     first = next(it, None)
     if first is None:
-        raise ValueError("motion_heat_map: no frames")
+        raise InputError("motion_heat_map: no frames")
     gain = _gain(first)
     first = _gray(first, gain)
     H, W = first.shape
@@ -75,7 +77,7 @@ def motion_heat_map(frames, *, method: str = "background", stride: int = 1, max_
     def check(f):
         f = _gray(f, gain)
         if f.shape != (H, W):
-            raise ValueError(f"motion_heat_map: frame of {f.shape[1]}x{f.shape[0]} in a sequence of {W}x{H}")
+            raise InputError(f"motion_heat_map: frame of {f.shape[1]}x{f.shape[0]} in a sequence of {W}x{H}")
         return f
 
     if method == "flow":
@@ -97,7 +99,7 @@ def motion_heat_map(frames, *, method: str = "background", stride: int = 1, max_
                 n += 1
             prev = cur
         if n == 0:
-            raise ValueError("motion_heat_map(method='flow') needs at least two frames")
+            raise InputError("motion_heat_map(method='flow') needs at least two frames")
         heat = acc / n
     else:
         stack = [_small(first, scale)]
@@ -105,7 +107,7 @@ def motion_heat_map(frames, *, method: str = "background", stride: int = 1, max_
             if (k + 1) % stride == 0:
                 stack.append(_small(check(f), scale))
         if len(stack) < 3:
-            raise ValueError("motion_heat_map(method='background') needs at least three frames")
+            raise InputError("motion_heat_map(method='background') needs at least three frames")
         S = np.stack(stack).astype(np.float32)
         med = np.median(S, axis=0)
         res = S - med

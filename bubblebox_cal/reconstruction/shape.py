@@ -15,6 +15,8 @@ import dataclasses
 import numpy as np
 from scipy.optimize import least_squares
 
+from bubblebox_core.errors import InputError
+
 UP = np.array([0.0, 0.0, 1.0])
 PRIORS = ("vertical-axis", "none")
 VOLUME_PUSH = 0.1   # "none": weight of the push towards the largest tangent ellipsoid (normalised units)
@@ -96,7 +98,7 @@ def contour_samples(contour_px, samples: int = 48, *, image=None, threshold=None
     E = X + off[:, None] * N
     if image is not None:
         if threshold is None:
-            raise ValueError("contour_samples: a sub-pixel edge from `image` needs the `threshold` that made "
+            raise InputError("contour_samples: a sub-pixel edge from `image` needs the `threshold` that made "
                              "the contour")
         E = _subpixel_edge(np.asarray(image), float(threshold), X, N, E)
     return E, N
@@ -280,7 +282,7 @@ def _residuals_jacobian(o, d, x, prior, c0, r0, wt, vol_weight=0.0):
         row = np.zeros((1, Jx.shape[1]))
         row[0, 3:6] = -rv / 3.0
         if prior == "vertical-axis":
-            raise ValueError("the volume push is for the general ellipsoid")
+            raise InputError("the volume push is for the general ellipsoid")
         return np.r_[res, rv], np.vstack([Jx, row])
     return res, Jx
 
@@ -323,7 +325,7 @@ def ellipsoid_from_rays(origins, dirs, view_index, centre_guess_m, *, prior: str
     `edge_sigma_m`: edge noise for `ambiguity` (default: the spheroid's rms residual, at least 0.1 px).
     `ambiguity=False` skips the ambiguity measure (NaN), for speed."""
     if prior not in PRIORS:
-        raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
+        raise InputError(f"prior must be one of {PRIORS}, got {prior!r}")
     o = np.asarray(origins, float).reshape(-1, 3)
     d = np.asarray(dirs, float).reshape(-1, 3)
     vi = np.asarray(view_index).reshape(-1)
@@ -436,7 +438,7 @@ def ellipsoid_from_silhouettes(rig, views, centre_guess_m, *, prior: str = "vert
     refractive camera (`rig.backproject`: rays in water) and the ellipsoid tangent to every ray is fitted
     (`ellipsoid_from_rays` documents `prior`). Returns an `EllipsoidFit` (NaN + success False on failure)."""
     if prior not in PRIORS:
-        raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
+        raise InputError(f"prior must be one of {PRIORS}, got {prior!r}")
     return ellipsoids_from_silhouettes(rig, [(views, centre_guess_m)], prior=prior, samples=samples,
                                        edge_offset_px=edge_offset_px, edge_sigma_m=edge_sigma_m,
                                        ambiguity=ambiguity)[0]
@@ -448,7 +450,7 @@ def ellipsoids_from_silhouettes(rig, bubbles, *, prior: str = "vertical-axis", s
     """`ellipsoid_from_silhouettes` for the bubbles of one frame: `bubbles` = [(views, centre_guess_m)], with
     ONE `rig.backproject` call per camera for all of them (back-projection cost is mostly per call)."""
     if prior not in PRIORS:
-        raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
+        raise InputError(f"prior must be one of {PRIORS}, got {prior!r}")
     per = []                                  # per bubble: [(cam, samples (n,2))]
     by_cam: dict[str, list] = {}
     for views, _ in bubbles:

@@ -8,6 +8,8 @@ import math
 
 import numpy as np
 
+from bubblebox_core.errors import InputError
+
 DEFAULT_BIN_WIDTH_M = 0.25e-3   # equivalent-diameter histogram bin width (m)
 M3_TO_ML = 1e6
 
@@ -18,7 +20,7 @@ def diameter_bin_edges(diameters_m, bins=DEFAULT_BIN_WIDTH_M) -> np.ndarray:
     if np.ndim(bins) == 0:
         w = float(bins)
         if not (w > 0 and math.isfinite(w)):
-            raise ValueError(f"bins: a bin width must be a positive number of metres, got {bins!r}")
+            raise InputError(f"bins: a bin width must be a positive number of metres, got {bins!r}")
         d = np.asarray(diameters_m, float)
         d = d[np.isfinite(d)]
         top = float(d.max()) if d.size else w
@@ -26,7 +28,7 @@ def diameter_bin_edges(diameters_m, bins=DEFAULT_BIN_WIDTH_M) -> np.ndarray:
         return np.arange(n + 1) * w
     e = np.asarray(bins, float).reshape(-1)
     if e.size < 2 or not np.all(np.isfinite(e)) or np.any(np.diff(e) <= 0):
-        raise ValueError("bins: edges must be at least two finite, strictly increasing values (m)")
+        raise InputError("bins: edges must be at least two finite, strictly increasing values (m)")
     return e
 
 
@@ -52,7 +54,7 @@ def stream_statistics(rows, duration_s: float, *, bins=DEFAULT_BIN_WIDTH_M) -> d
     """
     duration_s = float(duration_s)
     if not (duration_s >= 0 and math.isfinite(duration_s)):
-        raise ValueError(f"duration_s: a non-negative number of seconds, got {duration_s!r}")
+        raise InputError(f"duration_s: a non-negative number of seconds, got {duration_s!r}")
     rows = list(rows)
     vol = np.array([float(r["volume_m3"]) for r in rows], float)
     mono = np.array([bool(r.get("monocular", False)) for r in rows], bool)

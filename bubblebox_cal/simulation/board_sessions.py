@@ -22,13 +22,19 @@ from pathlib import Path
 
 import numpy as np
 
-from bubblebox_core.atomic import append_line_durable, atomic_write_json
-from bubblebox_core.session import CameraInfo, SessionWriter
-
 from bubblebox_cal.calibration.targets import Board
 from bubblebox_cal.simulation import pose_generators
-from bubblebox_cal.simulation.render import Lighting, PlateBackdrop, apply_sensor, camera_rays, corner_ground_truth, render_radiance
+from bubblebox_cal.simulation.render import (
+    Lighting,
+    PlateBackdrop,
+    apply_sensor,
+    camera_rays,
+    corner_ground_truth,
+    render_radiance,
+)
 from bubblebox_cal.simulation.rig_file import VirtualRig
+from bubblebox_core.atomic import append_line_durable, atomic_write_json
+from bubblebox_core.session import CameraInfo, SessionWriter
 
 GROUND_TRUTH = "ground_truth"
 TRIGGER_PERIOD_S = 0.5          # 2 Hz calibration trigger
@@ -169,8 +175,8 @@ def _rig_truth(rig, vrig: VirtualRig, medium: str, housing: str) -> dict:
 def load_ground_truth(session_dir: str | Path) -> dict:
     """The ground truth of a virtual session: {"rig": Rig, "rig_json": dict, "board": Board, "frames": [...]},
     frames with numpy arrays (corners_px (n, 2) NaN where no projection, visible (n,), poses 4x4)."""
-    from bubblebox_cal.geometry.rig import Rig
     from bubblebox_cal.calibration.targets import parse_target
+    from bubblebox_cal.geometry.rig import Rig
 
     gt = Path(session_dir) / GROUND_TRUTH
     if not gt.is_dir():

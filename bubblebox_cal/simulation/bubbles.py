@@ -163,7 +163,7 @@ def paper_table1_bubbles(seed: int = 0, *, n: int = 300, frames: int = 100, fps:
     `rise_m_s` mean of your own is used as drawn.
     """
     if n < 0 or frames < 1 or fps <= 0 or not sources_m:
-        raise ValueError("paper_table1_bubbles: n >= 0, frames >= 1, fps > 0 and at least one source please")
+        raise InputError("paper_table1_bubbles: n >= 0, frames >= 1, fps > 0 and at least one source please")
     rng = np.random.default_rng([seed, 9, 2015])
     P = len(sources_m)
     diams = sample_diameters(diameter_m, n, rng)
@@ -176,10 +176,10 @@ def paper_table1_bubbles(seed: int = 0, *, n: int = 300, frames: int = 100, fps:
     if match_v and n:
         v = v * PAPER_TABLE1["mean_rise_m_s"] / v.mean()
     if np.any(v <= 0):
-        raise ValueError(f"paper_table1_bubbles: rise_m_s {rise_m_s} gives non-positive speeds")
+        raise InputError(f"paper_table1_bubbles: rise_m_s {rise_m_s} gives non-positive speeds")
     t_last = (frames - min_frames) / fps - (full_view_z_m - source_z_m) / (v.min() if n else mean)
     if t_last < 0:
-        raise ValueError(f"paper_table1_bubbles: {frames} frames at {fps:g} Hz are too short for a bubble to "
+        raise InputError(f"paper_table1_bubbles: {frames} frames at {fps:g} Hz are too short for a bubble to "
                          f"rise from {source_z_m} m into full view; use more frames or a lower fps")
     plume = np.arange(n) % P
     birth = np.empty(n)
@@ -377,7 +377,7 @@ def _render_float(rig, cam, states, *, supersample=2, margin_px=3, cache: RayCac
         o, d = rig.backproject(cam, np.c_[pu, pv])
     else:
         if cache.s != s:
-            raise ValueError(f"ray cache supersample {cache.s} != {s}")
+            raise InputError(f"ray cache supersample {cache.s} != {s}")
         o, d = cache.rays(uu, vv)
     tbest = np.full(len(o), np.inf)
     owner = np.full(len(o), -1, np.int64)
@@ -469,7 +469,7 @@ class Blur:
                 "aperture_m": self.aperture_m,
                 "defocus_model": "thin lens, circle of confusion c_px = f_px*A*|S-S_f|/(S*S_f), pillbox per bubble "
                                  "layer at the distance S of its centre" if self.defocus else None,
-                "motion_model": f"mean of renders at sub-times across the exposure (centred on the frame time)"
+                "motion_model": "mean of renders at sub-times across the exposure (centred on the frame time)"
                                 if self.exposure_s > 0 else None}
 
 
@@ -594,7 +594,7 @@ def simulate_sequence(rig, out, bubbles: list[BubbleSpec], *, frames: int, fps: 
     cameras = tuple(cameras)
     unknown = [c for c in cameras if c not in rig.cameras]
     if unknown:
-        raise ValueError(f"cameras {unknown} not in the rig (it has {', '.join(rig.names)})")
+        raise InputError(f"cameras {unknown} not in the rig (it has {', '.join(rig.names)})")
     blur = blur or Blur()
     rng = np.random.default_rng(seed + 1)
     out = Path(out)

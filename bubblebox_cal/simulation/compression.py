@@ -10,6 +10,8 @@ import tempfile
 
 import numpy as np
 
+from bubblebox_core.errors import InputError
+
 VIDEO_CODECS = ("mp4v", "MJPG", "XVID")
 
 
@@ -20,14 +22,14 @@ def video_roundtrip(frames: list[np.ndarray], codec: str = "mp4v", fps: float = 
     if not frames:
         return []
     if len(codec) != 4:
-        raise ValueError(f"video codec {codec!r}: give a FourCC such as {', '.join(VIDEO_CODECS)}")
+        raise InputError(f"video codec {codec!r}: give a FourCC such as {', '.join(VIDEO_CODECS)}")
     h, w = frames[0].shape[:2]
     ext = ".avi" if codec in ("MJPG", "XVID") else ".mp4"
     with tempfile.TemporaryDirectory(prefix="bubblebox-video-") as d:
         path = os.path.join(d, "frames" + ext)
         wr = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*codec), float(fps), (w, h), True)
         if not wr.isOpened():
-            raise ValueError(f"video codec {codec!r} is not available in this OpenCV build; use one of "
+            raise InputError(f"video codec {codec!r} is not available in this OpenCV build; use one of "
                              f"{', '.join(VIDEO_CODECS)}")
         for f in frames:
             wr.write(cv2.cvtColor(np.asarray(f, np.uint8), cv2.COLOR_GRAY2BGR))

@@ -24,9 +24,10 @@ import math
 
 import numpy as np
 
+from bubblebox_cal.calibration.targets import Board
 from bubblebox_cal.geometry import poses
 from bubblebox_cal.geometry.rig import Rig
-from bubblebox_cal.calibration.targets import Board
+from bubblebox_core.errors import InputError
 
 SESSION_KINDS = ("good", "poor-coverage", "blurred", "half-out", "missing-frames", "no-stereo", "fronto-parallel")
 BAD_KINDS = SESSION_KINDS[1:]
@@ -203,9 +204,9 @@ def plan_session(rig: Rig, board: Board, n_poses: int, *, kind: str = "good", me
                  corridor=None, rng: np.random.Generator | None = None, candidates: int = 40) -> list[FramePlan]:
     """`n_poses` frames of the given `kind` (see the module docstring) for `rig` and `board`."""
     if kind not in SESSION_KINDS:
-        raise ValueError(f"session kind {kind!r}: use one of {', '.join(SESSION_KINDS)}")
+        raise InputError(f"session kind {kind!r}: use one of {', '.join(SESSION_KINDS)}")
     if n_poses < 1:
-        raise ValueError(f"number of poses must be >= 1, got {n_poses}")
+        raise InputError(f"number of poses must be >= 1, got {n_poses}")
     rng = rng or np.random.default_rng()
     names = rig.names
     K = max(candidates * n_poses, 200)
@@ -225,7 +226,7 @@ def plan_session(rig: Rig, board: Board, n_poses: int, *, kind: str = "good", me
         usable &= (n_vis >= 1).sum(axis=1) <= 1
     chosen = _select(rig, vis, np.flatnonzero(usable), seen, n_poses, kind, rng)
     if len(chosen) < n_poses:
-        raise ValueError(f"only {len(chosen)} of {n_poses} poses of kind {kind!r} found where the board is seen; "
+        raise InputError(f"only {len(chosen)} of {n_poses} poses of kind {kind!r} found where the board is seen; "
                          "use a smaller board or another rig")
     plans = [FramePlan(cand[k], list(names), mode=modes[k]) for k in chosen]
     if kind == "blurred":

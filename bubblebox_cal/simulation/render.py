@@ -20,10 +20,11 @@ import dataclasses
 
 import numpy as np
 
+from bubblebox_cal.calibration.targets import Board
 from bubblebox_cal.geometry import poses
 from bubblebox_cal.geometry.camera import Camera
-from bubblebox_cal.calibration.targets import Board
 from bubblebox_cal.simulation import texture
+from bubblebox_core.errors import InputError
 
 CHUNK_SAMPLES = 1 << 20  # rays per chunk (~100 MB of temporaries at float64)
 
@@ -238,9 +239,9 @@ def render_radiance(camera: Camera, camera_from_board, board: Board | None, *, s
     lighting = lighting or Lighting()
     s = int(supersample)
     if s < 1:
-        raise ValueError(f"supersample must be >= 1, got {supersample}")
+        raise InputError(f"supersample must be >= 1, got {supersample}")
     if rays is not None and (rays.supersample != s or rays.width != camera.width or rays.height != camera.height):
-        raise ValueError("rays were computed for another camera size or supersample factor")
+        raise InputError("rays were computed for another camera size or supersample factor")
     H, W = camera.height, camera.width
     board_from_camera = poses.invert(T)
     R = board_from_camera[:3, :3].astype(np.float32)

@@ -254,12 +254,12 @@ def look_at(position, target, up=(0.0, 0.0, 1.0), roll_rad: float = 0.0) -> np.n
     position = np.asarray(position, float)
     z = np.asarray(target, float) - position
     if np.linalg.norm(z) < 1e-9:
-        raise ValueError("look_at_m equals position_m")
+        raise InputError("look_at_m equals position_m")
     z /= np.linalg.norm(z)
     down = -np.asarray(up, float)
     y = down - (down @ z) * z
     if np.linalg.norm(y) < 1e-6:
-        raise ValueError("'up' is parallel to the viewing direction; give another up vector")
+        raise InputError("'up' is parallel to the viewing direction; give another up vector")
     y /= np.linalg.norm(y)
     x = np.cross(y, z)
     R = np.stack([x, y, z], axis=1)

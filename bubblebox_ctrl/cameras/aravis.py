@@ -15,6 +15,7 @@ import threading
 import time
 
 import numpy as np
+
 from bubblebox_core.errors import HardwareError
 
 GVSP_ID_MODULUS = 65535  # 16-bit GVSP block ids run 1..65535; 0 is reserved and skipped on wrap
@@ -187,7 +188,7 @@ class GigECamera:
         self.ident = info.device_id
         try:
             self._cam = Aravis.Camera.new(info.device_id)
-        except Exception as e:  # GLib.GError
+        except Exception as e:  # noqa: BLE001 - GLib.GError
             raise CameraNotFound(f"camera {info.device_id} ({info.address}) could not be opened: "
                                  f"{_gerror_text(e)}; is another program controlling it?") from None
         self._stream = None
@@ -217,7 +218,7 @@ class GigECamera:
         try:
             with self._lock:
                 return fn(*a)
-        except Exception as e:  # GLib.GError from Aravis
+        except Exception as e:  # noqa: BLE001 - GLib.GError from Aravis
             text = _gerror_text(e)
             if self.control_lost.is_set() or "timeout" in text.lower():
                 self.lost = True

@@ -3,8 +3,6 @@ from __future__ import annotations
 
 import os
 
-from bubblebox_core.errors import InputError
-
 DEFAULT_PORT = os.environ.get("BUBBLEBOX_TRIGGER", "/dev/ttyUSB0")
 ALIASES = {  # CLI names (case-insensitive) -> TriggerBox setting names
     "FREQ": "frequency", "FREQUENCY": "frequency", "TRIG_WIDTH": "trigger_width", "WIDTH": "trigger_width",
@@ -24,12 +22,9 @@ def add_port(p):
 
 
 def open_box(args):
-    from bubblebox_ctrl.trigger.box import TriggerBox, TriggerBoxError
+    from bubblebox_ctrl.trigger.box import TriggerBox
 
-    try:
-        return TriggerBox(args.port, timeout=args.timeout, boot_wait=args.boot_wait)
-    except TriggerBoxError as e:
-        raise InputError(str(e)) from None
+    return TriggerBox(args.port, timeout=args.timeout, boot_wait=args.boot_wait)
 
 
 def simple(line_method: str, help_text: str):
@@ -39,7 +34,7 @@ def simple(line_method: str, help_text: str):
 
     def run(args) -> int:
         from bubblebox_core.cli import emit
-        from bubblebox_ctrl.trigger.box import DeviceError, TriggerBoxError
+        from bubblebox_ctrl.trigger.box import DeviceError
 
         with open_box(args) as box:
             try:
@@ -47,8 +42,6 @@ def simple(line_method: str, help_text: str):
             except DeviceError as e:
                 emit(args, {"ok": False, "error": {"code": e.code, "message": e.message}}, str(e))
                 return 1
-            except TriggerBoxError as e:
-                raise InputError(str(e)) from None
             emit(args, {"ok": True, "command": line_method}, f"{line_method}: OK")
         return 0
 

@@ -1,7 +1,6 @@
 """`bubblebox-ctrl cameras`: list the GigE Vision / USB3 Vision cameras Aravis finds, optionally their settings."""
 from __future__ import annotations
 
-from bubblebox_core.errors import InputError
 from bubblebox_core.cli import emit
 
 HELP = "list (discover) the cameras Aravis finds; --settings reads each camera's current settings"
@@ -14,10 +13,7 @@ def add_arguments(p):
 def run(args) -> int:
     from bubblebox_ctrl.cameras.aravis import CameraError, discover, open_camera
 
-    try:
-        devices = discover()
-    except CameraError as e:
-        raise InputError(str(e)) from None
+    devices = discover()
     rows = []
     for d in devices:
         row = d.to_dict()

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import sys
 
-from bubblebox_core.errors import InputError
 from bubblebox_core.cli import emit
+from bubblebox_core.errors import InputError
 
 HELP = "capture synchronized frames from two (or more) GigE cameras into a session"
 DESCRIPTION = """Capture synchronized frames into SESSION (docs/capture.md, docs/session-format.md).
@@ -47,22 +47,19 @@ def add_arguments(p):
 def run(args) -> int:
     from pathlib import Path
 
-    from bubblebox_ctrl.board_feedback import TargetSpecError, parse_target_spec
+    from bubblebox_core.session import SessionError
+    from bubblebox_core.target_spec import parse_target_spec
     from bubblebox_ctrl.cameras.aravis import CameraError, CameraNotFound, FeatureUnsupported
     from bubblebox_ctrl.capture import CaptureError, CaptureOptions, StereoCapture
-    from bubblebox_core.session import SessionError
     from bubblebox_ctrl.units import parse_duration_s
 
     cams = [c.strip() for c in args.cameras.split(",") if c.strip()]
-    try:
-        exposure = parse_duration_s(args.exposure, "--exposure") if args.exposure else None
-        roi = tuple(int(v) for v in args.roi.split(",")) if args.roi else None
-        if roi is not None and len(roi) != 4:
-            raise ValueError(f"--roi {args.roi!r}: expected X,Y,WIDTH,HEIGHT")
-        if args.target:
-            parse_target_spec(args.target)
-    except (ValueError, TargetSpecError) as e:
-        raise InputError(str(e)) from None
+    exposure = parse_duration_s(args.exposure, "--exposure") if args.exposure else None
+    roi = tuple(int(v) for v in args.roi.split(",")) if args.roi else None
+    if roi is not None and len(roi) != 4:
+        raise InputError(f"--roi {args.roi!r}: expected X,Y,WIDTH,HEIGHT")
+    if args.target:
+        parse_target_spec(args.target)
     opts = CaptureOptions(cameras=cams, out=Path(args.out), frames=args.frames, trigger=args.trigger,
                           rate_hz=args.rate, exposure_s=exposure, gain=args.gain, pixel_format=args.pixel_format,
                           roi=roi, target=args.target, png_compression=args.png_compression,

@@ -1,9 +1,8 @@
 """`bubblebox-ctrl session-info SESSION`: what a capture session holds and how far it got."""
 from __future__ import annotations
 
-from bubblebox_core.errors import InputError
 from bubblebox_core.cli import emit
-from bubblebox_core.session import SessionError, open_session
+from bubblebox_core.session import open_session
 
 HELP = "show a capture session's cameras, frame counts, state and synchronized sets"
 
@@ -13,10 +12,7 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    try:
-        s = open_session(args.session)
-    except SessionError as e:
-        raise InputError(str(e)) from None
+    s = open_session(args.session)
     doc = {
         "root": str(s.root),
         "source": s.manifest.get("source"),

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import sys
 
-from bubblebox_core.errors import CheckFailed, InputError
 from bubblebox_core.cli import emit
+from bubblebox_core.errors import CheckFailed, InputError
 
 HELP = "find the sync flash in two videos (GoPro variant), report the offset, extract synchronized pairs"
 DESCRIPTION = """Find the trigger box's coded sync flash in LEFT and RIGHT automatically, report the frame offset
@@ -39,8 +39,13 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from bubblebox_core.session import SessionError
-    from bubblebox_ctrl.video_sync import VideoInputError, VideoSyncError, extract_pairs, read_brightness, restrict, synchronize
+    from bubblebox_ctrl.video_sync import (
+        VideoSyncError,
+        extract_pairs,
+        read_brightness,
+        restrict,
+        synchronize,
+    )
 
     if not args.no_extract and not args.out:
         raise InputError("give --out SESSION for the pairs, or --no-extract to only report the offset")
@@ -63,8 +68,6 @@ def run(args) -> int:
         b = [restrict(read_brightness(p, bands=args.bands, progress=progress_for(p)), args.search_from,
                       args.search_to) for p in (args.left, args.right)]
         res = synchronize(*b, readout=args.readout, pattern=args.pattern)
-    except VideoInputError as e:
-        raise InputError(str(e)) from None
     except VideoSyncError as e:
         raise CheckFailed(str(e)) from None
     finally:
@@ -86,8 +89,6 @@ def run(args) -> int:
         try:
             ext = extract_pairs(args.left, args.right, res, args.out, every=args.every, start=args.start,
                                 max_pairs=args.max_pairs, progress=lambda n: bar.update(1))
-        except SessionError as e:
-            raise InputError(str(e)) from None
         finally:
             bar.close()
         doc.update(ext)

@@ -19,9 +19,9 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from bubblebox_ctrl.trigger import protocol as P
     from bubblebox_core.cli import emit
-    from bubblebox_ctrl.trigger.box import DeviceError, SETTINGS, TriggerBoxError, parse_value
+    from bubblebox_ctrl.trigger import protocol as P
+    from bubblebox_ctrl.trigger.box import SETTINGS, DeviceError, parse_value
 
     todo = []
     for item in args.settings:
@@ -42,7 +42,5 @@ def run(args) -> int:
                 emit(args, {"applied": applied, "error": {"setting": key, "code": e.code, "message": e.message}},
                      f"{key} = {value!r} refused: {e.code} {e.message}")
                 return 1
-            except TriggerBoxError as e:
-                raise InputError(str(e)) from None
     emit(args, {"applied": applied}, "\n".join(f"{k} = {v}" for k, v in applied.items()))
     return 0

@@ -15,9 +15,9 @@ from __future__ import annotations
 import re
 import time
 
+from bubblebox_core.errors import HardwareError, InputError
 from bubblebox_ctrl.trigger import protocol as P
 from bubblebox_ctrl.units import parse_quantity
-from bubblebox_core.errors import HardwareError
 
 
 class TriggerBoxError(HardwareError):
@@ -50,15 +50,15 @@ def parse_value(text: str, kind: str):
             return True
         if t.lower() in ("0", "off", "false", "no"):
             return False
-        raise ValueError(f"{text!r}: expected ON or OFF")
+        raise InputError(f"{text!r}: expected ON or OFF")
     if kind == "bits":
         if not t or set(t) - {"0", "1"}:
-            raise ValueError(f"{text!r}: expected a string of 0 and 1")
+            raise InputError(f"{text!r}: expected a string of 0 and 1")
         return t
     v = parse_quantity(t)
     if kind == "count":
         if v != int(v) or v < 0:
-            raise ValueError(f"{text!r}: expected a whole number >= 0")
+            raise InputError(f"{text!r}: expected a whole number >= 0")
         return int(v)
     return v
 

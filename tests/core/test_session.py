@@ -1,6 +1,5 @@
 """Session layout: crash safety, torn lines, folder sessions, clear errors."""
 import json
-import os
 import subprocess
 import sys
 

@@ -4,8 +4,15 @@ import subprocess
 import numpy as np
 import pytest
 
-from fakecam import fake_cameras  # noqa: F401  (fixture)
-from bubblebox_ctrl.cameras.aravis import CameraNotFound, CameraSettings, FeatureUnsupported, FrameIdUnwrapper, buffers_for_rate, discover, open_camera
+from bubblebox_ctrl.cameras.aravis import (
+    CameraNotFound,
+    CameraSettings,
+    FeatureUnsupported,
+    FrameIdUnwrapper,
+    buffers_for_rate,
+    discover,
+    open_camera,
+)
 
 pytestmark = [pytest.mark.xdist_group("fakecam"), pytest.mark.cameras]
 

@@ -8,11 +8,9 @@ import subprocess
 import sys
 import time
 
-import cv2
 import numpy as np
 import pytest
 
-from fakecam import fake_cameras  # noqa: F401  (fixture)
 from bubblebox_core.session import open_session
 
 pytestmark = [pytest.mark.xdist_group("fakecam"), pytest.mark.cameras]

@@ -3,7 +3,8 @@ import cv2
 import numpy as np
 import pytest
 
-from bubblebox_ctrl.board_feedback import BoardFinder, Coverage, TargetSpecError, parse_target_spec
+from bubblebox_core.target_spec import TargetSpecError, parse_target_spec
+from bubblebox_ctrl.board_feedback import BoardFinder, Coverage
 
 
 def _canvas_with(board_img, at, size=(700, 1000)):

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from bubblebox_cal.calibration.targets import parse_target
-from bubblebox_cal.simulation.rig_file import load_rig
 from bubblebox_cal.simulation.board_sessions import simulate_session
+from bubblebox_cal.simulation.rig_file import load_rig
 from bubblebox_core.session import open_session
 from bubblebox_ctrl.video_sync import extract_pairs, read_brightness, synchronize
 

@@ -4,13 +4,11 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import pytest
 
 from bubblebox_ctrl.trigger.box import DeviceError, TriggerBox, TriggerBoxError, parse_value
-from firmware_sim import bbsim  # noqa: F401 - the fixture
 
 pytestmark = pytest.mark.xdist_group("bbsim-client")
 

@@ -7,8 +7,6 @@ import struct
 
 import pytest
 
-from firmware_sim import bbsim  # noqa: F401  (fixture)
-
 pytestmark = pytest.mark.firmware
 
 SAVED = {"TRIG:FREQ": ("60", "60"), "TRIG:WIDT": ("250us", "0.00025"), "LED:DEL": ("-1.5ms", "-0.0015"),

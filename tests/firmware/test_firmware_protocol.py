@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from bubblebox_ctrl.trigger import protocol as P
-from firmware_sim import FIRMWARE_DIR, bbsim  # noqa: F401  (fixture)
+from firmware_sim import FIRMWARE_DIR
 
 pytestmark = pytest.mark.firmware
 

@@ -8,8 +8,6 @@ import time
 import numpy as np
 import pytest
 
-from firmware_sim import bbsim  # noqa: F401  (fixture)
-
 pytestmark = pytest.mark.firmware
 
 

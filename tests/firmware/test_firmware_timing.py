@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from firmware_sim import CPU_HZ, bbsim  # noqa: F401  (fixture)
+from firmware_sim import CPU_HZ
 
 pytestmark = pytest.mark.firmware
 

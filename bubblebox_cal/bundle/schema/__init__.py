@@ -1,0 +1,1 @@
+"""The bundle's JSON Schema files (package data, read by `bubblebox_cal.bundle.format`)."""

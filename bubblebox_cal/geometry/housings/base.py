@@ -50,6 +50,10 @@ class Housing(Protocol):
     def with_outer_index(self, n: float) -> "Housing":
         """The same housing in another outer medium."""
 
+    @classmethod
+    def example(cls) -> "Housing":
+        """A typical instance; the housing contract test runs every registered kind through its example."""
+
     def paraxial_magnification(self) -> float:
         """Focal-length factor of the best paraxial pinhole through this housing (for pose starts)."""
 
@@ -57,7 +61,7 @@ class Housing(Protocol):
         """One line for people: the kind and its dimensions in mm."""
 
     def to_dict(self) -> dict:
-        """The housing's file form (`kind` + fields); `from_dict` inverts it."""
+        """The housing's file form (`kind` + fields); the classmethod `from_dict(d, source)` inverts it."""
 
 
 def check_index(name: str, n) -> float:

@@ -314,6 +314,11 @@ class DomePort:
         return dirs, valid, J_P, J_C
 
     # -- serialization
+    @classmethod
+    def example(cls) -> "DomePort":
+        """A typical instance (10 cm borosilicate dome, decentred by a few mm) for tests and docs."""
+        return cls([0.001, -0.0005, 0.002], 0.05, 0.007, 1.4734, 1.34)
+
     def paraxial_magnification(self) -> float:
         """A dome centred on the projection centre does not change the focal length."""
         return 1.0

@@ -321,6 +321,12 @@ class FlatPort:
         return dirs, valid, J_P, J_th
 
     # -- serialization
+    @classmethod
+    def example(cls) -> "FlatPort":
+        """A typical instance (the Bubble Box view: port, water gap, acrylic wall; tilted 1.3°) for tests and docs."""
+        n = np.array([0.02, 0.01, 1.0])
+        return cls(n / np.linalg.norm(n), 0.012, [(0.012, 1.49), (0.05, 1.333), (0.008, 1.49)], 1.34)
+
     def paraxial_magnification(self) -> float:
         """Near the axis a flat port scales the focal length by outer / inner index."""
         return self.outer_index / self.inner_index

@@ -11,8 +11,7 @@ from __future__ import annotations
 
 from typing import Callable
 
-from bubblebox_cal.geometry.lenses.models import (MODEL_NAMES, PARAM_NAMES, LensModel, LensModelError,
-                                                  _check_lens_dict)
+from bubblebox_cal.geometry.lenses.models import MODEL_NAMES, PARAM_NAMES, LensModel, LensModelError, _check_lens_dict
 from bubblebox_cal.geometry.lenses.mrcal_lens import MrcalLens
 
 LENS_FAMILIES: dict[str, tuple[Callable[[str], bool], type]] = {

@@ -28,6 +28,7 @@ All functions are vectorized over N points and use float64.
 from __future__ import annotations
 
 import numpy as np
+
 from bubblebox_core.errors import InputError
 
 PARAM_NAMES: dict[str, tuple[str, ...]] = {

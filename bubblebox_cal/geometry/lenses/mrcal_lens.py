@@ -6,6 +6,7 @@ import numpy as np
 
 from bubblebox_cal.geometry.lenses.models import FrozenLens, LensModelError, _image_size
 
+
 def _mrcal():
     import mrcal
 
@@ -32,7 +33,7 @@ class MrcalLens(FrozenLens):
         try:
             meta = mrcal.lensmodel_metadata_and_config(name)
             n = mrcal.lensmodel_num_params(name)
-        except Exception as e:  # mrcal raises ValueError/RuntimeError with its own wording
+        except Exception as e:  # noqa: BLE001 - mrcal raises ValueError/RuntimeError with its own wording
             raise LensModelError(f"mrcal lens model {name!r} not understood by mrcal ({e}); supported: "
                                  f"{', '.join(mrcal.supported_lensmodels())}") from None
         if meta.get("noncentral"):

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 
 from bubblebox_cal.analysis import caustic as C
-from bubblebox_cal.simulation import default_cameras as dc
 from bubblebox_cal.geometry.camera import Camera
 from bubblebox_cal.geometry.housings.dome import DomePort
 from bubblebox_cal.geometry.housings.flat import FlatPort
 from bubblebox_cal.geometry.lenses.models import LensModel
+from bubblebox_cal.simulation import default_cameras as dc
 
 LENS = LensModel("PINHOLE", [500.0, 500.0, 319.5, 239.5], 640, 480)
 

@@ -199,6 +199,7 @@ def test_box_side_repeats_the_gates_and_reports_damage(tmp_path, box):
     `deployed` / `--rollback` notice a damaged bundle on the box."""
     import base64
     import hashlib
+
     from bubblebox_cal.bundle import store
     from bubblebox_cal.bundle.deploy import DeployError, deploy, deployed, parse_target, rollback
     w, _ = bundle(tmp_path, "W", "WARN")

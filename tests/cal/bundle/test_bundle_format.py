@@ -8,7 +8,13 @@ import sys
 import numpy as np
 import pytest
 
-from bubblebox_cal.bundle import BundleCorruptError, BundleError, BundleNotValidatedError, BundleVersionError, load_bundle
+from bubblebox_cal.bundle import (
+    BundleCorruptError,
+    BundleError,
+    BundleNotValidatedError,
+    BundleVersionError,
+    load_bundle,
+)
 from bubblebox_cal.bundle.canonical import canonical_bytes, content_sha256
 from bubblebox_cal.bundle.format import make_bundle, read_bundle, with_validation, write_bundle
 from bundle_helpers import stereo_rig

@@ -9,12 +9,12 @@ import pytest
 
 from bubblebox_cal.bundle import load_bundle
 from bubblebox_cal.bundle.format import make_bundle, read_bundle, write_bundle
-from bubblebox_cal.io.calibmar import read_calibmar_with_pose, write_calibmar
+from bubblebox_cal.calibration.targets import parse_target
 from bubblebox_cal.geometry.camera import Camera
 from bubblebox_cal.geometry.housings.flat import FlatPort
 from bubblebox_cal.geometry.rig import Rig
-from bubblebox_cal.calibration.targets import parse_target
 from bubblebox_cal.geometry.water import WaterConditions
+from bubblebox_cal.io.calibmar import read_calibmar_with_pose, write_calibmar
 from bundle_helpers import board_poses, rot, stereo_rig, synthetic_observations
 
 CLI = [sys.executable, "-m", "bubblebox_cal"]
@@ -156,6 +156,7 @@ def test_validate_cli_writes_the_verdict(tmp_path):
 def _render_session(root, rig, board, poses):
     """Pinhole views of the printed board (cv2.warpPerspective of Board.image), written as a session."""
     import cv2
+
     from bubblebox_core.session import CameraInfo, SessionWriter
     k, m, s = 100, 0.5, board.square_size
     img = board.image(px_per_square=k, margin_squares=m)

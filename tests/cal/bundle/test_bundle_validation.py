@@ -5,9 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from bubblebox_cal.bundle.validation import ProfileError, load_profile, triangulate_midpoint, validate_observations
-from bubblebox_cal.geometry.rig import Rig
+from bubblebox_cal.bundle.validation import ProfileError, load_profile, validate_observations
 from bubblebox_cal.calibration.targets import parse_target
+from bubblebox_cal.geometry.rig import Rig
+from bubblebox_cal.geometry.triangulation import triangulate_midpoint
 from bundle_helpers import board_poses, rot, stereo_rig, synthetic_observations
 
 BOARD = parse_target("checkerboard:9x6:0.02")

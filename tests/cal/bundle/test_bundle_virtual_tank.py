@@ -9,10 +9,10 @@ import numpy as np
 
 from bubblebox_cal.bundle import load_bundle
 from bubblebox_cal.bundle.format import make_bundle, write_bundle
-from bubblebox_cal.geometry.rig import Rig
 from bubblebox_cal.calibration.targets import parse_target
-from bubblebox_cal.simulation.rig_file import load_rig
+from bubblebox_cal.geometry.rig import Rig
 from bubblebox_cal.simulation.board_sessions import load_ground_truth, simulate_session
+from bubblebox_cal.simulation.rig_file import load_rig
 from bundle_helpers import rot
 
 BOARD = "charuco:10x7:0.030:0.022:DICT_5X5_100"

@@ -6,15 +6,14 @@ import sys
 import numpy as np
 import pytest
 
-from bubblebox_cal.geometry import poses
+import calib_scenes as S
 from bubblebox_cal.calibration.adjustment import View
 from bubblebox_cal.calibration.correspondences import correspondences_document
 from bubblebox_cal.calibration.initialization import InitializationError
 from bubblebox_cal.calibration.workflows import DegenerateInputError, calibrate_housing, calibrate_stereo
+from bubblebox_cal.geometry import poses
 from bubblebox_cal.geometry.camera import Camera
 from bubblebox_cal.geometry.triangulation import triangulate_midpoint
-
-import calib_scenes as S
 
 
 def _check_rotation(result, err):
@@ -36,8 +35,8 @@ def flat_stereo():
     """The Bubble Box flat ports (air | 10 mm glass | 78 mm water | 6 mm acrylic wall | water), two cameras at
     90°, 40 synchronized pairs of the 247-corner board in the corridor (the recommended protocol), 0.3 px noise;
     started from the design port (normal on the optical axis)."""
-    from bubblebox_cal.simulation.default_cameras import bubblebox_flatport_camera
     from bubblebox_cal.geometry.housings.flat import FlatPort
+    from bubblebox_cal.simulation.default_cameras import bubblebox_flatport_camera
 
     rng = np.random.default_rng(7)
     cam = bubblebox_flatport_camera()

@@ -7,12 +7,12 @@ import sys
 import numpy as np
 import pytest
 
+from bubblebox_cal.calibration.targets import parse_target
 from bubblebox_cal.geometry import poses
 from bubblebox_cal.geometry.camera import Camera
 from bubblebox_cal.io.camera_files import save_camera
-from bubblebox_cal.calibration.targets import parse_target
-from bubblebox_cal.simulation.rig_file import load_rig
 from bubblebox_cal.simulation.board_sessions import load_ground_truth, simulate_session
+from bubblebox_cal.simulation.rig_file import load_rig
 
 SPEC = "charuco:10x7:0.020:0.015:DICT_5X5_100"
 

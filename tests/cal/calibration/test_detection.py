@@ -4,11 +4,17 @@ import json
 import cv2
 import numpy as np
 import pytest
-from ti_synth import random_poses, render_view
 
-from bubblebox_cal.calibration.board_detection import DetectionError, Detections, DetectorSettings, _Detector, detect_session
+from bubblebox_cal.calibration.board_detection import (
+    DetectionError,
+    Detections,
+    DetectorSettings,
+    _Detector,
+    detect_session,
+)
 from bubblebox_cal.calibration.targets import parse_target
 from bubblebox_core.session import CameraInfo, SessionWriter
+from ti_synth import random_poses, render_view
 
 K = np.array([[900.0, 0, 511.5], [0, 900.0, 511.5], [0, 0, 1]])
 CHARUCO = "charuco:10x7:0.03:0.022:DICT_5X5_100"

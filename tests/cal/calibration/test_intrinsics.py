@@ -5,17 +5,20 @@ import cv2
 import mrcal
 import numpy as np
 import pytest
-from ti_synth import random_poses, render_view
 
-from bubblebox_cal.geometry.camera import Camera
-from bubblebox_cal.io.camera_files import load_camera
-from bubblebox_cal.cli import main
-from bubblebox_cal.calibration.board_detection import detect_session
-from bubblebox_cal.calibration.intrinsics import CalibrationError, calibrate_intrinsics, opencv_flags_for, opencv_inputs, write_outputs
-from bubblebox_cal.geometry.lenses.models import LensModel
+from bubblebox_cal.calibration.intrinsics import (
+    CalibrationError,
+    calibrate_intrinsics,
+    write_outputs,
+)
 from bubblebox_cal.calibration.targets import parse_target
+from bubblebox_cal.cli import main
+from bubblebox_cal.geometry.camera import Camera
+from bubblebox_cal.geometry.lenses.models import LensModel
+from bubblebox_cal.io.camera_files import load_camera
 from bubblebox_cal.simulation.render import corner_ground_truth
 from bubblebox_core.session import CameraInfo, SessionWriter
+from ti_synth import random_poses, render_view
 
 BOARD = parse_target("charuco:16x12:0.025:0.018:DICT_5X5_250")
 TRUE = {
@@ -47,7 +50,7 @@ def projected_session(lens, n=30, noise=0.3, seed=0, board=BOARD, **pose_kw):
 @pytest.mark.parametrize("backend", ["opencv", "mrcal"])
 @pytest.mark.parametrize("model", ["OPENCV", "FULL_OPENCV"])
 def test_accuracy_in_air_30_views(backend, model):
-    """Issue 4 done-means: f within 0.05 %, principal point within 0.3 px, RMS within 10 % of 0.3 px.
+    """Targets: f within 0.05 %, principal point within 0.3 px, RMS within 10 % of 0.3 px.
 
     (Seeds 0..7 all pass for both models and backends; the worst was 0.031 % / 0.24 px.)"""
     true = TRUE[model]

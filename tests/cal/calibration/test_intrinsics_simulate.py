@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from bubblebox_cal.cli import main
 from bubblebox_cal.calibration.board_detection import Detections
+from bubblebox_cal.cli import main
 from bubblebox_cal.simulation.board_sessions import load_ground_truth
 
 SPEC = "charuco:10x7:0.030:0.022:DICT_5X5_100"

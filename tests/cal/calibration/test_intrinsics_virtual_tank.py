@@ -1,15 +1,15 @@
 """End to end on virtual-tank renders (in air): rendered images -> our detection -> both backends -> truth."""
 import numpy as np
 import pytest
-from ti_synth import random_poses
 
-from bubblebox_cal.geometry.camera import Camera
 from bubblebox_cal.calibration.board_detection import detect_session
 from bubblebox_cal.calibration.intrinsics import calibrate_intrinsics
-from bubblebox_cal.geometry.lenses.models import LensModel
 from bubblebox_cal.calibration.targets import parse_target
+from bubblebox_cal.geometry.camera import Camera
+from bubblebox_cal.geometry.lenses.models import LensModel
 from bubblebox_cal.simulation.render import Lighting, camera_rays, render_board_view
 from bubblebox_core.session import CameraInfo, SessionWriter
+from ti_synth import random_poses
 
 TRUE = LensModel("OPENCV", [490, 491, 319.3, 241.7, -0.06, 0.012, 0.0004, -0.0003], 640, 480)
 BOARD = parse_target("charuco:8x6:0.035:0.021:DICT_5X5_100")

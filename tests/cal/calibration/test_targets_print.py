@@ -6,8 +6,16 @@ import cv2
 import numpy as np
 import pytest
 
+from bubblebox_cal.calibration.targets import (
+    PRINT_MARGIN_M,
+    TargetSpecError,
+    board_from_dict,
+    load_target,
+    parse_target,
+    print_board,
+    save_target,
+)
 from bubblebox_cal.cli import main
-from bubblebox_cal.calibration.targets import PRINT_MARGIN_M, TargetSpecError, board_from_dict, load_target, parse_target, print_board, save_target
 
 CHARUCO = "charuco:10x7:0.03:0.022:DICT_5X5_100"
 

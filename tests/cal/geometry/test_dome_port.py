@@ -6,8 +6,8 @@ import pytest
 from scipy.optimize import minimize
 
 from bubblebox_cal.geometry.camera import Camera
-from bubblebox_cal.geometry.housings.dome import DomePort
 from bubblebox_cal.geometry.housings.base import HousingError
+from bubblebox_cal.geometry.housings.dome import DomePort
 from bubblebox_cal.geometry.lenses.models import LensModel
 
 DOMES = {

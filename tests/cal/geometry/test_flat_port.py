@@ -5,8 +5,8 @@ import pytest
 from scipy.optimize import minimize
 
 from bubblebox_cal.geometry.camera import Camera
-from bubblebox_cal.geometry.housings.flat import FlatPort, tangent_basis
 from bubblebox_cal.geometry.housings.base import HousingError
+from bubblebox_cal.geometry.housings.flat import FlatPort, tangent_basis
 from bubblebox_cal.geometry.lenses.models import LensModel
 from bubblebox_cal.geometry.refraction import refract
 

@@ -6,7 +6,15 @@ import sys
 import numpy as np
 import pytest
 
-from bubblebox_cal.geometry.water import WaterConditions, WaterError, depth_from_pressure, millard_seaver_index, pressure_from_depth, quan_fry_index, seawater_index
+from bubblebox_cal.geometry.water import (
+    WaterConditions,
+    WaterError,
+    depth_from_pressure,
+    millard_seaver_index,
+    pressure_from_depth,
+    quan_fry_index,
+    seawater_index,
+)
 
 # Millard & Seaver (1990), Deep-Sea Res. 37(12), Table 2: N(T, S, p) at 589.26 nm, 6 decimals
 # (T degC, S PSU, p dbar, n)

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 
 import bubblebox_cal
-from bubblebox_cal.io.calibmar import CameraFileError, read_calibmar_with_pose, write_calibmar
 from bubblebox_cal.geometry.camera import Camera
 from bubblebox_cal.geometry.housings.dome import DomePort
 from bubblebox_cal.geometry.housings.flat import FlatPort
 from bubblebox_cal.geometry.lenses.models import LensModel
+from bubblebox_cal.io.calibmar import CameraFileError, read_calibmar_with_pose, write_calibmar
 
 # the example from calibmar's report documentation (shared/notes/calibmar-format.md), verbatim
 CALIBMAR_EXAMPLE = """\

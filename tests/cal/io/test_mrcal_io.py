@@ -6,7 +6,15 @@ import pytest
 
 from bubblebox_cal.geometry.camera import Camera
 from bubblebox_cal.geometry.lenses import LensModel, LensModelError, lens_from_dict
-from bubblebox_cal.io.mrcal import MrcalIOError, MrcalLens, from_cameramodel, mrcal_lensmodel, read_cameramodel, to_cameramodel, write_cameramodel
+from bubblebox_cal.io.mrcal import (
+    MrcalIOError,
+    MrcalLens,
+    from_cameramodel,
+    mrcal_lensmodel,
+    read_cameramodel,
+    to_cameramodel,
+    write_cameramodel,
+)
 
 W, H = 1280, 960
 SPLINED = "LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=16_Ny=12_fov_x_deg=100"

@@ -3,8 +3,14 @@ import cv2
 import numpy as np
 import pytest
 
-from bubblebox_cal.geometry.lenses.models import LensModel, MODEL_NAMES
-from bubblebox_cal.io.opencv import OpenCVIOError, read_opencv_camera, read_opencv_stereo, write_opencv_camera, write_opencv_stereo
+from bubblebox_cal.geometry.lenses.models import MODEL_NAMES, LensModel
+from bubblebox_cal.io.opencv import (
+    OpenCVIOError,
+    read_opencv_camera,
+    read_opencv_stereo,
+    write_opencv_camera,
+    write_opencv_stereo,
+)
 
 W, H = 1936, 1216
 PARAMS = {

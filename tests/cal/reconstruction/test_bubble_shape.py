@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
+from bubblebox_cal.geometry.triangulation import triangulate_pixels
 from bubblebox_cal.reconstruction import shape
 from bubblebox_cal.simulation import bubbles as simulator
-from bubblebox_cal.geometry.triangulation import triangulate_pixels
 from bubblebox_cal.simulation.rig_file import load_rig
 
 RIM_LEVEL = 26.0  # the simulator's rim (0.10 of full scale): the threshold is halfway to the back-light

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from bubblebox_cal.reconstruction import pipeline
-from bubblebox_cal.simulation import bubbles as simulator
 from bubblebox_cal.reconstruction.preprocess import Preprocessor
+from bubblebox_cal.simulation import bubbles as simulator
 from bubblebox_cal.simulation.rig_file import load_rig
 from psf_truth import truth_line
 

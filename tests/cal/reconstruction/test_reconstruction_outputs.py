@@ -248,10 +248,9 @@ def test_pipeline_result_to_outputs_and_overlay_on_simulated_frames(tmp_path):
     """The real pipeline on a small simulated sequence (4 bubbles, 6 frames): its result dict goes through
     write_outputs unchanged; the plots agree with the summary and the ground truth; the Fig. 14 overlay
     draws each stereo pair where the true bubble is."""
-    from bubblebox_core.session import open_session
-
     from bubblebox_cal.simulation.bubbles import bubble_state, random_bubbles, simulate_sequence
     from bubblebox_cal.simulation.rig_file import load_rig
+    from bubblebox_core.session import open_session
 
     rig = load_rig("bubblebox-flatport").rig("water")
     bubbles = random_bubbles(4, seed=5, frames=6, diameter_m=(0.003, 0.005))

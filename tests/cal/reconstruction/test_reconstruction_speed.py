@@ -138,8 +138,8 @@ def test_cached_rig_rays_equal_the_rig_rays():
 
 
 def test_pipeline_frame_is_the_same_with_the_cached_rig():
-    from bubblebox_cal.reconstruction import pipeline
     from bubblebox_cal.geometry.ray_cache import CachedRig
+    from bubblebox_cal.reconstruction import pipeline
     from bubblebox_cal.simulation.bubbles import bubble_state, random_bubbles, render
 
     rig = _rig()

@@ -3,10 +3,10 @@ once: wide baseline (cam0+cam1), small baseline (cam0+cam2, 20 deg) and mono (ca
 Scene: tests/recon_table1_scene.py; the table itself: benchmarks/table1_reconstruction.py."""
 import numpy as np
 import pytest
-from bubblebox_core.session import open_session
 
 import recon_table1_scene as T
 from bubblebox_cal.reconstruction import pipeline
+from bubblebox_core.session import open_session
 
 pytestmark = pytest.mark.xdist_group("reconstruction-table1")
 SUPERSAMPLE = 2

@@ -159,6 +159,7 @@ def test_preprocessor_roi_and_hybrid_deblur(seq, tmp_path):
     """cam0 sharp, cam1 the same frames with vertical motion blur (9 px): deblur='auto' leaves cam0 alone and
     deconvolves cam1; outside the ROI is back-light (the static marker is gone); areas come back."""
     import json
+
     from bubblebox_cal.reconstruction.preprocess import Preprocessor
 
     frames, truth = seq

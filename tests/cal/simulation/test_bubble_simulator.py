@@ -1,4 +1,4 @@
-"""Bubble simulator (issue 9): the paper's Table 1 scene, diameter distributions, ground truth of visibility and
+"""Bubble simulator: the paper's Table 1 scene, diameter distributions, ground truth of visibility and
 overlaps, three cameras, blur, the ray cache. Truth is checked against independent derivations: projections of
 the true ellipsoids' surface points with Rig.project, thin-lens formulas, rig poses."""
 import json

@@ -7,11 +7,11 @@ import pytest
 from scipy.optimize import least_squares
 
 from bubblebox_cal.analysis import caustic
+from bubblebox_cal.calibration.targets import parse_target
 from bubblebox_cal.geometry import poses
 from bubblebox_cal.geometry.camera import Camera
-from bubblebox_cal.simulation.default_cameras import bubblebox_dome_camera, bubblebox_flatport_camera
 from bubblebox_cal.geometry.lenses.models import LensModel
-from bubblebox_cal.calibration.targets import parse_target
+from bubblebox_cal.simulation.default_cameras import bubblebox_dome_camera, bubblebox_flatport_camera
 from bubblebox_cal.simulation.render import corner_ground_truth, render_board_view
 
 FINE = parse_target("charuco:8x6:0.020:0.012:DICT_5X5_100")  # 60 % markers: room for cornerSubPix's window

@@ -4,11 +4,17 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from bubblebox_cal.calibration.targets import parse_target
 from bubblebox_cal.geometry import poses
 from bubblebox_cal.geometry.camera import Camera
 from bubblebox_cal.geometry.lenses.models import LensModel
-from bubblebox_cal.calibration.targets import parse_target
-from bubblebox_cal.simulation.render import Lighting, camera_rays, corner_ground_truth, render_board_view, render_radiance
+from bubblebox_cal.simulation.render import (
+    Lighting,
+    camera_rays,
+    corner_ground_truth,
+    render_board_view,
+    render_radiance,
+)
 
 CHARUCO = parse_target("charuco:10x7:0.030:0.022:DICT_5X5_100")
 # markers at 60 % of the square leave a white gap wide enough for cornerSubPix's window (the detector's limit,

@@ -6,11 +6,11 @@ import cv2
 import numpy as np
 import pytest
 
-from bubblebox_cal.cli import main
 from bubblebox_cal.calibration.targets import parse_target
+from bubblebox_cal.cli import main
+from bubblebox_cal.simulation.board_sessions import load_ground_truth, simulate_session
 from bubblebox_cal.simulation.pose_generators import BAD_KINDS, plan_session
 from bubblebox_cal.simulation.rig_file import RigFileError, load_rig, preset_names
-from bubblebox_cal.simulation.board_sessions import load_ground_truth, simulate_session
 from bubblebox_core.session import open_session
 
 SMALL_RIG = """
