@@ -50,7 +50,7 @@ def run(args) -> int:
 
     from bubblebox_cal.calibration.targets import TargetSpecError, parse_target
     from bubblebox_cal.simulation.rig_file import RigFileError, load_rig
-    from bubblebox_cal.simulation.board_sessions import simulate_session
+    from bubblebox_cal.simulation.board_sessions import BoardSessionOptions, simulate_session
 
     if args.poses < 1:
         raise InputError(f"--poses {args.poses}: give at least 1 pose")
@@ -80,11 +80,12 @@ def run(args) -> int:
         defocus = Defocus(a, f)
     kind = args.bad or "good"
     try:
-        summary = simulate_session(args.out, vrig, board, args.poses, seed=args.seed, medium=args.medium,
-                                   housing=args.housing, kind=kind, supersample=args.supersample,
-                                   noise_sigma=args.noise, blur_sigma_px=args.blur, realistic=not args.ideal,
-                                   jpeg_quality=args.jpeg, video_codec=args.video, defocus=defocus, overwrite=args.overwrite,
-                                   progress=not args.no_progress and not args.json)
+        options = BoardSessionOptions(seed=args.seed, medium=args.medium, housing=args.housing, kind=kind,
+                                      supersample=args.supersample, noise_sigma=args.noise, blur_sigma_px=args.blur,
+                                      realistic=not args.ideal, jpeg_quality=args.jpeg, video_codec=args.video,
+                                      defocus=defocus, overwrite=args.overwrite,
+                                      progress=not args.no_progress and not args.json)
+        summary = simulate_session(args.out, vrig, board, args.poses, options)
     except SessionError as e:
         raise InputError(str(e)) from None
     except ValueError as e:

@@ -71,7 +71,7 @@ def run(args) -> int:
     from bubblebox_core.cli import emit
     from bubblebox_core.session import SessionError
 
-    from bubblebox_cal.simulation import bubbles as S
+    from bubblebox_cal.simulation import bubbles as S, optics
     from bubblebox_cal.simulation.rig_file import RigFileError, load_rig
 
     _defaults(args)
@@ -118,7 +118,7 @@ def run(args) -> int:
         else:
             if not args.f_number > 0 or not args.pixel_um > 0:
                 raise InputError(f"--f-number {args.f_number} / --pixel-um {args.pixel_um}: both must be > 0")
-            aperture_m = S.focal_px(rig, cams[0]) * args.pixel_um * 1e-6 / args.f_number
+            aperture_m = optics.focal_px(rig.cameras[cams[0]].lens) * args.pixel_um * 1e-6 / args.f_number
     blur = S.Blur(exposure_s=args.exposure_s, samples=args.blur_samples, focus_m=args.focus_m,
                   aperture_m=aperture_m)
     try:
@@ -139,13 +139,13 @@ def run(args) -> int:
         from tqdm import tqdm
         bar = tqdm(total=args.frames, desc="rendering", unit="frame")
     try:
-        truth = S.simulate_sequence(rig, args.out, bubbles, frames=args.frames, fps=args.fps, cameras=cams,
-                                    supersample=args.supersample, noise=args.noise, seed=args.seed,
-                                    rig_name=vrig.name, overwrite=args.overwrite, blur=blur,
-                                    ray_cache=not args.no_ray_cache, scene=args.scene,
+        options = S.SequenceOptions(frames=args.frames, fps=args.fps, cameras=cams, supersample=args.supersample,
+                                    noise=args.noise, seed=args.seed, blur=blur, ray_cache=not args.no_ray_cache,
+                                    rig_name=vrig.name, scene=args.scene,
                                     scene_meta={"diameter_spec_m": list(diameter) if kind == "uniform" else diameter,
                                                 "plumes": args.plumes, "seed": args.seed},
-                                    progress=(lambda f: bar.update(1)) if bar else None)
+                                    progress=(lambda f: bar.update(1)) if bar else None, overwrite=args.overwrite)
+        truth = S.simulate_sequence(rig, args.out, bubbles, options)
     except SessionError as e:
         raise InputError(str(e)) from None
     finally:

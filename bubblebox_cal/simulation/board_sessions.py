@@ -15,6 +15,7 @@ Layout: docs/session-format.md (written through `bubblebox_core.session.SessionW
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -22,15 +23,15 @@ from pathlib import Path
 
 import numpy as np
 
-from bubblebox_core.atomic import append_line_durable, atomic_write_json
-from bubblebox_core.session import CameraInfo, SessionWriter
+from bubblebox_core.session import CameraInfo
 
 from bubblebox_cal.calibration.targets import Board
 from bubblebox_cal.simulation import pose_generators
-from bubblebox_cal.simulation.render import Lighting, PlateBackdrop, apply_sensor, camera_rays, corner_ground_truth, render_radiance
+from bubblebox_cal.simulation.render import (Defocus, Lighting, PlateBackdrop, apply_sensor, camera_rays,
+                                             corner_ground_truth, render_radiance)
+from bubblebox_cal.simulation.sessions import GROUND_TRUTH, SimulatedSession, with_options
 from bubblebox_cal.simulation.rig_file import VirtualRig
 
-GROUND_TRUTH = "ground_truth"
 TRIGGER_PERIOD_S = 0.5          # 2 Hz calibration trigger
 EXPOSURE_S = {"water": 0.002, "air": 0.010}
 FULL_WELL_ELECTRONS = 10000.0
@@ -40,63 +41,83 @@ def _null_nan(a: np.ndarray) -> list:
     return [[None if not math.isfinite(v) else float(v) for v in row] for row in np.asarray(a, float)]
 
 
-def simulate_session(out: str | Path, vrig: VirtualRig, board: Board, n_poses: int, *, seed: int = 0,
-                     medium: str = "water", housing: str = "housing", kind: str = "good", supersample: int = 3,
-                     noise_sigma: float = 1.0, blur_sigma_px: float = 0.6, realistic: bool = True,
-                     jpeg_quality: int | None = None, video_codec: str | None = None, defocus=None,
-                     overwrite: bool = False,
-                     progress: bool = True, durable: bool = True) -> dict:
-    """Plan `n_poses` board poses of `kind`, render every camera, write the session to `out`; returns a summary.
+@dataclasses.dataclass(frozen=True)
+class BoardSessionOptions:
+    """How a board session is simulated and written.
 
-    medium: "water" (the rig's water, back-lit plates) or "air" (the housings in air, or `housing="none"`: the
-    bare lenses; a grey lab behind the board). noise_sigma: read noise (8-bit DN); realistic adds shot noise,
-    vignetting and uneven light. blur_sigma_px: the lens' own blur (Gaussian, px) in every frame.
-    jpeg_quality: pass every image through JPEG at that quality (then stored losslessly as PNG).
-    video_codec: pass each camera's frame sequence through that video codec (FourCC, e.g. "mp4v"); the images
-    are then written after all frames are rendered (a video is compressed as a whole).
-    defocus: `render.Defocus` (depth of field) for every frame.
+    seed: the random seed (same seed, same session). medium: "water" (the rig's water, back-lit plates) or
+    "air" (the housings in air, or `housing="none"`: the bare lenses; a grey lab behind the board).
+    kind: "good" or one of `pose_generators.BAD_KINDS`. supersample: s x s rays per pixel.
+    noise_sigma: read noise (8-bit DN); realistic adds shot noise, vignetting and uneven light.
+    blur_sigma_px: the lens' own blur (Gaussian, px) in every frame. jpeg_quality: pass every image through
+    JPEG at that quality (then stored losslessly as PNG). video_codec: pass each camera's frame sequence
+    through that video codec (FourCC, e.g. "mp4v"); the images are then written after all frames are
+    rendered (a video is compressed as a whole). defocus: `render.Defocus` (depth of field) for every frame.
+    overwrite: replace a session in `out`; progress: a progress bar; durable: fsync every file.
+    """
+    seed: int = 0
+    medium: str = "water"
+    housing: str = "housing"
+    kind: str = "good"
+    supersample: int = 3
+    noise_sigma: float = 1.0
+    blur_sigma_px: float = 0.6
+    realistic: bool = True
+    jpeg_quality: int | None = None
+    video_codec: str | None = None
+    defocus: Defocus | None = None
+    overwrite: bool = False
+    progress: bool = True
+    durable: bool = True
+
+
+def simulate_session(out: str | Path, vrig: VirtualRig, board: Board, n_poses: int,
+                     options: BoardSessionOptions | None = None, **fields) -> dict:
+    """Plan `n_poses` board poses, render every camera, write the session to `out`; returns a summary.
+
+    `options` (default `BoardSessionOptions()`); keyword `fields` replace single options
+    (`simulate_session(out, vrig, board, 8, seed=2, medium="air")`).
     """
     from tqdm import tqdm
 
-    rng = np.random.default_rng(seed)
-    rig = vrig.rig(medium, housing)
+    op = with_options(options, BoardSessionOptions, fields)
+    medium, supersample, video_codec = op.medium, op.supersample, op.video_codec
+    rng = np.random.default_rng(op.seed)
+    rig = vrig.rig(medium, op.housing)
     names = rig.names
-    plans = pose_generators.plan_session(rig, board, n_poses, kind=kind, medium=medium,
+    plans = pose_generators.plan_session(rig, board, n_poses, kind=op.kind, medium=medium,
                                          corridor=vrig.corridor, rng=rng)
-    lighting = Lighting.water(realistic) if medium == "water" else Lighting.air(realistic)
+    lighting = Lighting.water(op.realistic) if medium == "water" else Lighting.air(op.realistic)
     if medium == "water":
         lighting = Lighting(background=lighting.background, vignetting=lighting.vignetting)
     backdrops = {n: PlateBackdrop(vrig.plates, rig.camera_from_rig(n), vrig.surround_level)
                  for n in names} if medium == "water" else {n: None for n in names}
-    out = Path(out)
     cams = [CameraInfo(n, rig.cameras[n].width, rig.cameras[n].height, "Mono8", serial=f"virtual-{n}",
                        model=f"virtual {rig.cameras[n].lens.name}"
                        + (f" + {rig.cameras[n].housing.kind} port" if rig.cameras[n].housing else ""))
             for n in names]
-    meta = {"rig": vrig.name, "rig_source": vrig.source, "target": board.spec, "seed": int(seed), "kind": kind,
-            "housing": housing, "supersample": int(supersample), "noise_sigma_dn": float(noise_sigma),
-            "jpeg_quality": jpeg_quality, "video_codec": video_codec, "poses": int(n_poses),
-            "defocus": None if defocus is None else {"aperture_m": defocus.aperture_m, "focus_m": defocus.focus_m}}
+    meta = {"rig": vrig.name, "rig_source": vrig.source, "target": board.spec, "seed": int(op.seed),
+            "kind": op.kind, "housing": op.housing, "supersample": int(supersample),
+            "noise_sigma_dn": float(op.noise_sigma), "jpeg_quality": op.jpeg_quality, "video_codec": video_codec,
+            "poses": int(n_poses), "defocus": None if op.defocus is None else
+            {"aperture_m": op.defocus.aperture_m, "focus_m": op.defocus.focus_m}}
     t0 = time.monotonic()
     summary = {"frames": len(plans), "images": 0, "visible_corners": {n: 0 for n in names}}
-    with SessionWriter(out, cams, source="virtual-tank", medium=medium, meta=meta, overwrite=overwrite,
-                       durable=durable) as w:
-        gt = out / GROUND_TRUTH
-        gt.mkdir(exist_ok=True)
-        atomic_write_json(gt / "rig.json", _rig_truth(rig, vrig, medium, housing), durable=durable)
-        atomic_write_json(gt / "board.json", {**board.to_dict(),
-                                              "corner_points_m": board.corner_points().tolist()}, durable=durable)
+    with SimulatedSession(out, cams, source="virtual-tank", medium=medium, meta=meta, overwrite=op.overwrite,
+                          durable=op.durable) as w:
+        w.write_truth("rig.json", _rig_truth(rig, vrig, medium, op.housing))
+        w.write_truth("board.json", {**board.to_dict(), "corner_points_m": board.corner_points().tolist()})
         rays_cache: dict[str, object] = {}
         coverage_px = {n: [] for n in names}
         pending: list[tuple[str, int, np.ndarray]] = []  # video mode: images wait for the whole sequence
         pending_gt: list[dict] = []
-        with open(gt / "frames.jsonl", "a", encoding="utf-8") as gt_file:
+        with w.truth_lines("frames.jsonl") as append_truth:
             bar = tqdm(total=sum(len(p.cameras) for p in plans), desc=f"simulate {vrig.name}", unit="image",
-                       disable=not progress)
+                       disable=not op.progress)
             for i, plan in enumerate(plans):
+                blur_px = plan.blur_sigma_px or op.blur_sigma_px
                 record = {"frame": i, "rig_from_board": plan.rig_from_board.tolist(), "mode": plan.mode,
-                          "blur_sigma_px": plan.blur_sigma_px or blur_sigma_px,
-                          "motion_blur_px": plan.motion_blur_px, "cameras": {}}
+                          "blur_sigma_px": blur_px, "motion_blur_px": plan.motion_blur_px, "cameras": {}}
                 for n in names:
                     cam = rig.cameras[n]
                     cfb = rig.camera_from_rig(n) @ plan.rig_from_board
@@ -112,12 +133,12 @@ def simulate_session(out: str | Path, vrig: VirtualRig, board: Board, n_poses: i
                         rays_cache[key] = camera_rays(cam, supersample)
                         bar.set_postfix_str("")
                     radiance, _ = render_radiance(cam, cfb, board, supersample=supersample, rays=rays_cache[key],
-                                                  lighting=lighting, backdrop=backdrops[n], defocus=defocus)
-                    image = apply_sensor(radiance, blur_sigma_px=plan.blur_sigma_px or blur_sigma_px,
-                                         motion_blur_px=plan.motion_blur_px,
-                                         motion_blur_angle_rad=plan.motion_blur_angle_rad, noise_sigma=noise_sigma,
-                                         full_well_electrons=FULL_WELL_ELECTRONS if realistic else None,
-                                         jpeg_quality=jpeg_quality, rng=rng)
+                                                  lighting=lighting, backdrop=backdrops[n], defocus=op.defocus)
+                    image = apply_sensor(radiance, blur_sigma_px=blur_px, motion_blur_px=plan.motion_blur_px,
+                                         motion_blur_angle_rad=plan.motion_blur_angle_rad,
+                                         noise_sigma=op.noise_sigma,
+                                         full_well_electrons=FULL_WELL_ELECTRONS if op.realistic else None,
+                                         jpeg_quality=op.jpeg_quality, rng=rng)
                     if video_codec:
                         pending.append((n, i, image))
                     else:
@@ -129,7 +150,7 @@ def simulate_session(out: str | Path, vrig: VirtualRig, board: Board, n_poses: i
                 if video_codec:
                     pending_gt.append(record)
                 else:
-                    append_line_durable(gt_file, json.dumps(record), durable=durable)
+                    append_truth(record)
             bar.close()
             if video_codec:
                 from bubblebox_cal.simulation.compression import video_roundtrip
@@ -140,18 +161,18 @@ def simulate_session(out: str | Path, vrig: VirtualRig, board: Board, n_poses: i
                     for (_, i, _), image in zip(mine, decoded):
                         _write(w, n, i, image, medium)
                 for record in pending_gt:
-                    append_line_durable(gt_file, json.dumps(record), durable=durable)
+                    append_truth(record)
         summary["coverage"] = {n: pose_generators.coverage_fraction(
             rig, n, np.concatenate(coverage_px[n]) if coverage_px[n] else np.zeros((0, 2)),
             np.ones(sum(len(c) for c in coverage_px[n]), bool)) for n in names}
         summary["stereo_frames"] = sum(
             1 for p in plans if len(p.cameras) > 1 and p.mode == "stereo")
         summary["seconds"] = round(time.monotonic() - t0, 2)
-        atomic_write_json(gt / "summary.json", summary, durable=durable)
+        w.write_truth("summary.json", summary)
     return summary
 
 
-def _write(w: SessionWriter, name: str, i: int, image: np.ndarray, medium: str) -> None:
+def _write(w: SimulatedSession, name: str, i: int, image: np.ndarray, medium: str) -> None:
     w.write_frame(name, i, image, timestamp_s=i * TRIGGER_PERIOD_S, host_time_s=time.time(),
                   exposure_s=EXPOSURE_S[medium], gain_db=0.0, trigger_count=i)
 

@@ -11,15 +11,19 @@ circle of confusion per bubble). Ground truth: docs/bubble-simulator.md.
 """
 from __future__ import annotations
 
-import collections
 import dataclasses
 import math
-from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
-from bubblebox_cal.geometry import poses
 from bubblebox_core.errors import InputError
+from bubblebox_core.session import CameraInfo
+
+from bubblebox_cal.geometry import poses
+from bubblebox_cal.geometry.ray_cache import RayCache, subpixel_offsets
+from bubblebox_cal.simulation import optics
+from bubblebox_cal.simulation.sessions import SimulatedSession, with_options
 
 BACKGROUND = 0.90   # back-light level (fraction of full scale)
 RIM = 0.10          # bubble rim (grazing incidence: the light is refracted/reflected away)
@@ -251,69 +255,6 @@ def _hits(o, d, st):
     return t, np.where(ok, cosi, 0.0)
 
 
-def _offsets(s: int) -> tuple[np.ndarray, np.ndarray]:
-    """Sub-pixel sample offsets (du, dv) of an s x s supersampling, row-major, pixel centres at integers."""
-    off = (np.arange(s) + 0.5) / s - 0.5
-    du, dv = np.meshgrid(off, off)
-    return du.ravel(), dv.ravel()
-
-
-class RayCache:
-    """Exact rays (rig frame) of one camera's pixel tiles (`tile` x `tile` px, at the supersample offsets),
-    back-projected once on first use and kept; least recently used tiles are dropped beyond `max_bytes`.
-    `Rig.backproject` is element-wise, so a cached ray is bit-identical to the same ray back-projected alone."""
-
-    def __init__(self, rig, cam: str, supersample: int = 2, tile: int = 8, max_bytes: int = 512 << 20):
-        self.rig, self.cam, self.s, self.tile, self.max_bytes = rig, cam, int(supersample), int(tile), max_bytes
-        cm = rig.cameras[cam]
-        self.W, self.H = cm.width, cm.height
-        self.ntx = -(-self.W // self.tile)
-        self._tiles: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()  # (T*T*ss, 6): o, d
-        self.bytes = 0
-        self.misses = 0
-        self.hits = 0
-
-    def _fill(self, keys: np.ndarray) -> None:
-        """Back-project the tiles `keys` (one call for all of them) and store them."""
-        T, s = self.tile, self.s
-        ty, tx = np.divmod(keys, self.ntx)
-        lv, lu = np.mgrid[0:T, 0:T]
-        du, dv = _offsets(s)
-        pu = ((tx[:, None] * T + lu.ravel()[None, :])[:, :, None] + du[None, None, :]).ravel()
-        pv = ((ty[:, None] * T + lv.ravel()[None, :])[:, :, None] + dv[None, None, :]).ravel()
-        o, d = self.rig.backproject(self.cam, np.c_[pu, pv])
-        od = np.concatenate([o, d], axis=1).reshape(len(keys), T * T * s * s, 6)
-        for k, a in zip(keys.tolist(), od):
-            a = a.copy()
-            self._tiles[k] = a
-            self.bytes += a.nbytes
-        self.misses += len(keys)
-
-    def _evict(self, keep: set) -> None:
-        while self.bytes > self.max_bytes and self._tiles:
-            k = next(iter(self._tiles))
-            if k in keep:
-                break
-            self.bytes -= self._tiles.pop(k).nbytes
-
-    def rays(self, uu: np.ndarray, vv: np.ndarray):
-        """Rays of pixels (uu, vv) (int arrays, N), all s*s samples of each, pixel-major -> (o, d) (N*s*s, 3)."""
-        T, ss = self.tile, self.s * self.s
-        key = (vv // T) * self.ntx + uu // T
-        uniq, inv = np.unique(key, return_inverse=True)
-        missing = np.array([k for k in uniq.tolist() if k not in self._tiles], np.int64)
-        self.hits += len(uniq) - len(missing)
-        if len(missing):
-            self._fill(missing)
-        for k in uniq.tolist():
-            self._tiles.move_to_end(k)
-        stack = np.stack([self._tiles[k] for k in uniq.tolist()])        # (nt, T*T*ss, 6)
-        self._evict(set(uniq.tolist()))
-        local = ((vv % T) * T + uu % T) * ss
-        rows = stack[inv[:, None], local[:, None] + np.arange(ss)[None, :]].reshape(-1, 6)
-        return np.ascontiguousarray(rows[:, :3]), np.ascontiguousarray(rows[:, 3:])
-
-
 _CUBE = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
 
 
@@ -371,7 +312,7 @@ def _render_float(rig, cam, states, *, supersample=2, margin_px=3, cache: RayCac
     vv = vv + bv0
     uu = uu + bu0
     if cache is None:
-        du, dv = _offsets(s)
+        du, dv = subpixel_offsets(s)
         pu = (uu[:, None] + du[None, :]).ravel()
         pv = (vv[:, None] + dv[None, :]).ravel()
         o, d = rig.backproject(cam, np.c_[pu, pv])
@@ -384,7 +325,7 @@ def _render_float(rig, cam, states, *, supersample=2, margin_px=3, cache: RayCac
     val = np.full(len(o), BACKGROUND)
     hit_lists = []
     kk = np.arange(ss)
-    du, dv = _offsets(s)
+    du, dv = subpixel_offsets(s)
     for j, (st, (u0, v0, u1, v1)) in enumerate(todo):
         pidx = pix_index[v0 - bv0:v1 - bv0 + 1, u0 - bu0:u1 - bu0 + 1].ravel()
         sel = (pidx[:, None] * ss + kk[None, :]).ravel()
@@ -439,22 +380,13 @@ def _render_float(rig, cam, states, *, supersample=2, margin_px=3, cache: RayCac
     return img, info, layers
 
 
-def _disc_kernel(diameter_px: float, s: int = 8) -> np.ndarray:
-    """Normalized pillbox (uniform disc) of `diameter_px`, each pixel's weight from s x s samples."""
-    r = diameter_px / 2
-    n = int(math.ceil(r))
-    ax = (np.arange((2 * n + 1) * s) + 0.5) / s - (n + 0.5)
-    x, y = np.meshgrid(ax, ax)
-    k = (x * x + y * y <= r * r).astype(float).reshape(2 * n + 1, s, 2 * n + 1, s).sum((1, 3))
-    return k / k.sum()
-
-
 @dataclasses.dataclass(frozen=True)
 class Blur:
     """Blur settings. Motion: `exposure_s` (s, centred on the frame time), rendered at `samples` sub-times
     (None: enough that a bubble moves <= 0.5 px between them) and averaged. Defocus: thin lens focused at
-    `focus_m` (distance from the camera centre, m) with entrance pupil `aperture_m` (m): circle of confusion
-    c = f_px * A * |S - S_f| / (S * S_f) pixels for a bubble at distance S, applied per bubble as a pillbox."""
+    `focus_m` (distance from the camera centre, m) with entrance pupil `aperture_m` (m): blur circle
+    c = f_px * A * |1/S_f - 1/S| pixels (`optics.blur_circle_px`) for a bubble at distance S, applied per bubble
+    as a pillbox."""
     exposure_s: float = 0.0
     samples: int | None = None
     focus_m: float | None = None
@@ -469,22 +401,16 @@ class Blur:
                 "aperture_m": self.aperture_m,
                 "defocus_model": "thin lens, circle of confusion c_px = f_px*A*|S-S_f|/(S*S_f), pillbox per bubble "
                                  "layer at the distance S of its centre" if self.defocus else None,
-                "motion_model": f"mean of renders at sub-times across the exposure (centred on the frame time)"
+                "motion_model": "mean of renders at sub-times across the exposure (centred on the frame time)"
                                 if self.exposure_s > 0 else None}
 
 
-def focal_px(rig, cam: str) -> float:
-    """Focal length of camera `cam` in pixels at the image centre (numeric, from the in-air lens model)."""
-    lens = rig.cameras[cam].lens
-    px, _ = lens.project(np.array([[0.0, 0.0, 1.0], [1e-4, 0.0, 1.0], [0.0, 1e-4, 1.0]]), check_image=False)
-    return float((np.linalg.norm(px[1] - px[0]) + np.linalg.norm(px[2] - px[0])) / 2e-4)
-
-
 def circle_of_confusion_px(rig, cam: str, centres_m: np.ndarray, focus_m: float, aperture_m: float) -> np.ndarray:
-    """Thin-lens blur-circle diameters (px) of points (N,3, rig frame) focused at `focus_m` with pupil
-    `aperture_m`; the distance is the Euclidean one from the camera centre (housing refraction ignored)."""
+    """Thin-lens blur-circle diameters (px, `optics.blur_circle_px`) of points (N,3, rig frame) focused at
+    `focus_m` with pupil `aperture_m`; the distance is the Euclidean one from the camera centre (housing
+    refraction ignored)."""
     S = np.linalg.norm(np.asarray(centres_m, float).reshape(-1, 3) - rig.rig_from_camera[cam][:3, 3], axis=1)
-    return focal_px(rig, cam) * aperture_m * np.abs(S - focus_m) / (S * focus_m)
+    return optics.blur_circle_px(optics.focal_px(rig.cameras[cam].lens), aperture_m, focus_m, S)
 
 
 def _apply_defocus(img, layers, coc_by_id):
@@ -496,7 +422,7 @@ def _apply_defocus(img, layers, coc_by_id):
         c = coc_by_id.get(bid, 0.0)
         if c < 1.0:
             continue
-        k = _disc_kernel(c)
+        k = optics.disc_kernel(c)
         r = k.shape[0] // 2
         P = np.pad(patch, r)
         B = cv2.filter2D(P, -1, k[::-1, ::-1], borderType=cv2.BORDER_CONSTANT)
@@ -579,73 +505,100 @@ def render_frame(rig, cam: str, bubbles: list[BubbleSpec], t: float, *, supersam
 
 
 # ------------------------------------------------------------------------------------------------ sequences
-def simulate_sequence(rig, out, bubbles: list[BubbleSpec], *, frames: int, fps: float = 60.0,
-                      cameras=("cam0", "cam1"), supersample: int = 2, noise: float = 1.0, seed: int = 0,
-                      rig_name: str = "", overwrite: bool = False, progress=None, blur: Blur | None = None,
-                      ray_cache: bool = True, cache_bytes: int = 1 << 30, scene: str = "",
-                      scene_meta: dict | None = None):
-    """Write a session (bubblebox_core.session layout) with `frames` frames at `fps` of `cameras` and the ground
-    truth in out/ground_truth/bubbles.json (per bubble and frame; docs/bubble-simulator.md). Returns the
-    ground-truth document. `blur`: motion/defocus blur (`Blur`); `ray_cache`: reuse exact rays across frames
-    (bit-identical images, `cache_bytes` for all cameras together)."""
-    from bubblebox_core.atomic import atomic_write_json
-    from bubblebox_core.session import CameraInfo, SessionWriter
+@dataclasses.dataclass(frozen=True)
+class SequenceOptions:
+    """How a bubble sequence is simulated and written: `frames` at `fps` (Hz) of `cameras`, s x s rays per pixel
+    (`supersample`), Gaussian read noise `noise` (8-bit DN) drawn from `seed`; `blur` (motion/defocus, `Blur`);
+    `ray_cache`: reuse exact rays across frames (bit-identical images, `cache_bytes` for all cameras together).
+    `rig_name`, `scene`, `scene_meta` are recorded in the truth. `progress`: called with each frame index
+    written. `overwrite`: replace a session in `out`; `durable`: fsync every file."""
+    frames: int
+    fps: float = 60.0
+    cameras: tuple = ("cam0", "cam1")
+    supersample: int = 2
+    noise: float = 1.0
+    seed: int = 0
+    blur: Blur | None = None
+    ray_cache: bool = True
+    cache_bytes: int = 1 << 30
+    rig_name: str = ""
+    scene: str = ""
+    scene_meta: dict | None = None
+    progress: Callable[[int], None] | None = None
+    overwrite: bool = False
+    durable: bool = False
 
-    cameras = tuple(cameras)
+
+def simulate_sequence(rig, out, bubbles: list[BubbleSpec], options: SequenceOptions | None = None, **fields):
+    """Write a session (`sessions.SimulatedSession`) of `bubbles` seen by the rig's cameras and the ground
+    truth in out/ground_truth/bubbles.json (per bubble and frame; docs/bubble-simulator.md). Returns the
+    ground-truth document. `options` (`SequenceOptions`); keyword `fields` replace single options
+    (`simulate_sequence(rig, out, bubbles, frames=8, fps=20.0)`)."""
+    op = with_options(options, SequenceOptions, fields)
+    frames, fps, supersample, noise, ray_cache = op.frames, op.fps, op.supersample, op.noise, op.ray_cache
+    cameras = tuple(op.cameras)
     unknown = [c for c in cameras if c not in rig.cameras]
     if unknown:
         raise ValueError(f"cameras {unknown} not in the rig (it has {', '.join(rig.names)})")
-    blur = blur or Blur()
-    rng = np.random.default_rng(seed + 1)
-    out = Path(out)
+    blur = op.blur or Blur()
+    rng = np.random.default_rng(op.seed + 1)
     infos = [CameraInfo(c, rig.cameras[c].width, rig.cameras[c].height) for c in cameras]
-    caches = {c: RayCache(rig, c, supersample, max_bytes=cache_bytes // max(len(cameras), 1)) for c in cameras} \
-        if ray_cache else {c: None for c in cameras}
-    truth = {"format": "bubblebox-bubble-truth", "version": 2, "rig": rig_name, "fps": fps, "frames": frames,
-             "frame": "rig", "units": "m, s", "cameras": list(cameras), "scene": scene,
-             "scene_meta": scene_meta or {}, "supersample": supersample, "noise_dn": noise,
+    caches = {c: RayCache(rig, c, supersample, max_bytes=op.cache_bytes // max(len(cameras), 1))
+              for c in cameras} if ray_cache else {c: None for c in cameras}
+    truth = {"format": "bubblebox-bubble-truth", "version": 2, "rig": op.rig_name, "fps": fps, "frames": frames,
+             "frame": "rig", "units": "m, s", "cameras": list(cameras), "scene": op.scene,
+             "scene_meta": op.scene_meta or {}, "supersample": supersample, "noise_dn": noise,
              "blur": blur.to_dict(),
              "rise_speed_definition": "mean vertical speed dz/dt of the centre (exact: z is linear in t)",
              "visibility_definition": "a silhouette (every supersample ray that hits the ellipsoid, occluded or "
                                       "not) is in_view if it covers any pixel, fully visible if none of its pixels "
                                       "is in the first/last row/column",
              "bubbles": [], "per_frame": []}
-    meta = {"fps": fps, "rig": rig_name, "bubbles": len(bubbles), "scene": scene, "blur": blur.to_dict(),
+    meta = {"fps": fps, "rig": op.rig_name, "bubbles": len(bubbles), "scene": op.scene, "blur": blur.to_dict(),
             "supersample": supersample, "noise_dn": noise}
+    with SimulatedSession(out, infos, source="bubble-simulator", medium="water", meta=meta,
+                          overwrite=op.overwrite, durable=op.durable) as w:
+        _render_sequence(rig, w, bubbles, truth, op, cameras, blur, caches, rng)
+        w.write_truth("bubbles.json", truth, indent=None)
+    return truth
+
+
+def _render_sequence(rig, w: SimulatedSession, bubbles, truth: dict, op: SequenceOptions, cameras, blur, caches,
+                     rng) -> None:
+    """Render and write every frame; fill `truth` (per frame, per bubble, summary, ray-cache counters)."""
+    frames, fps, supersample, noise = op.frames, op.fps, op.supersample, op.noise
     fully = {b.id: {c: [] for c in cameras} for b in bubbles}
     inview = {b.id: {c: [] for c in cameras} for b in bubbles}
-    with SessionWriter(out, infos, source="bubble-simulator", medium="water", overwrite=overwrite,
-                       durable=False, meta=meta) as w:
-        for f in range(frames):
-            t = f / fps
-            states = [bubble_state(b, t) for b in bubbles]
-            frame_info = {}
+    for f in range(frames):
+        t = f / fps
+        states = [bubble_state(b, t) for b in bubbles]
+        frame_info = {}
+        for c in cameras:
+            img, inf = render_frame(rig, c, bubbles, t, supersample=supersample, noise=noise, rng=rng,
+                                    blur=blur, cache=caches[c], states=states)
+            frame_info[c] = inf
+            w.write_frame(c, f, img, timestamp_s=t)
+        rows = []
+        for s in states:
+            sil = {c: frame_info[c]["silhouettes"].get(s["id"]) for c in cameras}
+            iv = {c: sil[c] is not None for c in cameras}
+            fv = {c: sil[c] is not None and not sil[c]["touches_border"] for c in cameras}
             for c in cameras:
-                img, inf = render_frame(rig, c, bubbles, t, supersample=supersample, noise=noise, rng=rng,
-                                        blur=blur, cache=caches[c], states=states)
-                frame_info[c] = inf
-                w.write_frame(c, f, img, timestamp_s=t)
-            rows = []
-            for s in states:
-                sil = {c: frame_info[c]["silhouettes"].get(s["id"]) for c in cameras}
-                iv = {c: sil[c] is not None for c in cameras}
-                fv = {c: sil[c] is not None and not sil[c]["touches_border"] for c in cameras}
-                for c in cameras:
-                    if iv[c]:
-                        inview[s["id"]][c].append(f)
-                    if fv[c]:
-                        fully[s["id"]][c].append(f)
-                row = {"id": s["id"], "centre_m": s["centre_m"].tolist(), "semi_axes_m": s["semi_axes_m"].tolist(),
-                       "rig_from_bubble": s["rig_from_bubble"].tolist(), "born": s["born"], "in_view": iv,
-                       "fully_visible": fv}
-                if any(iv.values()):
-                    row["silhouette"] = {c: {k: v for k, v in sil[c].items()} for c in cameras if sil[c]}
-                rows.append(row)
-            truth["per_frame"].append({"frame": f, "t_s": t, "bubbles": rows,
-                                       "overlaps": {c: frame_info[c]["overlaps"] for c in cameras},
-                                       "motion_samples": {c: frame_info[c]["motion_samples"] for c in cameras}})
-            if progress:
-                progress(f)
+                if iv[c]:
+                    inview[s["id"]][c].append(f)
+                if fv[c]:
+                    fully[s["id"]][c].append(f)
+            row = {"id": s["id"], "centre_m": s["centre_m"].tolist(), "semi_axes_m": s["semi_axes_m"].tolist(),
+                   "rig_from_bubble": s["rig_from_bubble"].tolist(), "born": s["born"], "in_view": iv,
+                   "fully_visible": fv}
+            if any(iv.values()):
+                row["silhouette"] = {c: {k: v for k, v in sil[c].items()} for c in cameras if sil[c]}
+            rows.append(row)
+        truth["per_frame"].append({"frame": f, "t_s": t, "bubbles": rows,
+                                   "overlaps": {c: frame_info[c]["overlaps"] for c in cameras},
+                                   "motion_samples": {c: frame_info[c]["motion_samples"] for c in cameras}})
+        if op.progress:
+            op.progress(f)
     overlapped = {b.id: set() for b in bubbles}     # frames where the bubble overlaps another in some camera
     for pf in truth["per_frame"]:
         for c in cameras:
@@ -665,11 +618,8 @@ def simulate_sequence(rig, out, bubbles: list[BubbleSpec], *, frames: int, fps: 
                                  "frames_fully_visible": fully[b.id], "frames_visible_all": all_cams,
                                  "frames_isolated_all": isolated})
     truth["summary"] = truth_summary(truth)
-    truth["ray_cache"] = {c: {"tiles": len(caches[c]._tiles), "tile_misses": caches[c].misses,
-                              "bytes": caches[c].bytes} for c in cameras} if ray_cache else None
-    (out / "ground_truth").mkdir(exist_ok=True)
-    atomic_write_json(out / "ground_truth" / "bubbles.json", truth, indent=None)
-    return truth
+    truth["ray_cache"] = {c: {"tiles": caches[c].stored, "tile_misses": caches[c].misses,
+                              "bytes": caches[c].bytes} for c in cameras} if op.ray_cache else None
 
 
 def truth_summary(truth: dict) -> dict:

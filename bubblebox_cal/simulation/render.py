@@ -23,7 +23,7 @@ import numpy as np
 from bubblebox_cal.geometry import poses
 from bubblebox_cal.geometry.camera import Camera
 from bubblebox_cal.calibration.targets import Board
-from bubblebox_cal.simulation import texture
+from bubblebox_cal.simulation import optics, texture
 
 CHUNK_SAMPLES = 1 << 20  # rays per chunk (~100 MB of temporaries at float64)
 
@@ -189,38 +189,16 @@ def _finest_sampling(camera: Camera, camera_from_board: np.ndarray, board: Board
 @dataclasses.dataclass(frozen=True)
 class Defocus:
     """Thin-lens depth of field: entrance-pupil diameter `aperture_m` and focus distance `focus_m` (m, along
-    the ray in the outer medium). Blur-disc diameter at distance d: b = f_px * aperture * |1/focus - 1/d| px
-    (f_px the lens' focal length in pixels); rendered as a Gaussian of sigma b / 4 (a disc's standard deviation),
-    interpolated between a few blur levels per pixel. An approximation: the refraction of the housing changes
-    the apparent distance, which this ignores."""
+    the ray in the outer medium). The blur-circle diameter b (px) is `optics.blur_circle_px` at the distance of
+    what each pixel sees; rendered as a Gaussian of sigma b / 4 (a disc's standard deviation), interpolated
+    between a few blur levels per pixel (`optics.blur_per_pixel`)."""
     aperture_m: float
     focus_m: float
 
     def sigma_px(self, camera: Camera, distance: np.ndarray) -> np.ndarray:
-        f = float(np.mean(camera.lens.intrinsics()[:2]))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            b = f * self.aperture_m * np.abs(1.0 / self.focus_m - 1.0 / distance)
+        """Gaussian sigma (px) per pixel for the distances `distance` (m); 0 where the distance is 0."""
+        b = optics.blur_circle_px(optics.focal_px(camera.lens), self.aperture_m, self.focus_m, distance)
         return np.nan_to_num(b / 4.0, nan=0.0, posinf=0.0)
-
-
-def apply_defocus(radiance: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-    """Blur each pixel by its own Gaussian sigma (px): linear interpolation between blurred copies at sigma
-    levels 0, 0.5, 1, 1.5, 2, 3, 4, 6, 8, 12."""
-    import cv2
-
-    levels = np.array([0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0])
-    sig = np.clip(sigma, 0, levels[-1]).astype(np.float32)
-    k = np.clip(np.searchsorted(levels, sig, side="right") - 1, 0, len(levels) - 2)
-    frac = (sig - levels[k]) / (levels[k + 1] - levels[k])
-    out = np.zeros_like(radiance)
-    for i in range(int(k.min()), int(k.max()) + 2):
-        w = np.where(k == i, 1.0 - frac, 0.0) + np.where(k == i - 1, frac, 0.0)
-        if not np.any(w > 0):
-            continue
-        img = radiance if levels[i] == 0 else cv2.GaussianBlur(radiance, (0, 0), levels[i],
-                                                               borderType=cv2.BORDER_REFLECT)
-        out += (w * img).astype(np.float32)
-    return out
 
 
 def render_radiance(camera: Camera, camera_from_board, board: Board | None, *, supersample: int = 4,
@@ -316,7 +294,7 @@ def render_radiance(camera: Camera, camera_from_board, board: Board | None, *, s
         bg_depth = np.full((H, W), 2.0, np.float32) if lam_img is None else np.where(
             np.isfinite(lam_img), lam_img, 2.0).astype(np.float32)
         depth = depth_sum + (1.0 - coverage) * bg_depth  # coverage-weighted distance of what the pixel sees
-        radiance = apply_defocus(radiance, defocus.sigma_px(camera, depth))
+        radiance = optics.blur_per_pixel(radiance, defocus.sigma_px(camera, depth))
     radiance *= vignetting_image(camera, lighting)
     return radiance.astype(np.float32), coverage
 
@@ -331,12 +309,7 @@ def _board_bbox(camera: Camera, camera_from_board: np.ndarray, board: Board) -> 
     xs = np.concatenate([x0 + (x1 - x0) * t, np.full(64, x1), x1 - (x1 - x0) * t, np.full(64, x0)])
     ys = np.concatenate([np.full(64, y0), y0 + (y1 - y0) * t, np.full(64, y1), y1 - (y1 - y0) * t])
     P = poses.transform(camera_from_board, np.stack([xs, ys, np.zeros_like(xs)], axis=1))
-    if camera.housing is None:
-        px, ok = camera.lens.project(P, check_image=False)
-    else:
-        dirs, ok = camera.housing.solve_in(P)
-        px, ok2 = camera.lens.project(np.where(ok[:, None], dirs, np.nan), check_image=False)
-        ok &= ok2
+    px, ok = camera.project_valid(P, check_image=False)
     if not np.all(ok):
         return 0, H, 0, W
     m = 3
@@ -405,13 +378,7 @@ def corner_ground_truth(camera: Camera, camera_from_board, board: Board,
     """
     T = poses.check_pose(camera_from_board, "camera_from_board")
     pts = poses.transform(T, board.corner_points())
-    if camera.housing is None:
-        px, ok = camera.lens.project(pts, check_image=False)
-    else:
-        dirs, ok = camera.housing.solve_in(pts)
-        px, ok2 = camera.lens.project(np.where(ok[:, None], dirs, np.nan), check_image=False)
-        ok = ok & ok2
-        px[~ok] = np.nan
+    px, ok = camera.project_valid(pts, check_image=False)
     inside = ok & camera.lens.in_image(px)
     centre_board = poses.invert(T)[:3, 3]
     visible = inside & bool(centre_board[2] < 0)
@@ -440,7 +407,7 @@ def apply_sensor(radiance: np.ndarray, *, blur_sigma_px: float = 0.0, motion_blu
     if blur_sigma_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), blur_sigma_px, borderType=cv2.BORDER_REFLECT)
     if motion_blur_px > 0:
-        img = cv2.filter2D(img, -1, motion_kernel(motion_blur_px, motion_blur_angle_rad),
+        img = cv2.filter2D(img, -1, optics.line_kernel(motion_blur_px, motion_blur_angle_rad),
                            borderType=cv2.BORDER_REFLECT)
     needs_rng = noise_sigma > 0 or full_well_electrons
     if needs_rng and rng is None:
@@ -458,19 +425,6 @@ def apply_sensor(radiance: np.ndarray, *, blur_sigma_px: float = 0.0, motion_blu
             raise RuntimeError("JPEG encoding failed")
         out = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
     return out
-
-
-def motion_kernel(length_px: float, angle_rad: float) -> np.ndarray:
-    """Normalized line kernel of `length_px` pixels (box along the line, anti-aliased ends)."""
-    n = int(np.ceil(length_px)) | 1
-    n = max(n + 2, 3)
-    c = (n - 1) / 2
-    yy, xx = np.mgrid[0:n, 0:n] - c
-    ux, uy = np.cos(angle_rad), np.sin(angle_rad)
-    along = xx * ux + yy * uy
-    across = -xx * uy + yy * ux
-    k = np.clip(length_px / 2 + 0.5 - np.abs(along), 0, 1) * np.clip(1 - np.abs(across), 0, 1)
-    return (k / k.sum()).astype(np.float32)
 
 
 def render_board_view(camera: Camera, camera_from_board, board: Board, *, supersample: int = 4,
