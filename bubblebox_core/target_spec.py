@@ -36,6 +36,18 @@ class TargetSpec:
     marker_size: float | None = None
     dictionary: str | None = None
 
+    def __post_init__(self):
+        check_target(self.kind, self.squares_x, self.squares_y, self.square_size, self.marker_size,
+                     self.dictionary)
+
+    @property
+    def spec(self) -> str:
+        """The canonical spec string."""
+        if self.kind == "checkerboard":
+            return f"checkerboard:{self.inner_x}x{self.inner_y}:{self.square_size:g}"
+        return (f"charuco:{self.squares_x}x{self.squares_y}:{self.square_size:g}:{self.marker_size:g}:"
+                f"{self.dictionary}")
+
     @property
     def inner_x(self) -> int:
         return self.squares_x - 1
@@ -91,4 +103,10 @@ def parse_target_spec(spec: str) -> TargetSpec:
     return TargetSpec(kind, sx, sy, sq, mk, dictionary)
 
 
-__all__ = ["TargetSpec", "TargetSpecError", "parse_target_spec", "check_target", "KINDS"]
+def spec_fields(t: TargetSpec) -> tuple:
+    """(kind, squares_x, squares_y, square_size, marker_size, dictionary) of a spec, to build a subclass."""
+    return t.kind, t.squares_x, t.squares_y, t.square_size, t.marker_size, t.dictionary
+
+
+__all__ = ["TargetSpec", "TargetSpecError", "parse_target_spec", "check_target", "spec_fields", "KINDS",
+           "ARUCO_DICTIONARIES"]

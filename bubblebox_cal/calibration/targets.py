@@ -21,39 +21,12 @@ from pathlib import Path
 import numpy as np
 
 from bubblebox_core.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
-from bubblebox_core.target_spec import TargetSpecError, check_target, parse_target_spec
+from bubblebox_core.target_spec import TargetSpec, TargetSpecError, parse_target_spec, spec_fields
 
 
 @dataclasses.dataclass(frozen=True)
-class Board:
-    """A planar calibration board. `squares_x`, `squares_y` count squares; sizes in metres."""
-    kind: str
-    squares_x: int
-    squares_y: int
-    square_size: float
-    marker_size: float | None = None
-    dictionary: str | None = None
-
-    def __post_init__(self):
-        check_target(self.kind, self.squares_x, self.squares_y, self.square_size, self.marker_size,
-                     self.dictionary)
-
-    # -- identity
-    @property
-    def spec(self) -> str:
-        """The canonical spec string of this board."""
-        if self.kind == "checkerboard":
-            return f"checkerboard:{self.inner_x}x{self.inner_y}:{self.square_size:g}"
-        return (f"charuco:{self.squares_x}x{self.squares_y}:{self.square_size:g}:{self.marker_size:g}:"
-                f"{self.dictionary}")
-
-    @property
-    def inner_x(self) -> int:
-        return self.squares_x - 1
-
-    @property
-    def inner_y(self) -> int:
-        return self.squares_y - 1
+class Board(TargetSpec):
+    """A planar calibration board (the fields of `TargetSpec`: squares, metres) with its geometry and images."""
 
     @property
     def n_corners(self) -> int:
@@ -107,8 +80,7 @@ class Board:
 
 def parse_target(spec: str) -> Board:
     """Parse a board spec string (`bubblebox_core.target_spec`)."""
-    t = parse_target_spec(spec)
-    return Board(t.kind, t.squares_x, t.squares_y, t.square_size, t.marker_size, t.dictionary)
+    return Board(*spec_fields(parse_target_spec(spec)))
 
 
 def board_from_dict(d: dict, source: str = "board") -> Board:
