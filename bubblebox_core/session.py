@@ -318,7 +318,8 @@ def _read_session_dir(root: Path) -> Session:
     names = []
     for i, c in enumerate(cams):
         name = c["name"]
-        if not isinstance(name, str) or not name or name.startswith(".") or "/" in name or "\\" in name:
+        if not isinstance(name, str) or not name or name.startswith(".") or "/" in name or "\\" in name \
+                or "\0" in name or len(name.encode("utf-8", "replace")) > 200:
             raise SessionError(f"{mpath}: cameras[{i}].name must be a folder name like 'cam0', got {name!r}")
         for k in ("width", "height"):
             v = c.get(k)

@@ -217,7 +217,8 @@ def _water_index(d: dict, source: str) -> tuple[float, dict]:
         wc = WaterConditions.from_dict(cond, source=f"{source}: [water]")
         return float(wc.refractive_index()), wc.to_dict()
     except WaterError as e:
-        raise RigFileError(str(e)) from None
+        msg = str(e)
+        raise RigFileError(msg if msg.startswith(source) else f"{source}: [water] {msg}") from None
 
 
 def _substitute_water(obj, n: float):
