@@ -8,14 +8,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 PROTOCOL_VERSION = 1
-SPEC_HASH = '9b7b72b8'
+SPEC_HASH = '8fb2f812'
 FIRMWARE_VERSION = '1.0.0'
 IDN_MANUFACTURER = 'BUBBLEBOX'
 IDN_MODEL = 'TRIGGER-LED'
 BAUD = 115200
 MAX_LINE = 96
-OK = 'OK'
-ERROR_PREFIX = 'ERR '
+RX_BUFFER = 256
 EVENT_PREFIX = '!'
 CPU_HZ = 16000000
 TIMER_PRESCALER = 8
@@ -25,6 +24,8 @@ MIN_EDGE_GAP = 0.0001  # s
 LED_WIDTH_ABS_MAX = 0.005  # s
 START_LEAD = 0.002  # s
 ERROR_QUEUE = 8
+ESR = {'OPC': 1, 'QYE': 4, 'DDE': 8, 'EXE': 16, 'CME': 32, 'PON': 128}
+STB = {'EAV': 4, 'MAV': 16, 'ESB': 32, 'MSS': 64}
 
 
 @dataclass(frozen=True)
@@ -49,11 +50,29 @@ COMMANDS: dict[str, Command] = {
     '*RST': Command('*RST', '*RST', 'set', 'none', None, None, None, None, False,
                 'stop triggering at the end of the current frame, LED:STAT OFF, all settings to their defaults (EEPROM untouched)'),
     '*CLS': Command('*CLS', '*CLS', 'set', 'none', None, None, None, None, False,
-                'clear the error queue'),
-    '*OPC': Command('*OPC', '*OPC', 'query', 'none', None, None, None, None, False,
-                'returns 1 once every accepted setting is in effect (applied at a frame boundary) and a requested stop has completed'),
+                'clear the error queue, the event status register and a pending *OPC'),
+    '*OPC': Command('*OPC', '*OPC', 'both', 'none', None, None, None, None, False,
+                '*OPC?: 1 once every accepted setting is in effect (applied at a frame boundary) and a requested stop has completed; *OPC: set the OPC bit of *ESR then'),
+    '*WAI': Command('*WAI', '*WAI', 'set', 'none', None, None, None, None, False,
+                'execute the next command only once every accepted setting is in effect (as *OPC?)'),
+    '*ESR': Command('*ESR', '*ESR', 'query', 'none', None, None, None, None, False,
+                'standard event status register (read and clear): 1 OPC, 4 query error, 8 device error, 16 execution error, 32 command error, 128 power on'),
+    '*ESE': Command('*ESE', '*ESE', 'both', 'count', 0, 0, 255, None, False,
+                'standard event status enable mask (ESB bit of *STB?)'),
+    '*STB': Command('*STB', '*STB', 'query', 'none', None, None, None, None, False,
+                'status byte: 4 error queue not empty, 32 ESB (*ESR AND *ESE), 64 MSS (*STB AND *SRE)'),
+    '*SRE': Command('*SRE', '*SRE', 'both', 'count', 0, 0, 255, None, False,
+                'service request enable mask (MSS bit of *STB?)'),
+    '*TST': Command('*TST', '*TST', 'query', 'none', None, None, None, None, False,
+                'self-test: 0 passed; else a sum of 1 (timer not counting), 2 (settings invalid), 4 (EEPROM image corrupt)'),
     'SYST:ERR': Command('SYSTem:ERRor', 'SYST:ERR', 'query', 'none', None, None, None, None, False,
-                'oldest entry of the error queue: <code>,"<message>"; 0,"No error" when empty'),
+                'oldest entry of the error queue (removed): <code>,"<message>"; 0,"No error" when empty'),
+    'SYST:ERR:NEXT': Command('SYSTem:ERRor:NEXT', 'SYST:ERR:NEXT', 'query', 'none', None, None, None, None, False,
+                'same as SYST:ERR?'),
+    'SYST:LINE': Command('SYSTem:LINE', 'SYST:LINE', 'query', 'none', None, None, None, None, False,
+                'number of the line this query is in (non-empty lines counted from power-on, lost ones included)'),
+    'SYST:COMM:SER:PACE': Command('SYSTem:COMMunicate:SERial:PACE', 'SYST:COMM:SER:PACE', 'both', 'pace', 0, None, None, None, False,
+                'input flow control: XON (XON/XOFF: XOFF at xoff_level bytes waiting, XON at xon_level) or NONE; NONE at boot'),
     'SYST:VERS': Command('SYSTem:VERSion', 'SYST:VERS', 'query', 'none', None, None, None, None, False,
                 'SCPI version (1999.0)'),
     'SYST:PROT': Command('SYSTem:PROTocol', 'SYST:PROT', 'query', 'none', None, None, None, None, False,
@@ -120,10 +139,55 @@ ERRORS: dict[int, str] = {
     -320: 'Storage fault',
     -350: 'Queue overflow',
     -363: 'Input buffer overrun',
+    -500: 'Power on',
+}
+
+# box settings: client name -> header, CLI alias -> name, name -> unit
+SETTINGS: dict[str, str] = {
+    'events': 'SYST:EVEN',
+    'frequency': 'TRIG:FREQ',
+    'trigger_width': 'TRIG:WIDT',
+    'burst': 'TRIG:BURS',
+    'led_delay': 'LED:DEL',
+    'led_width': 'LED:WIDT',
+    'led': 'LED:STAT',
+    'led_duty': 'LED:DUTY',
+    'sync_pattern': 'SYNC:PATT',
+    'sync_hold': 'SYNC:HOLD',
+}
+
+ALIASES: dict[str, str] = {
+    'EVENTS': 'events',
+    'FREQ': 'frequency',
+    'FREQUENCY': 'frequency',
+    'WIDTH': 'trigger_width',
+    'TRIG_WIDTH': 'trigger_width',
+    'BURST': 'burst',
+    'LED_DELAY': 'led_delay',
+    'LED_WIDTH': 'led_width',
+    'LED': 'led',
+    'DUTY': 'led_duty',
+    'LED_DUTY': 'led_duty',
+    'PATTERN': 'sync_pattern',
+    'SYNC_PATTERN': 'sync_pattern',
+    'HOLD': 'sync_hold',
+    'SYNC_HOLD': 'sync_hold',
+}
+
+UNITS: dict[str, str] = {
+    'events': '',
+    'frequency': 'Hz',
+    'trigger_width': 's',
+    'burst': 'frames',
+    'led_delay': 's',
+    'led_width': 's',
+    'led': '',
+    'led_duty': '',
+    'sync_pattern': '',
+    'sync_hold': 'frames',
 }
 
 EVENTS: dict[str, str] = {
-    'BOOT': '!BOOT <idn>;reset=<POR|EXT|BOR|WDT|NONE>;cfg=<EEPROM|DEFAULT|CRCERR>  (always, after every reset)',
     'DONE': '!DONE <count>  burst finished or stop completed, <count> frames',
     'FLASH': '!FLASH <count>  sync-flash pattern started at frame <count>',
     'FLASHEND': '!FLASHEND <count>  sync-flash pattern finished with frame <count>',

@@ -21,7 +21,7 @@ SPEC = HERE / "protocol.toml"
 C_OUT = HERE / "src" / "bb_protocol.h"
 PY_OUT = HERE.parent / "bubblebox_ctrl" / "protocol.py"
 
-TYPES = ["none", "frequency", "time", "fraction", "count", "bool", "bits"]
+TYPES = ["none", "frequency", "time", "fraction", "count", "bool", "bits", "pace"]
 KINDS = {"set": 1, "query": 2, "both": 3}
 
 
@@ -72,6 +72,17 @@ def load(raw: bytes) -> dict:
             raise SystemExit(f"protocol.toml: duplicate command {s}")
         seen.add(s)
         c["short"] = s
+    names, aliases = set(), set()
+    for c in spec["command"]:
+        if "name" not in c:
+            continue
+        if c["kind"] != "both" or c["name"] in names:
+            raise SystemExit(f"protocol.toml: command {c['header']}: a setting needs kind both and a unique name")
+        names.add(c["name"])
+        for a in c.get("aliases", []):
+            if a.upper() != a or a in aliases:
+                raise SystemExit(f"protocol.toml: command {c['header']}: alias {a!r} not upper case or used twice")
+            aliases.add(a)
     return spec
 
 
@@ -91,6 +102,9 @@ def gen_c(spec: dict, h: str) -> str:
         f'#define BB_SCPI_VERSION "{p["scpi_version"]}"',
         f"#define BB_BAUD {p['baud']}UL",
         f"#define BB_MAX_LINE {p['max_line']}",
+        f"#define BB_RX_SIZE {p['rx_buffer']}",
+        f"#define BB_XOFF_LEVEL {p['xoff_level']}",
+        f"#define BB_XON_LEVEL {p['xon_level']}",
         f"#define BB_TICKS_PER_S {tps}UL",
         f"#define BB_CPU_HZ {spec['clock']['cpu_hz']}UL",
         f"#define BB_TIMER_PRESCALER {spec['clock']['timer_prescaler']}",
@@ -102,8 +116,11 @@ def gen_c(spec: dict, h: str) -> str:
         "",
         "enum bb_type { " + ", ".join(f"BB_T_{t.upper()}" for t in TYPES) + " };",
         "#define BB_KIND_SET 1", "#define BB_KIND_QUERY 2", "",
-        "enum bb_cmd_id {",
     ]
+    for reg, bits in spec["status"].items():
+        for name, bit in bits.items():
+            out.append(f"#define BB_{reg.upper()}_{name} 0x{1 << bit:02X}")
+    out += ["", "enum bb_cmd_id {"]
     for c in spec["command"]:
         out.append(f"    BB_CMD_{ident(c['short'])},  /* {c['header']} */")
     out += ["    BB_CMD_COUNT", "};", ""]
@@ -121,7 +138,11 @@ def gen_c(spec: dict, h: str) -> str:
                 out.append(f"#define BB_{i}_DEFAULT_LEN {dl}")
         elif "default" in c:
             out.append(f"#define BB_{ident(c['short'])}_DEFAULT {int(c['default'])}")
-    out += ["", "enum bb_error {"]
+    out += ["", "/* settings fields of bb_settings_t: X(command id, field) */", "#define BB_SETTING_FIELDS(X) \\"]
+    for c in spec["command"]:
+        if "field" in c:
+            out.append(f"    X(BB_CMD_{ident(c['short'])}, {c['field']}) \\")
+    out += ["", "", "enum bb_error {"]
     for code, msg in spec["errors"].items():
         name = "NONE" if int(code) == 0 else "".join(ch if ch.isalnum() else "_" for ch in msg.upper())
         out.append(f"    BB_E_{name} = {int(code)},")
@@ -166,8 +187,7 @@ def gen_py(spec: dict, h: str) -> str:
         f"IDN_MODEL = {p['idn_model']!r}",
         f"BAUD = {p['baud']}",
         f"MAX_LINE = {p['max_line']}",
-        f"OK = {p['ok']!r}",
-        f"ERROR_PREFIX = {p['error_prefix']!r}",
+        f"RX_BUFFER = {p['rx_buffer']}",
         f"EVENT_PREFIX = {p['event_prefix']!r}",
         f"CPU_HZ = {clk['cpu_hz']}",
         f"TIMER_PRESCALER = {clk['timer_prescaler']}",
@@ -177,6 +197,8 @@ def gen_py(spec: dict, h: str) -> str:
         f"LED_WIDTH_ABS_MAX = {lim['led_width_abs_max']!r}  # s",
         f"START_LEAD = {lim['start_lead']!r}  # s",
         f"ERROR_QUEUE = {lim['error_queue']}",
+        "ESR = {" + ", ".join(f"{k!r}: {1 << v}" for k, v in spec["status"]["esr"].items()) + "}",
+        "STB = {" + ", ".join(f"{k!r}: {1 << v}" for k, v in spec["status"]["stb"].items()) + "}",
         "",
         "",
         "@dataclass(frozen=True)",
@@ -205,6 +227,13 @@ def gen_py(spec: dict, h: str) -> str:
     out += ["}", "", "ERRORS: dict[int, str] = {"]
     for code, msg in spec["errors"].items():
         out.append(f"    {int(code)}: {msg!r},")
+    sets = [c for c in spec["command"] if "name" in c]
+    out += ["}", "", "# box settings: client name -> header, CLI alias -> name, name -> unit", "SETTINGS: dict[str, str] = {"]
+    out += [f"    {c['name']!r}: {c['short']!r}," for c in sets]
+    out += ["}", "", "ALIASES: dict[str, str] = {"]
+    out += [f"    {a!r}: {c['name']!r}," for c in sets for a in c.get("aliases", [])]
+    out += ["}", "", "UNITS: dict[str, str] = {"]
+    out += [f"    {c['name']!r}: {c.get('unit', '')!r}," for c in sets]
     out += ["}", "", "EVENTS: dict[str, str] = {"]
     for k, v in spec["events"].items():
         out.append(f"    {k!r}: {v!r},")

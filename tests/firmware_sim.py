@@ -5,7 +5,7 @@ Shared by the firmware tests and the trigger-box client tests:
     def test_x(bbsim):
         sim = bbsim()                     # real-time throttled, fresh EEPROM file in tmp_path
         assert sim.cmd("*IDN?").startswith("BUBBLEBOX")
-        sim.cmd("TRIG:STAR")
+        sim.ok("TRIG:STAR")               # setting commands are silent: ok()/cmd() ask SYST:ERR? with them
         sim.fast_forward(0.5)             # run 0.5 simulated seconds unthrottled (no serial traffic then)
         edges = sim.stop()                # SIGTERM, CSV flushed -> Edges
 
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import fcntl
 import os
+import re
 import signal
 import subprocess
 import time
@@ -87,7 +88,7 @@ class Sim:
     """One bbsim process with the firmware and a pyserial connection to its UART."""
 
     def __init__(self, tmp: Path, realtime: bool = True, eeprom: Path | None = None, connect: bool = True,
-                 elf: Path = ELF):
+                 elf: Path = ELF, xonxoff: bool = False):
         build_firmware()
         self.tmp = Path(tmp)
         self.edges_path = self.tmp / f"edges-{os.getpid()}-{id(self)}.csv"
@@ -104,15 +105,16 @@ class Sim:
         assert line.startswith("PTY /dev/"), f"bbsim did not print its pty: {line!r} (log {self.log_path})"
         self.port = line.split(" ", 1)[1]
         self.realtime = realtime
+        self.xonxoff = xonxoff
         self.ser = None
         self.banner = None
         if connect:
             self.open()
 
     def open(self, timeout: float = 2.0) -> None:
-        """Open the pty and reset the MCU, as opening an Arduino's port does (DTR): the boot banner printed
-        before anybody listened is gone (pyserial flushes input on open), the one after the reset is read."""
-        self.ser = serial.Serial(self.port, 115200, timeout=timeout)
+        """Open the pty and reset the MCU, as opening an Arduino's port does (DTR); the power-on entry of the
+        error queue is read into `banner`."""
+        self.ser = serial.Serial(self.port, 115200, timeout=timeout, xonxoff=self.xonxoff)
         self.reset()
 
     def read_line(self) -> str:
@@ -120,8 +122,8 @@ class Sim:
         assert raw.endswith(b"\n"), f"timeout waiting for a line (got {raw!r})"
         return raw.decode("ascii", "replace").rstrip("\r\n")
 
-    def cmd(self, line: str, events: list | None = None) -> str:
-        """Send one command line, return its reply line (event lines starting with '!' go to `events`)."""
+    def raw(self, line: str, events: list | None = None) -> str:
+        """Send one line, return the next response line (event lines starting with '!' go to `events`)."""
         self.ser.write(line.encode() + b"\n")
         while True:
             r = self.read_line()
@@ -130,6 +132,19 @@ class Sim:
                     events.append(r)
                 continue
             return r
+
+    def cmd(self, line: str, events: list | None = None) -> str:
+        """One command (setting or query) and its outcome: the query's response, "OK" for a setting, or
+        'ERR <code>,"<message>"' when it queued an error. Asks `line;:SYST:ERR?` (the queue must be empty
+        before); lines about the queue or the status registers themselves go out unchanged."""
+        if re.search(r"SYST(EM)?:ERR|\*ESR|\*STB", line, re.I):
+            return self.raw(line, events)
+        r = self.raw(f"{line};:SYST:ERR?", events)
+        m = re.match(r'^(.*?);?(-?\d+,"[^"]*")$', r)
+        assert m, f"{line!r} -> {r!r}: no SYST:ERR? response"
+        if not m[2].startswith("0,"):
+            return "ERR " + m[2]
+        return m[1] or "OK"
 
     def ok(self, line: str) -> None:
         r = self.cmd(line)
@@ -166,16 +181,26 @@ class Sim:
             wall = (seconds - (t - t0)) / 20.0
         assert t - t0 >= seconds, f"fast-forward reached only {t - t0:.3f} s of {seconds} s"
 
-    def reset(self) -> str:
-        """Pulse the MCU reset (what DTR does on an Arduino); returns the new boot banner."""
+    def reset(self, timeout: float = 5.0) -> str:
+        """Pulse the MCU reset (what DTR does on an Arduino); waits for the PON bit of *ESR? and returns the
+        power-on entry of the error queue (-500,"Power on;reset=EXT cfg=...")."""
         self.ser.reset_input_buffer()
         self.proc.send_signal(signal.SIGUSR1)
-        for _ in range(5):
-            line = self.read_line()
-            if "!BOOT " in line:             # a reset mid-line leaves the torn line in front of the banner
-                self.banner = line[line.rindex("!BOOT "):]
-                return self.banner
-        raise AssertionError(f"no boot banner after reset (last line {line!r})")
+        deadline = time.monotonic() + timeout
+        old = self.ser.timeout
+        self.ser.timeout = 0.2
+        try:
+            while True:
+                assert time.monotonic() < deadline, "no power-on (PON) after the reset"
+                self.ser.write(b"\n*ESR?\n")
+                raw = self.ser.readline()
+                if raw.endswith(b"\n") and raw.strip().isdigit() and int(raw) & 128:
+                    break
+        finally:
+            self.ser.timeout = old
+        self.banner = self.raw("SYST:ERR?")
+        assert self.banner.startswith('-500,"Power on;'), self.banner
+        return self.banner
 
     def stop(self) -> Edges:
         if self.ser is not None:

@@ -1,8 +1,11 @@
 """The protocol spec, its generated C/Python outputs and the real firmware (in simavr) agree."""
 from __future__ import annotations
 
+import re
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -20,7 +23,7 @@ def test_generated_outputs_are_up_to_date():
 
 def test_identity_and_spec_hash(bbsim):
     sim = bbsim()
-    assert sim.banner.startswith(f"!BOOT {P.IDN_MANUFACTURER},{P.IDN_MODEL},")
+    assert sim.banner.startswith('-500,"Power on;reset=')   # queued at boot, PON in *ESR?
     assert "cfg=DEFAULT" in sim.banner          # fresh (erased) EEPROM
     idn = sim.query("*IDN?").split(",")
     assert idn[0] == P.IDN_MANUFACTURER and idn[1] == P.IDN_MODEL and idn[3] == P.FIRMWARE_VERSION
@@ -37,7 +40,7 @@ def test_every_command_known_and_defaults_match_spec(bbsim):
             for form in (short, long_form, short.lower()):
                 r = sim.cmd(form + "?")
                 assert not r.startswith("ERR -113"), f"{form}? -> {r}"
-        if c.kind == "both" and c.default is not None:
+        if c.kind == "both" and c.default is not None and c.type != "pace":
             r = sim.query(short + "?")
             if c.type == "bits":
                 assert r == c.default
@@ -59,7 +62,6 @@ def test_limits_from_the_spec_are_enforced(bbsim):
             r = sim.cmd(f"{short} {bad!r}")
             assert r.startswith("ERR -222,"), f"{short} {bad} -> {r}"
         assert sim.query(short + "?") == before
-        assert sim.query("SYST:ERR?").startswith("-222,")
     sim.ok("*CLS")
     # the 5 ms hard LED limit, whatever LED:DUTY allows
     sim.ok("TRIG:FREQ 10")
@@ -110,17 +112,62 @@ def test_frequency_suffixes_and_keywords(bbsim):
     assert sim.cmd("TRIG:STAR?").startswith("ERR -113,")
 
 
-def test_exactly_one_reply_per_command(bbsim):
+def test_settings_are_silent_errors_only_queued(bbsim):
+    """One response line per line with queries, nothing for settings or errors; errors wait in the queue."""
     sim = bbsim()
-    cmds = ["*IDN?", "TRIG:FREQ 100", "BOGUS", "TRIG:FREQ?", "", "LED:WIDT 9", "*OPC?", "SYST:ERR?", "\r",
-            "TRIG:FREQ?"] * 3
+    cmds = ["*IDN?", "TRIG:FREQ 100", "BOGUS", "TRIG:FREQ?", "", "LED:WIDT 9", "*OPC?", "\r", "TRIG:FREQ?"] * 3
     sim.ser.write("".join(c + "\n" for c in cmds).encode())
-    replies = [sim.read_line() for c in cmds if c.strip()]
+    replies = [sim.read_line() for c in cmds if c.strip().endswith("?")]
     sim.ser.timeout = 0.3
     assert sim.ser.readline() == b""                  # nothing more
-    want_prefix = ["BUBBLEBOX", "OK", "ERR -113", "100", "ERR -222", "1", "", "100"] * 3
-    for r, w in zip(replies, want_prefix):
-        assert r.startswith(w), (r, w)
+    assert replies == [P.IDN_MANUFACTURER + ",TRIGGER-LED,0," + P.FIRMWARE_VERSION, "100", "1", "100"] * 3
+    sim.ser.timeout = 2.0
+    errs = [sim.raw("SYST:ERR?") for _ in range(7)]
+    assert [e.split(",")[0] for e in errs] == ["-113", "-222"] * 3 + ["0"]
+    assert errs[0] == '-113,"Undefined header;BOGUS"' and errs[1].startswith('-222,"Data out of range;LED:WIDT ')
+
+
+def test_status_model(bbsim):
+    sim = bbsim()
+    assert sim.raw("*ESR?") == "0"                    # PON was read by the reset helper
+    sim.ser.write(b"BOGUS\nTRIG:FREQ 999\n")
+    assert sim.raw("*STB?") == "4"                    # EAV: the error queue is not empty
+    assert sim.raw("*ESR?") == "48"                   # command error 32 + execution error 16, then cleared
+    assert sim.raw("*ESR?") == "0"
+    assert sim.raw("*ESE 16;*SRE 32;*ESE?;*SRE?") == "16;32"
+    sim.ser.write(b"TRIG:FREQ 0\n")
+    assert sim.raw("*STB?") == "100"                  # EAV 4 + ESB 32 + MSS 64
+    assert sim.raw("*CLS;*STB?;SYST:ERR:NEXT?") == '0;0,"No error"'
+    assert sim.raw("*TST?") == "0"
+    sim.ser.write(b"TRIG:FREQ 2;:TRIG:STAR\n")
+    time.sleep(0.1)
+    sim.ser.write(b"TRIG:STOP;*OPC\n")               # OPC bit once the stop has completed (end of the frame)
+    assert sim.raw("*ESR?") == "0"
+    assert sim.raw("*WAI;TRIG:STAT?") == "0"
+    assert sim.raw("*ESR?") == "1"
+    assert sim.raw("*OPC?;*ESR?") == "1;0"
+
+
+def test_compound_lines_and_query_keywords(bbsim):
+    sim = bbsim()
+    assert sim.raw("TRIG:FREQ 120;:LED:WIDT?") == "0.001"     # was a misleading -120
+    assert sim.raw("TRIG:FREQ 60;FREQ?;WIDT?;:LED:DUTY?") == "60;0.0005;0.25"
+    assert sim.raw("TRIG:FREQ? MAX;FREQ? MIN;FREQ? DEF;:LED:DEL? MIN") == "250;1;120;-0.01"
+    assert sim.raw("*IDN?;SYST:ERR?").endswith(';0,"No error"')
+    assert sim.raw("SYST:VERS?;SYST:ERR:NEXT?") == '1999.0;0,"No error"'
+    assert sim.raw("TRIG:FREQ? 5;*ESR?") == "32"               # -108: no response element for that query
+    assert sim.raw("SYST:ERR?").startswith('-108,"Parameter not allowed;TRIG:FREQ')
+
+
+def test_reset_is_no_line_but_pon_and_a_queued_event(bbsim):
+    sim = bbsim()
+    sim.ser.timeout = 0.5
+    sim.proc.send_signal(signal.SIGUSR1)
+    assert sim.ser.readline() == b""                  # nothing unsolicited after a reset
+    sim.ser.timeout = 2.0
+    assert sim.raw("*IDN?").startswith("BUBBLEBOX,")  # the first query gets its own response
+    assert int(sim.raw("*ESR?")) & 128                # PON
+    assert re.fullmatch(r'-500,"Power on;reset=(POR|EXT|BOR|WDT|NONE) cfg=DEFAULT"', sim.raw("SYST:ERR?"))
 
 
 def test_protocol_doc_lists_every_command():

@@ -163,7 +163,7 @@ def test_boot_state_is_dark_and_idle(bbsim):
     sim.ok("TRIG:STAR")
     sim.fast_forward(0.1)
     banner = sim.reset()                                 # DTR pulse while running
-    assert banner.startswith("!BOOT ")
+    assert banner.startswith('-500,"Power on;')
     assert sim.query("TRIG:STAT?") == "0" and sim.query("LED:STAT?") == "0"
     n = len(sim.edges_so_far().cycle)
     sim.fast_forward(0.5)

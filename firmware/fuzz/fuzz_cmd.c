@@ -31,7 +31,7 @@ static void check_edges(void)
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
 {
     static bb_cmd_t c;
-    char line[BB_MAX_LINE + 1], reply[BB_REPLY_MAX + 8];
+    char line[BB_MAX_LINE + 1];
     host_reset();
     bb_cmd_init(&c, &H_S);
     size_t n = 0;
@@ -39,12 +39,13 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
         uint8_t b = i < size ? data[i] : '\n';
         if (b == '\n' || b == '\r') {
             line[n] = 0;
-            memset(reply, 0x55, sizeof reply);
-            uint8_t r = bb_cmd_line(&c, line, reply);
-            if (r) {
-                size_t len = strnlen(reply, sizeof reply);
-                if (len == 0 || len >= BB_REPLY_MAX || memchr(reply, '\n', len)) abort();
-            }
+            H_out_len = 0;
+            H_out[0] = 0;
+            uint8_t r = bb_cmd_line(&c, line);
+            /* at most one response line, only when there are responses, and bounded */
+            size_t len = strlen(H_out);
+            if (r ? (!len || H_out[len - 1] != '\n' || memchr(H_out, '\n', len - 1)) : len) abort();
+            if (len > (size_t)r * BB_UNIT_REPLY_MAX) abort();
             n = 0;
             host_run_until(H_now + (uint32_t)(b == '\r' ? 30000 : 3000));
             if (H_nedges > H_MAX_EDGES - 1000) break;

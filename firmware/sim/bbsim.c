@@ -7,6 +7,7 @@
  * of PB1 (OC1A, camera trigger) or PB2 (OC1B, LED strobe).
  * Signals: SIGTERM/SIGINT exit cleanly (CSV flushed, EEPROM file written); SIGUSR1 resets the MCU like a DTR
  * pulse on an Arduino (EEPROM kept); SIGUSR2 toggles between real-time throttling and full speed.
+ * XON/XOFF from the firmware is honoured when the host has IXON set on the pty (see uart_out_hook).
  * Timer-driven edges are reported at the Timer1 clock edge that produced them: simavr notices an output
  * compare match only after the instruction in flight has finished (up to a few cycles late), while the real
  * output compare unit switches the pin exactly on the prescaled timer clock.
@@ -120,10 +121,19 @@ static size_t g_out_len, g_out_cap = 1 << 20;
 static avr_irq_t *g_uart_in;
 static avr_uart_t *g_uart0;
 static uint64_t g_out_dropped;
+static int g_slave = -1;
+static int g_xoff;                    /* the MCU sent XOFF: hold host input back */
 
+/* Like a USB-serial chip with XON/XOFF in hardware (FTDI): when the host enabled IXON on the port, an XOFF from
+ * the MCU stops the bytes towards it within a few characters; the XON/XOFF bytes still reach the host. */
 static void uart_out_hook(struct avr_irq_t *irq, uint32_t value, void *param)
 {
     (void)irq; (void)param;
+    if (value == 0x13 || value == 0x11) {
+        struct termios tio;
+        int ixon = g_slave >= 0 && tcgetattr(g_slave, &tio) == 0 && (tio.c_iflag & IXON);
+        g_xoff = ixon && value == 0x13;
+    }
     if (g_out_len < g_out_cap) g_out[g_out_len++] = (uint8_t)value;
     else g_out_dropped++;
 }
@@ -136,6 +146,7 @@ static int bridge_init(avr_t *avr)
     tcgetattr(slave, &tio);
     cfmakeraw(&tio);
     tcsetattr(slave, TCSANOW, &tio);   /* the slave stays open (by us) so its raw settings persist */
+    g_slave = slave;
     fcntl(g_master, F_SETFL, fcntl(g_master, F_GETFL) | O_NONBLOCK);
     g_out = malloc(g_out_cap);
     g_in = malloc(g_in_cap);
@@ -164,7 +175,7 @@ static void bridge_poll(void)
         if (n > 0) g_in_len += (size_t)n;
     }
     /* a few bytes waiting in the UART at most: it delivers them to the firmware at the baud rate */
-    while (g_in_pos < g_in_len && ((g_uart0->input.write - g_uart0->input.read) & 63) < 8)
+    while (!g_xoff && g_in_pos < g_in_len && ((g_uart0->input.write - g_uart0->input.read) & 63) < 8)
         avr_raise_irq(g_uart_in, g_in[g_in_pos++]);
 }
 
@@ -274,6 +285,7 @@ int main(int argc, char **argv)
         if (g_reset) {
             g_reset = 0;
             avr_reset(g_avr);    /* EEPROM content survives, as on the real chip */
+            g_xoff = 0;
             avr_cycle_timer_register(g_avr, TICK_CYCLES, tick_cb, NULL);
         }
         if (g_toggle_speed) {

@@ -5,12 +5,15 @@
 #include "bb_pgm.h"
 
 #define BB_PROTO_VERSION 1
-#define BB_SPEC_HASH "9b7b72b8"
+#define BB_SPEC_HASH "8fb2f812"
 #define BB_FW_VERSION "1.0.0"
 #define BB_IDN "BUBBLEBOX,TRIGGER-LED,0,1.0.0"
 #define BB_SCPI_VERSION "1999.0"
 #define BB_BAUD 115200UL
 #define BB_MAX_LINE 96
+#define BB_RX_SIZE 256
+#define BB_XOFF_LEVEL 192
+#define BB_XON_LEVEL 64
 #define BB_TICKS_PER_S 2000000UL
 #define BB_CPU_HZ 16000000UL
 #define BB_TIMER_PRESCALER 8
@@ -20,16 +23,36 @@
 #define BB_EVENT_QUEUE 4
 #define BB_ERROR_QUEUE 8
 
-enum bb_type { BB_T_NONE, BB_T_FREQUENCY, BB_T_TIME, BB_T_FRACTION, BB_T_COUNT, BB_T_BOOL, BB_T_BITS };
+enum bb_type { BB_T_NONE, BB_T_FREQUENCY, BB_T_TIME, BB_T_FRACTION, BB_T_COUNT, BB_T_BOOL, BB_T_BITS, BB_T_PACE };
 #define BB_KIND_SET 1
 #define BB_KIND_QUERY 2
+
+#define BB_ESR_OPC 0x01
+#define BB_ESR_QYE 0x04
+#define BB_ESR_DDE 0x08
+#define BB_ESR_EXE 0x10
+#define BB_ESR_CME 0x20
+#define BB_ESR_PON 0x80
+#define BB_STB_EAV 0x04
+#define BB_STB_MAV 0x10
+#define BB_STB_ESB 0x20
+#define BB_STB_MSS 0x40
 
 enum bb_cmd_id {
     BB_CMD_IDN,  /* *IDN */
     BB_CMD_RST,  /* *RST */
     BB_CMD_CLS,  /* *CLS */
     BB_CMD_OPC,  /* *OPC */
+    BB_CMD_WAI,  /* *WAI */
+    BB_CMD_ESR,  /* *ESR */
+    BB_CMD_ESE,  /* *ESE */
+    BB_CMD_STB,  /* *STB */
+    BB_CMD_SRE,  /* *SRE */
+    BB_CMD_TST,  /* *TST */
     BB_CMD_SYST_ERR,  /* SYSTem:ERRor */
+    BB_CMD_SYST_ERR_NEXT,  /* SYSTem:ERRor:NEXT */
+    BB_CMD_SYST_LINE,  /* SYSTem:LINE */
+    BB_CMD_SYST_COMM_SER_PACE,  /* SYSTem:COMMunicate:SERial:PACE */
     BB_CMD_SYST_VERS,  /* SYSTem:VERSion */
     BB_CMD_SYST_PROT,  /* SYSTem:PROTocol */
     BB_CMD_SYST_SAVE,  /* SYSTem:SAVE */
@@ -55,6 +78,13 @@ enum bb_cmd_id {
     BB_CMD_COUNT
 };
 
+#define BB_ESE_MIN 0L
+#define BB_ESE_MAX 255L
+#define BB_ESE_DEFAULT 0L
+#define BB_SRE_MIN 0L
+#define BB_SRE_MAX 255L
+#define BB_SRE_DEFAULT 0L
+#define BB_SYST_COMM_SER_PACE_DEFAULT 0
 #define BB_SYST_EVEN_DEFAULT 0
 #define BB_TRIG_FREQ_MIN 1000L
 #define BB_TRIG_FREQ_MAX 250000L
@@ -83,6 +113,18 @@ enum bb_cmd_id {
 #define BB_SYNC_HOLD_MAX 255L
 #define BB_SYNC_HOLD_DEFAULT 1L
 
+/* settings fields of bb_settings_t: X(command id, field) */
+#define BB_SETTING_FIELDS(X) \
+    X(BB_CMD_TRIG_FREQ, freq_mhz) \
+    X(BB_CMD_TRIG_WIDT, trig_width) \
+    X(BB_CMD_TRIG_BURS, burst) \
+    X(BB_CMD_LED_DEL, led_delay) \
+    X(BB_CMD_LED_WIDT, led_width) \
+    X(BB_CMD_LED_STAT, led_on) \
+    X(BB_CMD_LED_DUTY, duty_pm) \
+    X(BB_CMD_SYNC_HOLD, sync_hold) \
+
+
 enum bb_error {
     BB_E_NONE = 0,
     BB_E_SYNTAX_ERROR = -102,
@@ -103,6 +145,7 @@ enum bb_error {
     BB_E_STORAGE_FAULT = -320,
     BB_E_QUEUE_OVERFLOW = -350,
     BB_E_INPUT_BUFFER_OVERRUN = -363,
+    BB_E_POWER_ON = -500,
 };
 
 typedef struct { int16_t code; const char *msg; } bb_error_spec_t;
@@ -113,57 +156,75 @@ static const char bb_hdr_0[] BB_PROGMEM = "*IDN";
 static const char bb_hdr_1[] BB_PROGMEM = "*RST";
 static const char bb_hdr_2[] BB_PROGMEM = "*CLS";
 static const char bb_hdr_3[] BB_PROGMEM = "*OPC";
-static const char bb_hdr_4[] BB_PROGMEM = "SYSTem:ERRor";
-static const char bb_hdr_5[] BB_PROGMEM = "SYSTem:VERSion";
-static const char bb_hdr_6[] BB_PROGMEM = "SYSTem:PROTocol";
-static const char bb_hdr_7[] BB_PROGMEM = "SYSTem:SAVE";
-static const char bb_hdr_8[] BB_PROGMEM = "SYSTem:EVENts";
-static const char bb_hdr_9[] BB_PROGMEM = "SYSTem:TIME";
-static const char bb_hdr_10[] BB_PROGMEM = "TRIGger:FREQuency";
-static const char bb_hdr_11[] BB_PROGMEM = "TRIGger:WIDTh";
-static const char bb_hdr_12[] BB_PROGMEM = "TRIGger:BURSt";
-static const char bb_hdr_13[] BB_PROGMEM = "TRIGger:STARt";
-static const char bb_hdr_14[] BB_PROGMEM = "TRIGger:STOP";
-static const char bb_hdr_15[] BB_PROGMEM = "TRIGger:STATe";
-static const char bb_hdr_16[] BB_PROGMEM = "TRIGger:COUNt";
-static const char bb_hdr_17[] BB_PROGMEM = "TRIGger:TIME";
-static const char bb_hdr_18[] BB_PROGMEM = "TRIGger:LAST";
-static const char bb_hdr_19[] BB_PROGMEM = "LED:DELay";
-static const char bb_hdr_20[] BB_PROGMEM = "LED:WIDTh";
-static const char bb_hdr_21[] BB_PROGMEM = "LED:STATe";
-static const char bb_hdr_22[] BB_PROGMEM = "LED:DUTY";
-static const char bb_hdr_23[] BB_PROGMEM = "SYNC:FLASh";
-static const char bb_hdr_24[] BB_PROGMEM = "SYNC:PATTern";
-static const char bb_hdr_25[] BB_PROGMEM = "SYNC:HOLD";
-static const char bb_hdr_26[] BB_PROGMEM = "SYNC:STATe";
+static const char bb_hdr_4[] BB_PROGMEM = "*WAI";
+static const char bb_hdr_5[] BB_PROGMEM = "*ESR";
+static const char bb_hdr_6[] BB_PROGMEM = "*ESE";
+static const char bb_hdr_7[] BB_PROGMEM = "*STB";
+static const char bb_hdr_8[] BB_PROGMEM = "*SRE";
+static const char bb_hdr_9[] BB_PROGMEM = "*TST";
+static const char bb_hdr_10[] BB_PROGMEM = "SYSTem:ERRor";
+static const char bb_hdr_11[] BB_PROGMEM = "SYSTem:ERRor:NEXT";
+static const char bb_hdr_12[] BB_PROGMEM = "SYSTem:LINE";
+static const char bb_hdr_13[] BB_PROGMEM = "SYSTem:COMMunicate:SERial:PACE";
+static const char bb_hdr_14[] BB_PROGMEM = "SYSTem:VERSion";
+static const char bb_hdr_15[] BB_PROGMEM = "SYSTem:PROTocol";
+static const char bb_hdr_16[] BB_PROGMEM = "SYSTem:SAVE";
+static const char bb_hdr_17[] BB_PROGMEM = "SYSTem:EVENts";
+static const char bb_hdr_18[] BB_PROGMEM = "SYSTem:TIME";
+static const char bb_hdr_19[] BB_PROGMEM = "TRIGger:FREQuency";
+static const char bb_hdr_20[] BB_PROGMEM = "TRIGger:WIDTh";
+static const char bb_hdr_21[] BB_PROGMEM = "TRIGger:BURSt";
+static const char bb_hdr_22[] BB_PROGMEM = "TRIGger:STARt";
+static const char bb_hdr_23[] BB_PROGMEM = "TRIGger:STOP";
+static const char bb_hdr_24[] BB_PROGMEM = "TRIGger:STATe";
+static const char bb_hdr_25[] BB_PROGMEM = "TRIGger:COUNt";
+static const char bb_hdr_26[] BB_PROGMEM = "TRIGger:TIME";
+static const char bb_hdr_27[] BB_PROGMEM = "TRIGger:LAST";
+static const char bb_hdr_28[] BB_PROGMEM = "LED:DELay";
+static const char bb_hdr_29[] BB_PROGMEM = "LED:WIDTh";
+static const char bb_hdr_30[] BB_PROGMEM = "LED:STATe";
+static const char bb_hdr_31[] BB_PROGMEM = "LED:DUTY";
+static const char bb_hdr_32[] BB_PROGMEM = "SYNC:FLASh";
+static const char bb_hdr_33[] BB_PROGMEM = "SYNC:PATTern";
+static const char bb_hdr_34[] BB_PROGMEM = "SYNC:HOLD";
+static const char bb_hdr_35[] BB_PROGMEM = "SYNC:STATe";
 static const bb_cmd_spec_t bb_cmds[BB_CMD_COUNT] BB_PROGMEM = {
     {bb_hdr_0, 2, BB_T_NONE, 0L, 0L},
     {bb_hdr_1, 1, BB_T_NONE, 0L, 0L},
     {bb_hdr_2, 1, BB_T_NONE, 0L, 0L},
-    {bb_hdr_3, 2, BB_T_NONE, 0L, 0L},
-    {bb_hdr_4, 2, BB_T_NONE, 0L, 0L},
+    {bb_hdr_3, 3, BB_T_NONE, 0L, 0L},
+    {bb_hdr_4, 1, BB_T_NONE, 0L, 0L},
     {bb_hdr_5, 2, BB_T_NONE, 0L, 0L},
-    {bb_hdr_6, 2, BB_T_NONE, 0L, 0L},
-    {bb_hdr_7, 1, BB_T_NONE, 0L, 0L},
-    {bb_hdr_8, 3, BB_T_BOOL, 0L, 1L},
+    {bb_hdr_6, 3, BB_T_COUNT, 0L, 255L},
+    {bb_hdr_7, 2, BB_T_NONE, 0L, 0L},
+    {bb_hdr_8, 3, BB_T_COUNT, 0L, 255L},
     {bb_hdr_9, 2, BB_T_NONE, 0L, 0L},
-    {bb_hdr_10, 3, BB_T_FREQUENCY, 1000L, 250000L},
-    {bb_hdr_11, 3, BB_T_TIME, 200L, 1000000L},
-    {bb_hdr_12, 3, BB_T_COUNT, 0L, 1000000L},
-    {bb_hdr_13, 1, BB_T_NONE, 0L, 0L},
-    {bb_hdr_14, 1, BB_T_NONE, 0L, 0L},
+    {bb_hdr_10, 2, BB_T_NONE, 0L, 0L},
+    {bb_hdr_11, 2, BB_T_NONE, 0L, 0L},
+    {bb_hdr_12, 2, BB_T_NONE, 0L, 0L},
+    {bb_hdr_13, 3, BB_T_PACE, 0L, 0L},
+    {bb_hdr_14, 2, BB_T_NONE, 0L, 0L},
     {bb_hdr_15, 2, BB_T_NONE, 0L, 0L},
-    {bb_hdr_16, 2, BB_T_NONE, 0L, 0L},
-    {bb_hdr_17, 2, BB_T_NONE, 0L, 0L},
+    {bb_hdr_16, 1, BB_T_NONE, 0L, 0L},
+    {bb_hdr_17, 3, BB_T_BOOL, 0L, 1L},
     {bb_hdr_18, 2, BB_T_NONE, 0L, 0L},
-    {bb_hdr_19, 3, BB_T_TIME, -20000L, 2000000L},
-    {bb_hdr_20, 3, BB_T_TIME, 200L, 10000L},
-    {bb_hdr_21, 3, BB_T_BOOL, 0L, 1L},
-    {bb_hdr_22, 3, BB_T_FRACTION, 1L, 500L},
+    {bb_hdr_19, 3, BB_T_FREQUENCY, 1000L, 250000L},
+    {bb_hdr_20, 3, BB_T_TIME, 200L, 1000000L},
+    {bb_hdr_21, 3, BB_T_COUNT, 0L, 1000000L},
+    {bb_hdr_22, 1, BB_T_NONE, 0L, 0L},
     {bb_hdr_23, 1, BB_T_NONE, 0L, 0L},
-    {bb_hdr_24, 3, BB_T_BITS, 1L, 32L},
-    {bb_hdr_25, 3, BB_T_COUNT, 1L, 255L},
+    {bb_hdr_24, 2, BB_T_NONE, 0L, 0L},
+    {bb_hdr_25, 2, BB_T_NONE, 0L, 0L},
     {bb_hdr_26, 2, BB_T_NONE, 0L, 0L},
+    {bb_hdr_27, 2, BB_T_NONE, 0L, 0L},
+    {bb_hdr_28, 3, BB_T_TIME, -20000L, 2000000L},
+    {bb_hdr_29, 3, BB_T_TIME, 200L, 10000L},
+    {bb_hdr_30, 3, BB_T_BOOL, 0L, 1L},
+    {bb_hdr_31, 3, BB_T_FRACTION, 1L, 500L},
+    {bb_hdr_32, 1, BB_T_NONE, 0L, 0L},
+    {bb_hdr_33, 3, BB_T_BITS, 1L, 32L},
+    {bb_hdr_34, 3, BB_T_COUNT, 1L, 255L},
+    {bb_hdr_35, 2, BB_T_NONE, 0L, 0L},
 };
 static const char bb_err_0[] BB_PROGMEM = "No error";
 static const char bb_err_1[] BB_PROGMEM = "Syntax error";
@@ -184,7 +245,8 @@ static const char bb_err_15[] BB_PROGMEM = "Configuration memory lost";
 static const char bb_err_16[] BB_PROGMEM = "Storage fault";
 static const char bb_err_17[] BB_PROGMEM = "Queue overflow";
 static const char bb_err_18[] BB_PROGMEM = "Input buffer overrun";
-#define BB_N_ERRORS 19
+static const char bb_err_19[] BB_PROGMEM = "Power on";
+#define BB_N_ERRORS 20
 static const bb_error_spec_t bb_errors[BB_N_ERRORS] BB_PROGMEM = {
     {0, bb_err_0},
     {-102, bb_err_1},
@@ -205,6 +267,7 @@ static const bb_error_spec_t bb_errors[BB_N_ERRORS] BB_PROGMEM = {
     {-320, bb_err_16},
     {-350, bb_err_17},
     {-363, bb_err_18},
+    {-500, bb_err_19},
 };
 #endif /* BB_PROTOCOL_TABLES */
 

@@ -1,4 +1,5 @@
 #include "bb_settings.h"
+#include "bb_pgm.h"
 #include <stddef.h>
 #include <string.h>
 
@@ -32,23 +33,23 @@ void bb_settings_derive(bb_settings_t *s)
 bb_check_t bb_settings_validate(bb_settings_t *s)
 {
     bb_check_t c = {0, 0};
-    if (!RANGE(s->freq_mhz, BB_TRIG_FREQ_MIN, BB_TRIG_FREQ_MAX)) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = "TRIG:FREQ"; return c; }
-    if (!RANGE(s->trig_width, BB_TRIG_WIDT_MIN, BB_TRIG_WIDT_MAX)) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = "TRIG:WIDT"; return c; }
-    if (!RANGE(s->led_delay, BB_LED_DEL_MIN, BB_LED_DEL_MAX)) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = "LED:DEL"; return c; }
-    if (!RANGE(s->led_width, BB_LED_WIDT_MIN, BB_LED_WIDT_MAX) || s->led_width > BB_LED_WIDTH_ABS_MAX_TICKS) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = "LED:WIDT"; return c; }
-    if (!RANGE(s->burst, BB_TRIG_BURS_MIN, BB_TRIG_BURS_MAX)) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = "TRIG:BURS"; return c; }
-    if (!RANGE(s->duty_pm, BB_LED_DUTY_MIN, BB_LED_DUTY_MAX)) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = "LED:DUTY"; return c; }
-    if (!RANGE(s->sync_len, BB_SYNC_PATT_MIN, BB_SYNC_PATT_MAX) || (s->sync_len < 32 && (s->sync_bits >> s->sync_len))) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = "SYNC:PATT"; return c; }
-    if (!RANGE(s->sync_hold, BB_SYNC_HOLD_MIN, BB_SYNC_HOLD_MAX)) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = "SYNC:HOLD"; return c; }
-    if (s->led_on > 1) { c.code = BB_E_ILLEGAL_PARAMETER_VALUE; c.detail = "LED:STAT"; return c; }
+    if (!RANGE(s->freq_mhz, BB_TRIG_FREQ_MIN, BB_TRIG_FREQ_MAX)) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = BB_PSTR("TRIG:FREQ"); return c; }
+    if (!RANGE(s->trig_width, BB_TRIG_WIDT_MIN, BB_TRIG_WIDT_MAX)) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = BB_PSTR("TRIG:WIDT"); return c; }
+    if (!RANGE(s->led_delay, BB_LED_DEL_MIN, BB_LED_DEL_MAX)) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = BB_PSTR("LED:DEL"); return c; }
+    if (!RANGE(s->led_width, BB_LED_WIDT_MIN, BB_LED_WIDT_MAX) || s->led_width > BB_LED_WIDTH_ABS_MAX_TICKS) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = BB_PSTR("LED:WIDT"); return c; }
+    if (!RANGE(s->burst, BB_TRIG_BURS_MIN, BB_TRIG_BURS_MAX)) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = BB_PSTR("TRIG:BURS"); return c; }
+    if (!RANGE(s->duty_pm, BB_LED_DUTY_MIN, BB_LED_DUTY_MAX)) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = BB_PSTR("LED:DUTY"); return c; }
+    if (!RANGE(s->sync_len, BB_SYNC_PATT_MIN, BB_SYNC_PATT_MAX) || (s->sync_len < 32 && (s->sync_bits >> s->sync_len))) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = BB_PSTR("SYNC:PATT"); return c; }
+    if (!RANGE(s->sync_hold, BB_SYNC_HOLD_MIN, BB_SYNC_HOLD_MAX)) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = BB_PSTR("SYNC:HOLD"); return c; }
+    if (s->led_on > 1) { c.code = BB_E_ILLEGAL_PARAMETER_VALUE; c.detail = BB_PSTR("LED:STAT"); return c; }
     bb_settings_derive(s);
     int32_t p = (int32_t)s->period_q;   /* shortest frame period in ticks */
     c.code = BB_E_SETTINGS_CONFLICT;
-    if ((int32_t)s->trig_width + BB_MIN_EDGE_GAP_TICKS > p) { c.detail = "TRIG:WIDT + min gap > period"; return c; }
-    if ((int32_t)s->led_width + BB_MIN_EDGE_GAP_TICKS > p) { c.detail = "LED:WIDT + min gap > period"; return c; }
+    if ((int32_t)s->trig_width + BB_MIN_EDGE_GAP_TICKS > p) { c.detail = BB_PSTR("TRIG:WIDT + min gap > period"); return c; }
+    if ((int32_t)s->led_width + BB_MIN_EDGE_GAP_TICKS > p) { c.detail = BB_PSTR("LED:WIDT + min gap > period"); return c; }
     /* duty: width / period <= duty_pm / 1000, in integers (width <= 1e4, duty <= 500, p <= 2e6: no overflow) */
-    if ((uint32_t)s->led_width * 1000UL > (uint32_t)s->duty_pm * (uint32_t)p) { c.detail = "LED:WIDT * TRIG:FREQ > LED:DUTY"; return c; }
-    if (s->led_delay < BB_MIN_EDGE_GAP_TICKS - p || s->led_delay > p - BB_MIN_EDGE_GAP_TICKS) { c.detail = "|LED:DEL| > period - min gap"; return c; }
+    if ((uint32_t)s->led_width * 1000UL > (uint32_t)s->duty_pm * (uint32_t)p) { c.detail = BB_PSTR("LED:WIDT * TRIG:FREQ > LED:DUTY"); return c; }
+    if (s->led_delay < BB_MIN_EDGE_GAP_TICKS - p || s->led_delay > p - BB_MIN_EDGE_GAP_TICKS) { c.detail = BB_PSTR("|LED:DEL| > period - min gap"); return c; }
     c.code = 0;
     return c;
 }

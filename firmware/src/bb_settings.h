@@ -20,7 +20,7 @@ typedef struct {
     uint32_t period_q, period_r;
 } bb_settings_t;
 
-/* Validation result: 0 or an SCPI error code, plus a short detail for the error message. */
+/* Validation result: 0 or an SCPI error code, plus a short detail for the error message (in flash). */
 typedef struct { int16_t code; const char *detail; } bb_check_t;
 
 void bb_settings_default(bb_settings_t *s);

@@ -46,19 +46,64 @@ void early_init(void)
     DDRB |= _BV(PIN_TRIG) | _BV(PIN_LED);
 }
 
-/* ---- UART ---- */
-#define RX_SIZE 128
-static volatile uint8_t rx_buf[RX_SIZE];
-static volatile uint8_t rx_head, rx_tail, rx_overrun;
+/* ---- UART ----
+ * Receive: the ISR stores bytes in a ring the main loop parses. When the ring is full (or the UART overran),
+ * the line it hit and every following byte is discarded until the input pauses at a line end; the lines lost are
+ * counted (rx_lines numbers every non-empty line, lost ones included) and reported as one -363 naming them. A
+ * '\n' written at rx_mark closes the truncated line, so its head is never executed or joined to the next line.
+ * With SYST:COMM:SER:PACE XON the ISR sends XOFF at BB_XOFF_LEVEL bytes waiting and the main loop XON again at
+ * BB_XON_LEVEL. Transmit: a ring drained by the UDRE interrupt, which sends a pending XON/XOFF first. */
+#define RX_MASK (BB_RX_SIZE - 1)
+#define TX_SIZE 32
+#define XON 0x11
+#define XOFF 0x13
+#if BB_RX_SIZE != 256
+#error "the receive ring relies on uint8_t index wrap-around"
+#endif
+static volatile uint8_t rx_buf[BB_RX_SIZE];
+static volatile uint8_t rx_head, rx_tail;
+static volatile uint8_t rx_drop, rx_inline, rx_mark_valid, rx_mark, rx_activity, rx_xoff;
+static volatile uint32_t rx_lines, lost_first, lost_last;
+static volatile uint8_t tx_buf[TX_SIZE];
+static volatile uint8_t tx_head, tx_tail, tx_ctrl;
+
+static void tx_kick(void) { UCSR0B |= _BV(UDRIE0); }
 
 ISR(USART_RX_vect)
 {
     uint8_t st = UCSR0A;
     uint8_t b = UDR0;
-    uint8_t n = (uint8_t)((rx_head + 1) % RX_SIZE);
-    if ((st & _BV(DOR0)) || n == rx_tail) { rx_overrun = 1; return; }
-    rx_buf[rx_head] = b;
-    rx_head = n;
+    uint8_t term = (b == '\n' || b == '\r');
+    rx_activity = 1;
+    if (rx_drop) {
+        if (!term) rx_inline = 1;
+        else if (rx_inline) { rx_inline = 0; lost_last = ++rx_lines; }
+        return;
+    }
+    uint8_t used = (uint8_t)(rx_head - rx_tail);
+    if ((st & _BV(DOR0)) || used >= BB_RX_SIZE - 2) {
+        if (term && !rx_inline && !(st & _BV(DOR0))) return;    /* an empty line: nothing lost */
+        lost_first = lost_last = rx_lines + 1;
+        rx_drop = 1;
+        rx_buf[rx_head] = '\n';                                 /* the slot kept free for this */
+        rx_mark = rx_head;
+        rx_mark_valid = 1;
+        rx_head++;
+        if (term) { rx_inline = 0; rx_lines++; }
+        else rx_inline = 1;
+        return;
+    }
+    if (term) { if (rx_inline) rx_lines++; rx_inline = 0; }
+    else rx_inline = 1;
+    rx_buf[rx_head++] = b;
+    if (C.pace && !rx_xoff && used + 1 >= BB_XOFF_LEVEL) { rx_xoff = 1; tx_ctrl = XOFF; tx_kick(); }
+}
+
+ISR(USART_UDRE_vect)
+{
+    if (tx_ctrl) { UDR0 = tx_ctrl; tx_ctrl = 0; return; }
+    if (tx_head != tx_tail) { UDR0 = tx_buf[tx_tail]; tx_tail = (uint8_t)((tx_tail + 1) % TX_SIZE); }
+    else UCSR0B &= (uint8_t)~_BV(UDRIE0);
 }
 
 static void uart_init(void)
@@ -73,21 +118,34 @@ static void uart_init(void)
 
 static void uart_putc(char ch)
 {
-    while (!(UCSR0A & _BV(UDRE0))) wdt_reset();
-    UDR0 = (uint8_t)ch;
+    uint8_t n = (uint8_t)((tx_head + 1) % TX_SIZE);
+    while (n == tx_tail) wdt_reset();
+    tx_buf[tx_head] = (uint8_t)ch;
+    cli();
+    tx_head = n;
+    tx_kick();
+    sei();
 }
 
 static void uart_puts(const char *s) { while (*s) uart_putc(*s++); }
 static void uart_line(const char *s) { uart_puts(s); uart_putc('\n'); }
 
-static int16_t uart_getc(void)
+/* next received byte, or -1; *mark = 1 for the '\n' closing a truncated line */
+static int16_t uart_getc(uint8_t *mark)
 {
     int16_t r = -1;
+    *mark = 0;
     cli();
-    if (rx_tail != rx_head) { r = rx_buf[rx_tail]; rx_tail = (uint8_t)((rx_tail + 1) % RX_SIZE); }
+    if (rx_tail != rx_head) {
+        if (rx_mark_valid && rx_tail == rx_mark) { *mark = 1; rx_mark_valid = 0; }
+        r = rx_buf[rx_tail++];
+    }
+    if (rx_xoff && (uint8_t)(rx_head - rx_tail) <= BB_XON_LEVEL) { rx_xoff = 0; tx_ctrl = XON; tx_kick(); }
     sei();
     return r;
 }
+
+void bb_plat_write(const char *s) { uart_puts(s); }
 
 /* ---- time base ---- */
 ISR(TIMER1_OVF_vect) { ovf_hi++; }
@@ -238,7 +296,6 @@ void bb_plat_wait_opc(void)
 
 /* ---- main loop ---- */
 static char line[BB_MAX_LINE + 1];
-static char reply[BB_REPLY_MAX];
 
 static void event_line(const char *name, uint32_t n)
 {
@@ -261,7 +318,7 @@ static void poll_events(void)
     sei();
     if (late) {   /* "late edge ch1 -191": channel and ticks between the edge and the arming */
         char d[32], *p = d;
-        strcpy(p, "late edge ch");
+        strcpy_P(p, PSTR("late edge ch"));
         p += strlen(p);
         *p++ = (char)('0' + late_ch);
         *p++ = ' ';
@@ -273,6 +330,56 @@ static void poll_events(void)
     if (dn) event_line("DONE", cnt);
 }
 
+/* "lines 12-812" / "line 12" + suffix */
+static void line_detail(char *d, uint32_t a, uint32_t b, const char *suffix_P)
+{
+    char num[24];
+    strcpy_P(d, a == b ? PSTR("line ") : PSTR("lines "));
+    strcat(d, bb_format_fixed(num, a, 0));
+    if (a != b) { strcat(d, "-"); strcat(d, bb_format_fixed(num, b, 0)); }
+    strcat_P(d, suffix_P);
+}
+
+/* End the discarding after an overrun once the input has paused for QUIET_TICKS at a line end; queue the -363
+ * that names the lost lines. Called with the receive ring empty (the truncated line's mark consumed). */
+#define QUIET_TICKS 4000      /* 2 ms: about 23 character times */
+static uint32_t quiet_since;
+static uint32_t resume_line;
+static uint8_t resync;
+
+static void poll_drop(void)
+{
+    uint8_t act, drop, inl;
+    uint32_t now, a = 0, b = 0;
+    cli();
+    act = rx_activity; rx_activity = 0; drop = rx_drop; inl = rx_inline; now = now32();
+    sei();
+    if (act) quiet_since = now;
+    if (!drop || inl || bb_tdiff(now, quiet_since) < QUIET_TICKS) return;
+    cli();
+    if (rx_tail == rx_head && !rx_inline) { rx_drop = 0; a = lost_first; b = lost_last; }
+    sei();
+    if (!a) return;
+    char d[BB_DETAIL_MAX];
+    line_detail(d, a, b, PSTR(" lost"));
+    bb_cmd_push_error(&C, BB_E_INPUT_BUFFER_OVERRUN, d);
+    resume_line = b + 1;
+    resync = 1;
+}
+
+uint8_t bb_plat_selftest(void)
+{
+    uint8_t v = 0;
+    uint16_t t0 = TCNT1;
+    for (volatile uint8_t i = 0; i < 50; i++) {}
+    if (TCNT1 == t0) v |= 1;
+    bb_ee_image_t img;
+    bb_settings_t s;
+    eeprom_read_block(&img, &ee_image, sizeof img);
+    if (bb_ee_unpack(&img, &s) < 0) v |= 4;
+    return v;
+}
+
 int main(void)
 {
     bb_sched_init(&S);
@@ -282,47 +389,60 @@ int main(void)
     eeprom_read_block(&img, &ee_image, sizeof img);
     int ee = bb_ee_unpack(&img, &S.pending);
     S.active = S.pending;
-    if (ee < 0) bb_cmd_push_error(&C, BB_E_CONFIGURATION_MEMORY_LOST, "EEPROM CRC, defaults loaded");
 
     TCCR1A = 0;
     TCCR1B = _BV(CS11);          /* normal mode, clk/8 */
     TIMSK1 = _BV(TOIE1);
     uart_init();
     wdt_enable(WDTO_500MS);
+
+    /* no boot line on the wire (it would be read as the reply to a host's next query): PON bit + -500 */
+    uint8_t r = mcusr_at_boot;
+    char d[BB_DETAIL_MAX];
+    strcpy_P(d, PSTR("reset="));
+    strcat_P(d, (r & _BV(WDRF)) ? PSTR("WDT") : (r & _BV(BORF)) ? PSTR("BOR") : (r & _BV(EXTRF)) ? PSTR("EXT")
+                : (r & _BV(PORF)) ? PSTR("POR") : PSTR("NONE"));
+    strcat_P(d, PSTR(" cfg="));
+    strcat_P(d, ee == 0 ? PSTR("EEPROM") : ee > 0 ? PSTR("DEFAULT") : PSTR("CRCERR"));
+    bb_cmd_push_error(&C, BB_E_POWER_ON, d);
+    if (ee < 0) { strcpy_P(d, PSTR("EEPROM CRC, defaults loaded")); bb_cmd_push_error(&C, BB_E_CONFIGURATION_MEMORY_LOST, d); }
     sei();
 
-    uint8_t r = mcusr_at_boot;
-    uart_puts("!BOOT " BB_IDN ";reset=");
-    uart_puts((r & _BV(WDRF)) ? "WDT" : (r & _BV(BORF)) ? "BOR" : (r & _BV(EXTRF)) ? "EXT" : (r & _BV(PORF)) ? "POR" : "NONE");
-    uart_puts(";cfg=");
-    uart_line(ee == 0 ? "EEPROM" : ee > 0 ? "DEFAULT" : "CRCERR");
-
-    uint8_t n = 0, too_long = 0;
+    uint8_t n = 0, too_long = 0, lost = 0;
     set_sleep_mode(SLEEP_MODE_IDLE);
     for (;;) {
         wdt_reset();
-        int16_t ch = uart_getc();
+        uint8_t mark;
+        int16_t ch = uart_getc(&mark);
         if (ch < 0) {
             poll_events();
-            uint8_t ovr;
-            cli(); ovr = rx_overrun; rx_overrun = 0; sei();
-            if (ovr) { bb_cmd_push_error(&C, BB_E_INPUT_BUFFER_OVERRUN, "UART receive"); too_long = 1; }
+            bb_cmd_poll(&C);
+            poll_drop();
             cli();
-            if (rx_tail == rx_head) { sleep_enable(); sei(); sleep_cpu(); sleep_disable(); }
+            if (!C.pace && rx_xoff) { rx_xoff = 0; tx_ctrl = XON; tx_kick(); }
+            if (rx_tail == rx_head && !rx_drop) { sleep_enable(); sei(); sleep_cpu(); sleep_disable(); }
             sei();
             continue;
         }
+        if (mark) lost = 1;
         if (ch == '\n' || ch == '\r') {
-            if (too_long) {
-                bb_cmd_format_error(reply, BB_E_INPUT_BUFFER_OVERRUN, "line too long or input lost");
-                bb_cmd_push_error(&C, BB_E_INPUT_BUFFER_OVERRUN, "line too long or input lost");
-                uart_line(reply);
-            } else {
+            if (n || too_long || lost) {
+                if (resync) { C.line_no = resume_line; resync = 0; }
+                else C.line_no++;
+            }
+            if (lost) {
+                /* the truncated line (lost_first): reported with the rest once the input pauses */
+            } else if (too_long) {
+                char dd[BB_DETAIL_MAX];
+                line_detail(dd, C.line_no, C.line_no, PSTR(" too long"));
+                bb_cmd_push_error(&C, BB_E_INPUT_BUFFER_OVERRUN, dd);
+            } else if (n) {
                 line[n] = 0;
-                if (bb_cmd_line(&C, line, reply)) uart_line(reply);
+                bb_cmd_line(&C, line);
             }
             n = 0;
             too_long = 0;
+            lost = 0;
             continue;
         }
         if (n >= BB_MAX_LINE) { too_long = 1; continue; }

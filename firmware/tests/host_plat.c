@@ -9,6 +9,8 @@ int H_saves;
 bb_settings_t H_saved;
 host_edge_t H_edges[H_MAX_EDGES];
 int H_nedges;
+char H_out[4096];
+size_t H_out_len;
 
 void bb_plat_lock(void) {}
 void bb_plat_unlock(void) {}
@@ -16,6 +18,15 @@ uint32_t bb_plat_now(void) { return H_now; }
 void bb_plat_start(void) { bb_sched_start(&H_S, H_now); H_S.ch[0].rearm = H_S.ch[1].rearm = 0; }
 int16_t bb_plat_save(const bb_settings_t *s) { H_saved = *s; H_saves++; return 0; }
 void bb_plat_wait_opc(void) { while (H_S.running && (H_S.pending_dirty || H_S.stop_req || H_S.flash_req)) { if (!host_step(0xFFFFFFFFu)) break; } }
+
+uint8_t bb_plat_selftest(void) { return 0; }
+void bb_plat_write(const char *s)
+{
+    size_t n = strlen(s);
+    if (H_out_len + n >= sizeof H_out) { H_out_len = 0; }   /* the fuzzer's output is only bounded, not kept */
+    memcpy(H_out + H_out_len, s, n + 1);
+    H_out_len += n;
+}
 
 /* Process the earliest pending edge if it is not later than `until`; returns 0 when none. */
 int host_step(uint32_t until)

@@ -9,6 +9,8 @@ extern int H_saves;
 extern bb_settings_t H_saved;
 extern host_edge_t H_edges[H_MAX_EDGES];
 extern int H_nedges;
+extern char H_out[4096];
+extern size_t H_out_len;
 int host_step(uint32_t until);
 void host_run_until(uint32_t t);
 void host_reset(void);

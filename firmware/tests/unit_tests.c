@@ -14,14 +14,40 @@ static int failures;
 
 static bb_cmd_t C;
 
+/* the response line of `line` without its '\n' ("" when it has none) */
 static const char *run(const char *line)
 {
-    static char buf[256], reply[BB_REPLY_MAX];
+    static char buf[256], reply[sizeof H_out];
     strncpy(buf, line, sizeof buf - 1);
     buf[sizeof buf - 1] = 0;
-    if (!bb_cmd_line(&C, buf, reply)) return "";
-    CHECK(strlen(reply) < BB_REPLY_MAX, "reply overflow for %s", line);
+    H_out_len = 0;
+    H_out[0] = 0;
+    uint8_t n = bb_cmd_line(&C, buf);
+    strcpy(reply, H_out);
+    size_t len = strlen(reply);
+    CHECK(n ? (len && reply[len - 1] == '\n' && !memchr(reply, '\n', len - 1)) : !len, "one line for %s: '%s'", line, reply);
+    if (len) reply[len - 1] = 0;
     return reply;
+}
+
+/* a setting command: silent and no error queued */
+static void expect_ok(const char *line)
+{
+    uint8_t before = C.nerr;
+    const char *got = run(line);
+    CHECK(!*got && C.nerr == (strstr(line, "*CLS") ? 0 : before), "%s -> '%s', %d errors queued", line, got, C.nerr - before);
+}
+
+/* a failing command: no response, its error queued (checked and removed) */
+static void expect_err(const char *line, const char *want)
+{
+    uint8_t before = C.nerr;
+    const char *got = run(line);
+    CHECK(!*got && C.nerr == before + 1, "%s -> '%s', %d errors queued", line, got, C.nerr - before);
+    if (C.nerr != before + 1) return;
+    char e[96];
+    strcpy(e, run("SYST:ERR?"));   /* the queue was empty before: this is ours */
+    CHECK(!strncmp(e, want, strlen(want)), "%s queued '%s', want prefix '%s'", line, e, want);
 }
 
 static void expect(const char *line, const char *want)
@@ -153,55 +179,118 @@ static void test_commands(void)
     expect("  TRIG:FREQ?  ", "120");
     expect("", "");
     expect("   ", "");
-    expect_prefix("TRIGG:FREQ?", "ERR -113,");
-    expect_prefix("TRIG:FREQU?", "ERR -113,");
-    expect_prefix("TRIG:FREQ? 5", "ERR -108,");
-    expect_prefix("TRIG:FREQ", "ERR -109,");
-    expect_prefix("TRIG:FREQ abc", "ERR -104,");
-    expect_prefix("TRIG:FREQ 10s", "ERR -131,");
-    expect_prefix("TRIG:FREQ 300", "ERR -222,\"Data out of range;TRIG:FREQ 1..250\"");
-    expect_prefix("TRIG:STAR?", "ERR -113,");
-    expect_prefix("TRIG:COUN 5", "ERR -113,");
-    expect_prefix("TRIG;FREQ?", "ERR -102,");
-    expect("TRIG:FREQ 100", "OK");
+    expect_err("TRIGG:FREQ?", "-113,");
+    expect_err("TRIG:FREQU?", "-113,");
+    expect_err("TRIG:FREQ? 5", "-108,");
+    expect_err("TRIG:FREQ", "-109,");
+    expect_err("TRIG:FREQ abc", "-104,");
+    expect_err("TRIG:FREQ 10s", "-131,");
+    expect_err("TRIG:FREQ 300", "-222,\"Data out of range;TRIG:FREQ 1..250\"");
+    expect_err("TRIG:STAR?", "-113,");
+    expect_err("TRIG:COUN 5", "-113,");
+    run("TRIG;FREQ?");                           /* two commands, neither exists */
+    expect_prefix("SYST:ERR?", "-113,\"Undefined header;TRIG\"");
+    expect_prefix("SYST:ERR?", "-113,\"Undefined header;FREQ?\"");
+    expect_err("TRIG:FR\x01Q 5", "-102,\"Syntax error;header TRIG:FR\"");
+    expect_ok("TRIG:FREQ 100");
     expect("TRIG:FREQ?", "100");
-    expect("TRIG:FREQ 29.97Hz", "OK");
+    expect_ok("TRIG:FREQ 29.97Hz");
     expect("TRIG:FREQ?", "29.97");
-    expect("TRIG:FREQ MAX", "OK");
+    expect_ok("TRIG:FREQ MAX");
     expect("TRIG:FREQ?", "250");
-    expect("TRIG:FREQ DEF", "OK");
-    expect("LED:WIDT 100.3us", "OK");
+    expect_ok("TRIG:FREQ DEF");
+    expect_ok("LED:WIDT 100.3us");
     expect("LED:WIDT?", "0.0001005");
-    expect("LED:WIDT 2ms", "OK");
-    expect_prefix("LED:WIDT 5.5ms", "ERR -222,");
-    expect_prefix("LED:WIDT 3ms", "ERR -221,");
+    expect_ok("LED:WIDT 2ms");
+    expect_err("LED:WIDT 5.5ms", "-222,");
+    expect_err("LED:WIDT 3ms", "-221,");
     expect("LED:WIDT?", "0.002");
-    expect("LED:DEL -1ms", "OK");
+    expect_ok("LED:DEL -1ms");
     expect("LED:DEL?", "-0.001");
-    expect("LED:STAT ON", "OK");
+    expect_ok("LED:STAT ON");
     expect("LED:STAT?", "1");
-    expect_prefix("LED:STAT maybe", "ERR -224,");
-    expect("SYNC:PATT \"1011\"", "OK");
+    expect_err("LED:STAT maybe", "-224,");
+    expect_ok("SYNC:PATT \"1011\"");
     expect("SYNC:PATT?", "1011");
-    expect("SYNC:PATT 110", "OK");
+    expect_ok("SYNC:PATT 110");
     expect("SYNC:PATT?", "110");
-    expect_prefix("SYNC:PATT 1012", "ERR -224,");
-    expect_prefix("SYNC:PATT 111111111111111111111111111111111", "ERR -222,");
-    expect_prefix("SYNC:FLAS", "ERR -200,");
+    expect_err("SYNC:PATT 1012", "-224,");
+    expect_err("SYNC:PATT 111111111111111111111111111111111", "-222,");
+    expect_err("SYNC:FLAS", "-200,");
     expect("SYST:PROT?", "1," BB_SPEC_HASH);
     expect("SYST:VERS?", "1999.0");
-    expect("TRIG:BURS 10", "OK");
-    expect_prefix("TRIG:BURS 1.5", "ERR -224,");
+    expect_ok("TRIG:BURS 10");
+    expect_err("TRIG:BURS 1.5", "-224,");
     expect("TRIG:STAT?", "0");
-    /* the error queue holds what was reported, oldest first */
-    expect_prefix("SYST:ERR?", "-113,\"Undefined header");
-    expect("*CLS", "OK");
+    /* the error queue holds what was reported, oldest first; errors never answer on the line */
+    CHECK(!strcmp(run("BOGUS"), "") && !strcmp(run("TRIG:FREQ 999"), ""), "errors are silent");
+    expect_prefix("SYST:ERR?", "-113,\"Undefined header;BOGUS\"");
+    expect_prefix("SYST:ERR:NEXT?", "-222,");
+    expect("SYST:ERR?", "0,\"No error\"");
+    run("BOGUS");
+    expect_ok("*CLS");
     expect("SYST:ERR?", "0,\"No error\"");
     for (int i = 0; i < BB_ERROR_QUEUE + 3; i++) run("BOGUS");
     for (int i = 0; i < BB_ERROR_QUEUE - 1; i++) expect_prefix("SYST:ERR?", "-113,");
     expect_prefix("SYST:ERR?", "-350,");
     expect("SYST:ERR?", "0,\"No error\"");
-    expect("SYST:SAVE", "OK");
+    /* IEEE 488.2 status: *ESR? bits per error class, read and clear; *STB? EAV/ESB/MSS */
+    expect_ok("*CLS");
+    expect("*ESR?", "0");
+    run("BOGUS");
+    run("TRIG:FREQ 999");
+    run("SYST:BOGUS?");
+    expect("*ESR?", "48");                       /* CME 32 + EXE 16 */
+    expect("*ESR?", "0");
+    expect("*STB?", "4");                        /* error queue not empty */
+    expect_ok("*ESE 16");
+    expect("*ESE?", "16");
+    expect_ok("*SRE 32");
+    run("TRIG:FREQ 999");
+    expect("*STB?", "100");                      /* EAV 4 + ESB 32 + MSS 64 */
+    expect_ok("*CLS");
+    expect("*STB?", "0");
+    expect_err("*ESE 256", "-222,");
+    expect_ok("*ESE 0");
+    expect_ok("*SRE 0");
+    expect_ok("*CLS");
+    expect_ok("*OPC");                           /* nothing pending: OPC at once */
+    expect("*ESR?", "1");
+    expect("*OPC?", "1");
+    expect_ok("*WAI");
+    expect("*TST?", "0");
+    /* compound lines: one response line, ';'-separated, paths relative to the previous header */
+    expect("*IDN?;*ESR?", BB_IDN ";0");
+    expect("TRIG:FREQ 60;FREQ?;:LED:WIDT?", "60;0.002");
+    expect("TRIG:FREQ 120;:LED:WIDT?", "0.002");
+    expect("TRIG:FREQ?;LED:WIDT?", "120;0.002");  /* not TRIG:LED:WIDT: the absolute header is tried second */
+    expect("TRIG:FREQ 999;FREQ?;*ESR?", "120;16");
+    expect_prefix("SYST:ERR?", "-222,");
+    expect("BOGUS?;*IDN?", BB_IDN);              /* a failed query has no response element */
+    expect_prefix("SYST:ERR?", "-113,\"Undefined header;BOGUS?\"");
+    expect("TRIG:FREQ 70;", "");
+    expect("TRIG:FREQ?", "70");
+    expect_err("TRIG:FREQ 80;;TRIG:FREQ 90", "-102,");
+    expect("TRIG:FREQ?", "90");
+    expect("*ESR?", "32");
+    expect("SYNC:PATT \"1;0\";*ESR?", "16");     /* ';' inside a string is data (here bad data) */
+    expect_prefix("SYST:ERR?", "-224,");
+    expect_ok("TRIG:FREQ DEF");
+    /* MIN|MAX|DEF query forms */
+    expect("TRIG:FREQ? MAX", "250");
+    expect("TRIG:FREQ? MIN;FREQ? DEF", "1;120");
+    expect("LED:WIDT? MAXIMUM", "0.005");
+    expect("TRIG:BURS? MAX", "1000000");
+    expect_err("TRIG:FREQ? 5", "-108,");
+    expect_err("*IDN? MAX", "-108,");
+    /* flow control setting */
+    expect("SYST:COMM:SER:PACE?", "NONE");
+    expect_ok("SYST:COMMunicate:SERial:PACE XON");
+    expect("SYST:COMM:SER:PACE?", "XON");
+    expect_err("SYST:COMM:SER:PACE RTS", "-224,");
+    expect_ok("SYST:COMM:SER:PACE NONE");
+    expect("SYST:LINE?", "0");                   /* numbered by the platform's receive path */
+    expect_ok("SYST:SAVE");
     CHECK(H_saves == 1 && H_saved.freq_mhz == 120000 && H_saved.burst == 10, "SYST:SAVE stores the settings");
     /* every command of the generated table is understood in its short and long form */
     for (uint8_t id = 0; id < BB_CMD_COUNT; id++) {
@@ -212,9 +301,11 @@ static void test_commands(void)
             for (char *q = hdr; *q; q++) if (form || !(*q >= 'a' && *q <= 'z')) *p++ = *q;
             *p = 0;
             if (bb_cmds[id].kind & BB_KIND_QUERY) strcat(line, "?");
-            else if (id == BB_CMD_RST || id == BB_CMD_TRIG_STAR || id == BB_CMD_SYNC_FLAS) continue;
-            const char *r = run(line);
-            CHECK(strncmp(r, "ERR -113", 8) != 0, "%s not understood: %s", line, r);
+            else if (id == BB_CMD_RST || id == BB_CMD_TRIG_STAR || id == BB_CMD_SYNC_FLAS || id == BB_CMD_CLS) continue;
+            if (id == BB_CMD_WAI) continue;
+            C.nerr = 0;
+            run(line);
+            CHECK(!C.nerr || C.err[0].code != BB_E_UNDEFINED_HEADER, "%s not understood", line);
         }
     }
 }
@@ -238,10 +329,10 @@ static void test_sched(void)
 {
     host_reset();
     bb_cmd_init(&C, &H_S);
-    expect("TRIG:BURS 7", "OK");
-    expect("LED:STAT ON", "OK");
-    expect("TRIG:STAR", "OK");
-    expect_prefix("TRIG:STAR", "ERR -213,");
+    expect_ok("TRIG:BURS 7");
+    expect_ok("LED:STAT ON");
+    expect_ok("TRIG:STAR");
+    expect_err("TRIG:STAR", "-213,");
     host_run_until(H_now + 2000000);
     CHECK(!H_S.running, "burst finished");
     int n = count_pulses(0, R1, 20000, W1);
@@ -253,13 +344,13 @@ static void test_sched(void)
     /* flash pattern over whole frames, SYNC:HOLD frames per bit */
     host_reset();
     bb_cmd_init(&C, &H_S);
-    expect("SYNC:PATT 10110", "OK");
-    expect("SYNC:HOLD 2", "OK");
-    expect("TRIG:STAR", "OK");
+    expect_ok("SYNC:PATT 10110");
+    expect_ok("SYNC:HOLD 2");
+    expect_ok("TRIG:STAR");
     host_run_until(H_now + 100000);
-    expect("SYNC:FLAS", "OK");
+    expect_ok("SYNC:FLAS");
     host_run_until(H_now + 600000);
-    expect("TRIG:STOP", "OK");
+    expect_ok("TRIG:STOP");
     host_run_until(H_now + 100000);
     CHECK(!H_S.running, "stopped");
     n = count_pulses(0, R1, 20000, W1);
@@ -279,8 +370,8 @@ static void test_sched(void)
     srand(1);
     host_reset();
     bb_cmd_init(&C, &H_S);
-    expect("LED:STAT ON", "OK");
-    expect("TRIG:STAR", "OK");
+    expect_ok("LED:STAT ON");
+    expect_ok("TRIG:STAR");
     char line[64];
     for (int step = 0; step < 3000; step++) {
         switch (rand() % 5) {
