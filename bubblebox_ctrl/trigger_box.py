@@ -1,14 +1,16 @@
 """Client of the trigger/LED box (firmware/PROTOCOL.md), opened from a pyserial URL.
 
-    with TriggerBox("/dev/ttyUSB0") as box:          # or "socket://boxpc:7000", "rfc2217://...", a pty
+    with TriggerBox("/dev/ttyUSB0") as box:          # or "socket://boxpc:7000", "rfc2217://boxpc:7000", a pty
         box.set_frequency(120)                        # returns the value the firmware applied
         box.set_led(width_s=2e-3, delay_s=-0.5e-3, on=True)
         box.set_burst(600); box.start()
 
-Every setting is read back after it is sent and checked against the request (to the firmware's resolution);
-every command waits for its one reply line, skipping `!` event lines; a `!BOOT` banner in the stream (the box
-reset: DTR on open, a brown-out, the watchdog) or a lost port is recovered by reconnecting and re-applying the
-settings asked for so far. Units are SI (Hz, s, fraction).
+The box speaks plain SCPI (silent settings, errors in the queue). Every line this client sends ends in `;*ESR?`,
+so each one is confirmed: an error bit makes it read the queue and raise DeviceError naming the command, the PON
+bit means the box reset (DTR on open, a brown-out, the watchdog) and lost its unsaved settings: the client says
+so in `notes` and re-applies every setting asked for so far. Each setting is read back in the same line and
+checked against the request (to the firmware's resolution). A lost port is reopened within reconnect_timeout,
+then the settings are re-applied too. Units are SI (Hz, s, fraction).
 """
 from __future__ import annotations
 
@@ -18,27 +20,48 @@ import time
 from . import protocol as P
 from .units import parse_quantity
 
+SETTINGS = P.SETTINGS          # setting name -> protocol header (generated from firmware/protocol.toml)
+_ERR_BITS = P.ESR["CME"] | P.ESR["EXE"] | P.ESR["DDE"] | P.ESR["QYE"]
+_ENTRY = re.compile(r'^(-?\d+),"(.*)"$')
+_WRITE_TIMEOUT = 2.0
+
 
 class TriggerBoxError(Exception):
     """The box is missing, silent, not a Bubble Box trigger box, or did not apply a setting."""
 
 
 class DeviceError(TriggerBoxError):
-    """The firmware answered `ERR <code>,"<message>"`."""
+    """The firmware queued an error for a command: `code`, `message` (SYST:ERR?)."""
 
     def __init__(self, command: str, code: int, message: str):
         self.command, self.code, self.message = command, code, message
         super().__init__(f"{command!r} refused by the trigger box: {code} {message}")
 
 
-_ERR = re.compile(r'^ERR (-?\d+),"(.*)"$')
+class SettingsRefused(TriggerBoxError):
+    """`apply` could not apply every setting: none of them stays changed (or `unrestored` says which do)."""
 
-# setting name -> protocol header, for the CLI and for re-applying wanted settings
-SETTINGS = {
-    "frequency": "TRIG:FREQ", "trigger_width": "TRIG:WIDT", "burst": "TRIG:BURS", "led_delay": "LED:DEL",
-    "led_width": "LED:WIDT", "led": "LED:STAT", "led_duty": "LED:DUTY", "sync_pattern": "SYNC:PATT",
-    "sync_hold": "SYNC:HOLD", "events": "SYST:EVEN",
-}
+    def __init__(self, refused: dict, unrestored: dict):
+        self.refused, self.unrestored = refused, unrestored   # header -> DeviceError / header -> value in effect
+        parts = [f"{h} {e.code} {e.message}" for h, e in refused.items()]
+        msg = "refused by the trigger box: " + "; ".join(parts)
+        if unrestored:
+            msg += "; could not restore " + ", ".join(f"{h} (now {v!r})" for h, v in unrestored.items())
+        else:
+            msg += "; nothing was changed"
+        super().__init__(msg)
+
+
+class _Reset(Exception):
+    pass
+
+
+class _Lost(Exception):
+    pass
+
+
+class _NoReply(Exception):
+    pass
 
 
 def parse_value(text: str, kind: str):
@@ -82,6 +105,19 @@ def _decode(text: str, kind: str):
     return float(text)
 
 
+def open_port(url: str, timeout: float):
+    """pyserial port for `url`, with a write timeout where the transport has one (not rfc2217://)."""
+    import serial
+
+    try:
+        try:
+            return serial.serial_for_url(url, baudrate=P.BAUD, timeout=timeout, write_timeout=_WRITE_TIMEOUT)
+        except NotImplementedError:  # pyserial's RFC 2217 client: "write_timeout is currently not supported"
+            return serial.serial_for_url(url, baudrate=P.BAUD, timeout=timeout)
+    except (serial.SerialException, ValueError, OSError) as e:
+        raise TriggerBoxError(f"cannot open the trigger box at {url}: {e}") from None
+
+
 class TriggerBox:
     """The trigger/LED box at a pyserial URL (see module docstring)."""
 
@@ -93,123 +129,205 @@ class TriggerBox:
         self.reconnect_timeout = reconnect_timeout
         self.check_protocol = check_protocol
         self.events: list[str] = []
+        self.notes: list[str] = []            # resets seen and what was done about them
+        self.stale_errors: list[tuple[int, str]] = []   # queued in the box before this client
+        self.power_on: str | None = None      # the latest -500 entry (reset cause, configuration source)
         self.wanted: dict[str, object] = {}   # header -> value asked for (re-applied after a reset/reconnect)
         self.resets = 0
-        self.ser = None
-        self._open()
+        self.ser = open_port(url, timeout)
+        try:
+            self._sync(first=True)
+        except (_Lost, _Reset, _NoReply) as e:
+            self.close()
+            raise TriggerBoxError(f"lost the trigger box at {url} while connecting: {e}") from None
+        except TriggerBoxError:
+            self.close()
+            raise
 
-    # -- connection
-    def _open(self) -> None:
+    # -- wire
+    def _write(self, data: bytes) -> None:
         import serial
 
         try:
-            self.ser = serial.serial_for_url(self.url, baudrate=P.BAUD, timeout=self.timeout, write_timeout=2.0)
-        except (serial.SerialException, ValueError, OSError) as e:
-            raise TriggerBoxError(f"cannot open the trigger box at {self.url}: {e}") from None
-        self._sync(first=True)
+            self.ser.write(data)
+        except (serial.SerialException, OSError) as e:   # SerialTimeoutException included
+            raise _Lost(str(e)) from None
+
+    def _readline(self, timeout: float | None = None) -> str:
+        """Next response line (event lines go to `events`); _NoReply on timeout, _Lost on a dead port."""
+        import serial
+
+        old = self.ser.timeout
+        try:
+            if timeout is not None:
+                self.ser.timeout = timeout
+            while True:
+                raw = self.ser.readline()
+                if not raw.endswith(b"\n"):
+                    raise _NoReply(raw)
+                line = raw.decode("ascii", "replace").strip("\r\n\x11\x13")
+                if line.startswith(P.EVENT_PREFIX):
+                    self.events.append(line)
+                    continue
+                return line
+        except (serial.SerialException, OSError, TypeError, AttributeError) as e:
+            raise _Lost(str(e) or type(e).__name__) from None
+        finally:
+            if timeout is not None and self.ser is not None:
+                try:
+                    self.ser.timeout = old
+                except Exception:  # noqa: BLE001 - the port died meanwhile: reported by the caller
+                    pass
+
+    def _exchange(self, line: str, timeout: float | None = None) -> str:
+        """Send `line;*ESR?`; the responses before the ESR value. _Reset on PON, DeviceError on an error bit."""
+        self._write(line.encode("ascii") + b";*ESR?\n")
+        r = self._readline(timeout)
+        head, _, esr_text = r.rpartition(";")
+        try:
+            esr = int(esr_text)
+        except ValueError:
+            raise _NoReply(r.encode()) from None   # a torn or stray line: resynchronise
+        if esr & P.ESR["PON"]:
+            raise _Reset(line)
+        if esr & _ERR_BITS:
+            errs = self._drain()
+            code, msg = errs[0] if errs else (0, "error bit without a queued error")
+            raise DeviceError(line, code, msg)
+        return head
+
+    def _drain(self) -> list[tuple[int, str]]:
+        """Read the error queue empty (SYST:ERR?)."""
+        out = []
+        for _ in range(P.ERROR_QUEUE + 2):
+            self._write(b"SYST:ERR?\n")
+            m = _ENTRY.match(self._readline())
+            if not m:
+                raise _NoReply(b"SYST:ERR?")
+            if int(m[1]) == 0:
+                break
+            out.append((int(m[1]), m[2]))
+        return out
+
+    def _take_queue(self, first: bool) -> None:
+        for code, msg in self._drain():
+            if code == -500:
+                self.power_on = msg
+            elif first:
+                self.stale_errors.append((code, msg))
+            else:
+                self.notes.append(f"after the reset the box reported {code} {msg}")
 
     def _sync(self, first: bool = False) -> None:
-        """After open or reset: skip the boot banner and any torn line, then prove it is our firmware."""
-        deadline = time.monotonic() + (self.boot_wait if first else 0.3)
-        while time.monotonic() < deadline:  # the banner may or may not come (boards without auto-reset)
-            line = self._readline(allow_timeout=True)
-            if line is None:
+        """After open or reset: find our firmware (asking until a bootloader is done), clear PON, read the queue."""
+        deadline = time.monotonic() + (self.boot_wait if first else 1.0)
+        seen = None
+        while True:
+            last = time.monotonic() >= deadline     # one more try with the full timeout after boot_wait
+            self._write(b"\n*IDN?;*ESR?\n")         # the LF ends a partial line left in the firmware
+            try:
+                while True:
+                    r = self._readline(self.timeout if last else min(self.timeout, 0.5))
+                    idn, _, esr = r.rpartition(";")
+                    if idn.startswith(P.IDN_MANUFACTURER + ",") and esr.isdigit():
+                        break
+                    seen = r or seen
                 break
-            if "!BOOT " in line:
-                break
-        self.ser.write(b"\n")  # flush a partial line in the firmware's input
-        idn = self._command("*IDN?", resync=False)
+            except _NoReply:
+                if not last:
+                    continue
+                if seen is not None:
+                    raise TriggerBoxError(f"{self.url} is not a Bubble Box trigger box: *IDN? answered "
+                                          f"{seen!r} (expected {P.IDN_MANUFACTURER},{P.IDN_MODEL},...)") from None
+                raise TriggerBoxError(f"no reply from the trigger box at {self.url} within {self.timeout:g} s: "
+                                      "is it powered, the right port, 115200 baud?") from None
         parts = idn.split(",")
-        if len(parts) < 4 or parts[0] != P.IDN_MANUFACTURER or parts[1] != P.IDN_MODEL:
+        if len(parts) < 4 or parts[1] != P.IDN_MODEL:
             raise TriggerBoxError(f"{self.url} is not a Bubble Box trigger box: *IDN? answered {idn!r} "
                                   f"(expected {P.IDN_MANUFACTURER},{P.IDN_MODEL},...)")
         self.idn = idn
         if self.check_protocol:
-            prot = self._command("SYST:PROT?", resync=False)
+            prot = self._exchange("SYST:PROT?")
             want = f"{P.PROTOCOL_VERSION},{P.SPEC_HASH}"
             if prot != want:
                 raise TriggerBoxError(f"{self.url}: firmware speaks protocol {prot!r}, this client {want!r}: "
                                       "flash the firmware built from the same firmware/protocol.toml")
+        if not first and int(esr) & P.ESR["PON"]:
+            self.resets += 1
+        self._take_queue(first)
 
-    def _readline(self, allow_timeout: bool = False) -> str | None:
-        import serial
-
-        try:
-            raw = self.ser.readline()
-        except (serial.SerialException, OSError) as e:
-            raise _Lost(str(e)) from None
-        if not raw.endswith(b"\n"):
-            if allow_timeout:
-                return None
-            raise TriggerBoxError(f"no reply from the trigger box at {self.url} within {self.timeout:g} s "
-                                  f"(got {raw!r}): is it powered, the right port, 115200 baud?")
-        return raw.decode("ascii", "replace").rstrip("\r\n")
-
-    def _command(self, line: str, resync: bool = True) -> str:
-        """Send one line, return its reply; recover from a reset (banner) or a lost port once."""
-        import serial
-
-        for attempt in (0, 1):
+    # -- recovery
+    def _call(self, line: str, *, timeout: float | None = None, on_reset=None) -> str:
+        """`_exchange` with recovery: a reset re-applies the wanted settings (then `on_reset`, if given, decides:
+        it returns True to send `line` again), a silent box is probed, a lost port reopened."""
+        for _ in range(4):
             try:
-                self.ser.write(line.encode("ascii") + b"\n")
-                while True:
-                    r = self._readline()
-                    if "!BOOT " in r:
-                        # the box reset while we talked: our line may be lost; settings are back to EEPROM
-                        self.resets += 1
-                        if not resync:
-                            raise TriggerBoxError(f"{self.url}: the box reset during {line!r}")
-                        self._after_reset()
-                        break
-                    if r.startswith(P.EVENT_PREFIX):
-                        self.events.append(r)
-                        continue
-                    m = _ERR.match(r)
-                    if m:
-                        raise DeviceError(line, int(m[1]), m[2])
-                    return r
-            except (_Lost, serial.SerialException, OSError) as e:
-                if not resync or attempt:
-                    raise TriggerBoxError(f"lost the trigger box at {self.url}: {e}") from None
-                self._reconnect()
-        raise TriggerBoxError(f"{self.url}: no reply to {line!r} after recovering from a reset")
+                return self._exchange(line, timeout)
+            except _Reset:
+                self._recover_reset(line)
+            except _NoReply:
+                if self._probe():
+                    self._recover_reset(line)
+            except _Lost as e:
+                self._reconnect(str(e))
+            if on_reset is not None and not on_reset():
+                return ""
+        raise TriggerBoxError(f"{self.url}: the box kept resetting during {line!r}")
 
-    def _after_reset(self) -> None:
-        # the line we sent may have reached the rebooted firmware: let its reply arrive, then drop it
-        time.sleep(0.15)
-        self.ser.reset_input_buffer()
-        self.ser.write(b"\n")
+    def _probe(self) -> bool:
+        """The box did not answer: True if it reset meanwhile (PON), TriggerBoxError if it is gone."""
+        try:
+            self._write(b"\n*IDN?;*ESR?\n")
+            deadline = time.monotonic() + 3 * self.timeout + 1.0
+            while time.monotonic() < deadline:
+                r = self._readline(self.timeout)
+                idn, _, esr = r.rpartition(";")
+                if idn.startswith(P.IDN_MANUFACTURER + ",") and esr.isdigit():
+                    return bool(int(esr) & P.ESR["PON"])
+        except _NoReply:
+            pass
+        except _Lost as e:
+            self._reconnect(str(e))
+            return True
+        raise TriggerBoxError(f"no reply from the trigger box at {self.url} within {self.timeout:g} s: "
+                              "was it unplugged or switched off?")
+
+    def _recover_reset(self, line: str) -> None:
+        self.resets += 1
+        self.notes.append(f"the trigger box reset (power-on) around {line!r}: its unsaved settings were lost; "
+                          f"re-applying {len(self.wanted)} setting(s)")
+        self._take_queue(first=False)
         self._reapply()
 
-    def _reconnect(self) -> None:
+    def _reconnect(self, why: str) -> None:
         """Reopen the port (unplugged and plugged back), wait for the box, re-apply the wanted settings."""
-        import serial
-
-        try:
-            self.ser.close()
-        except Exception:  # noqa: BLE001 - the port is gone anyway
-            pass
+        self.close()
         deadline = time.monotonic() + self.reconnect_timeout
-        last = None
+        last = why
         while time.monotonic() < deadline:
             try:
-                self.ser = serial.serial_for_url(self.url, baudrate=P.BAUD, timeout=self.timeout, write_timeout=2.0)
+                self.ser = open_port(self.url, self.timeout)
                 self._sync(first=False)
+                self.notes.append(f"lost the port ({why}); reconnected, re-applying {len(self.wanted)} setting(s)")
                 self._reapply()
                 return
-            except (serial.SerialException, OSError, TriggerBoxError) as e:
-                last = e
+            except (TriggerBoxError, _Lost, _NoReply, _Reset) as e:
+                last = str(e)
+                self.close()
                 time.sleep(0.2)
-        raise TriggerBoxError(f"the trigger box at {self.url} did not come back within "
+        raise TriggerBoxError(f"lost the trigger box at {self.url} ({why}) and it did not come back within "
                               f"{self.reconnect_timeout:g} s: {last}")
 
     def _reapply(self) -> None:
         for header, value in list(self.wanted.items()):
-            self._set(header, value, remember=False)
+            self._set_once(header, value)
 
     def close(self) -> None:
         if self.ser is not None:
-            self.ser.close()
+            try:
+                self.ser.close()
+            except Exception:  # noqa: BLE001 - the port is gone anyway
+                pass
             self.ser = None
 
     def __enter__(self):
@@ -220,36 +338,97 @@ class TriggerBox:
         return False
 
     # -- generic
-    def command(self, line: str) -> str:
-        """Send a raw protocol line (e.g. 'TRIG:FREQ 120'); its reply, or DeviceError."""
-        return self._command(line)
+    def command(self, line: str, timeout: float | None = None) -> str:
+        """Send a raw protocol line (e.g. 'TRIG:FREQ 120' or 'TRIG:FREQ?'); its responses ('' for none), or
+        DeviceError for the first error it queued."""
+        return self._call(line, timeout=timeout)
 
     def query(self, header: str):
         cmd = P.COMMANDS[header]
-        return _decode(self._command(f"{header}?"), cmd.type)
+        return _decode(self._call(f"{header}?"), cmd.type)
 
-    def _set(self, header: str, value, remember: bool = True):
+    def _set_once(self, header: str, value):
+        """One setting and its read-back in one line; no recovery (a reset raises _Reset)."""
         cmd = P.COMMANDS[header]
-        r = self._command(f"{header} {format_value(value, cmd.type)}")
-        if r != P.OK:
-            raise TriggerBoxError(f"{header} {value!r}: unexpected reply {r!r}")
-        applied = self.query(header)
+        applied = _decode(self._exchange(f"{header} {format_value(value, cmd.type)};:{header}?"), cmd.type)
         if cmd.type in ("frequency", "time", "fraction"):
             tol = (cmd.resolution or 0.0) * 0.51 + 1e-12
             if abs(applied - float(value)) > tol:
                 raise TriggerBoxError(f"{header}: asked {value!r}, the box applied {applied!r}")
         elif applied != (bool(value) if cmd.type == "bool" else value):
             raise TriggerBoxError(f"{header}: asked {value!r}, the box applied {applied!r}")
+        return applied
+
+    def _set(self, header: str, value, remember: bool = True):
+        for _ in range(4):
+            try:
+                applied = self._set_once(header, value)
+                break
+            except _Reset:
+                self._recover_reset(f"{header} {value!r}")
+            except _NoReply:
+                if self._probe():
+                    self._recover_reset(f"{header} {value!r}")
+            except _Lost as e:
+                self._reconnect(str(e))
+        else:
+            raise TriggerBoxError(f"{self.url}: the box kept resetting while setting {header}")
         if remember:
             self.wanted[header] = value
         return applied
 
+    def header_of(self, name: str) -> str:
+        header = SETTINGS.get(name, name)
+        if header not in P.COMMANDS or P.COMMANDS[header].kind != "both":
+            raise TriggerBoxError(f"unknown setting {name!r}; settings are {', '.join(SETTINGS)}")
+        return header
+
     def set(self, name: str, value):
         """Set a setting by name (SETTINGS) or header; returns the applied value."""
-        header = SETTINGS.get(name, name)
-        if header not in P.COMMANDS or P.COMMANDS[header].kind == "query":
-            raise TriggerBoxError(f"unknown setting {name!r}; settings are {', '.join(SETTINGS)}")
-        return self._set(header, value)
+        return self._set(self.header_of(name), value)
+
+    def apply(self, values: dict) -> dict:
+        """Several settings (name or header -> value), all or none: the order is found by retrying what the
+        firmware refused as a combination (-221); if some stay refused, the others are put back as they were
+        (SettingsRefused). Returns header -> applied value."""
+        todo = {self.header_of(n): v for n, v in values.items()}
+        before = {h: self.query(h) for h in todo}
+        wanted_before = dict(self.wanted)
+        applied: dict = {}
+        refused: dict = {}
+        while todo:
+            refused = {}
+            for h, v in list(todo.items()):
+                try:
+                    applied[h] = self._set(h, v)
+                    del todo[h]
+                except DeviceError as e:
+                    refused[h] = e
+            if len(refused) == len(todo) and refused:
+                break
+        if not todo:
+            return applied
+        unrestored = self._restore({h: before[h] for h in applied})
+        self.wanted = wanted_before
+        for h, v in unrestored.items():
+            self.wanted[h] = v
+        raise SettingsRefused(refused, unrestored)
+
+    def _restore(self, values: dict) -> dict:
+        """Put settings back (retrying refused combinations); header -> value in effect for those it could not."""
+        todo = dict(values)
+        while todo:
+            progress = False
+            for h, v in list(todo.items()):
+                try:
+                    self._set(h, v, remember=False)
+                    del todo[h]
+                    progress = True
+                except DeviceError:
+                    pass
+            if not progress:
+                break
+        return {h: self.query(h) for h in todo}
 
     # -- typed API
     def set_frequency(self, hz: float) -> float:
@@ -280,57 +459,61 @@ class TriggerBox:
         return self._set("SYNC:PATT", str(bits))
 
     def start(self) -> None:
-        self._expect_ok("TRIG:STAR")
+        """TRIG:STAR with the wanted settings; after a reset during it: stop, re-apply, start again."""
+        def again():
+            self._call("TRIG:STOP;*WAI", timeout=5.0)
+            return True
+        self._call("TRIG:STAR", on_reset=again)
 
     def stop(self) -> None:
-        self._expect_ok("TRIG:STOP")
+        self._call("TRIG:STOP")
 
     def flash(self) -> None:
-        self._expect_ok("SYNC:FLAS")
+        self._call("SYNC:FLAS")
 
     def save(self) -> None:
-        self._expect_ok("SYST:SAVE")
+        self._call("SYST:SAVE", timeout=max(self.timeout, 2.0))
 
     def reset_settings(self) -> None:
         """*RST: defaults (EEPROM untouched); forgets the wanted settings."""
-        self._expect_ok("*RST")
         self.wanted.clear()
+        self._call("*RST")
 
     def running(self) -> bool:
         return self._running_raw()
 
     def count(self) -> int:
-        return int(float(self._command("TRIG:COUN?")))
+        return int(float(self._call("TRIG:COUN?")))
 
     def last_frame(self) -> tuple[int, float]:
         """(frame count, timestamp s) of the latest trigger, read atomically: pair camera frames by this."""
-        c, t = self._command("TRIG:LAST?").split(",")
+        c, t = self._call("TRIG:LAST?").split(",")
         return int(float(c)), float(t)
 
     def time(self) -> float:
-        return float(self._command("SYST:TIME?"))
+        return float(self._call("SYST:TIME?"))
 
     def wait_complete(self, timeout: float = 10.0) -> None:
         """Block until every setting is in effect and a requested stop or burst has completed (*OPC?)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            if self._command("*OPC?").strip() == "1" and not self._running_raw():
+            if self._call("*OPC?", timeout=5.0).strip() == "1" and not self._running_raw():
                 return
             time.sleep(0.05)
         raise TriggerBoxError(f"{self.url}: not complete after {timeout:g} s")
 
     def _running_raw(self) -> bool:
-        return self._command("TRIG:STAT?").strip() in ("1", "ON")
+        return self._call("TRIG:STAT?").strip() in ("1", "ON")
 
     def errors(self) -> list[tuple[int, str]]:
-        """Drain the firmware's error queue (SYST:ERR?)."""
-        out = []
-        for _ in range(P.ERROR_QUEUE + 1):
-            r = self._command("SYST:ERR?")
-            code, _, msg = r.partition(",")
-            if int(code) == 0:
-                break
-            out.append((int(code), msg.strip('"')))
+        """Errors queued in the firmware: those found at connect (stale_errors, then forgotten) and any since."""
+        out, self.stale_errors = self.stale_errors, []
+        try:
+            out += [(c, m) for c, m in self._drain() if c != -500]
+        except _NoReply:
+            raise TriggerBoxError(f"no reply from the trigger box at {self.url} to SYST:ERR?") from None
+        except _Lost as e:
+            raise TriggerBoxError(f"lost the trigger box at {self.url}: {e}") from None
         return out
 
     def status(self) -> dict:
@@ -342,12 +525,3 @@ class TriggerBox:
         doc["count"] = self.count()
         doc["time_s"] = self.time()
         return doc
-
-    def _expect_ok(self, line: str) -> None:
-        r = self._command(line)
-        if r != P.OK:
-            raise TriggerBoxError(f"{line}: unexpected reply {r!r}")
-
-
-class _Lost(Exception):
-    pass

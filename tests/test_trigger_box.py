@@ -46,7 +46,7 @@ def test_out_of_range_is_refused_with_the_scpi_code(bbsim):
             box.set_led(width_s=6e-3)  # above the 5 ms hard limit
         assert e.value.code == -222
         assert box.query("TRIG:FREQ") == pytest.approx(120)  # unchanged
-        assert any(code == -222 for code, _ in box.errors())
+        assert box.errors() == []  # the client read its own errors from the queue (DeviceError above)
 
 
 def test_burst_counts_exactly(bbsim):

@@ -1,26 +1,23 @@
 """Shared pieces of the trigger-box subcommands (status, set, start, stop, flash, save, console)."""
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 
 from ..cli_common import InputError
+from ..protocol import ALIASES  # noqa: F401 - CLI names (upper case) -> setting names, generated
 
 DEFAULT_PORT = os.environ.get("BUBBLEBOX_TRIGGER", "/dev/ttyUSB0")
-ALIASES = {  # CLI names (case-insensitive) -> TriggerBox setting names
-    "FREQ": "frequency", "FREQUENCY": "frequency", "TRIG_WIDTH": "trigger_width", "WIDTH": "trigger_width",
-    "BURST": "burst", "LED_DELAY": "led_delay", "LED_WIDTH": "led_width", "LED": "led", "LED_DUTY": "led_duty",
-    "DUTY": "led_duty", "PATTERN": "sync_pattern", "SYNC_PATTERN": "sync_pattern", "HOLD": "sync_hold",
-    "SYNC_HOLD": "sync_hold", "EVENTS": "events",
-}
 
 
 def add_port(p):
     p.add_argument("--port", default=DEFAULT_PORT,
                    help=f"pyserial URL of the trigger box (default $BUBBLEBOX_TRIGGER or {DEFAULT_PORT}); "
-                        "e.g. /dev/ttyUSB0, socket://boxpc:7000, rfc2217://boxpc:7000")
+                        "e.g. /dev/ttyUSB0, socket://boxpc:7000, rfc2217://boxpc:7000, spy:///dev/ttyUSB0")
     p.add_argument("--timeout", type=float, default=1.0, help="reply timeout, s (1)")
     p.add_argument("--boot-wait", type=float, default=3.0,
-                   help="how long to wait for the boot banner after opening (Arduino reset on open), s (3)")
+                   help="how long to keep asking while the box boots after opening (Arduino reset on open), s (3)")
 
 
 def open_box(args):
@@ -32,6 +29,29 @@ def open_box(args):
         raise InputError(str(e)) from None
 
 
+@contextlib.contextmanager
+def session(args):
+    """The box for one command: a lost or failing box becomes InputError (exit 2); resets are said on stderr."""
+    from ..trigger_box import DeviceError, TriggerBoxError
+
+    box = open_box(args)
+    try:
+        yield box
+    except DeviceError:
+        raise
+    except TriggerBoxError as e:
+        raise InputError(str(e)) from None
+    finally:
+        say_notes(box)
+        box.close()
+
+
+def say_notes(box) -> None:
+    for n in box.notes:
+        print(f"bubblebox-ctrl: {n}", file=sys.stderr)
+    box.notes.clear()
+
+
 def simple(line_method: str, help_text: str):
     """A module body for a subcommand that sends one command (start, stop, flash, save)."""
     def add_arguments(p):
@@ -39,17 +59,15 @@ def simple(line_method: str, help_text: str):
 
     def run(args) -> int:
         from ..cli_common import emit
-        from ..trigger_box import DeviceError, TriggerBoxError
+        from ..trigger_box import DeviceError
 
-        with open_box(args) as box:
+        with session(args) as box:
             try:
                 getattr(box, line_method)()
             except DeviceError as e:
                 emit(args, {"ok": False, "error": {"code": e.code, "message": e.message}}, str(e))
                 return 1
-            except TriggerBoxError as e:
-                raise InputError(str(e)) from None
-            emit(args, {"ok": True, "command": line_method}, f"{line_method}: OK")
+            emit(args, {"ok": True, "command": line_method, "resets": box.resets}, f"{line_method}: OK")
         return 0
 
     return help_text, add_arguments, run

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import sys
 
-from ._trigger import add_port, open_box
+from ._trigger import add_port, say_notes, session
 
 HELP = "interactive protocol console to the trigger box (history with the arrow keys; Ctrl-D quits)"
 JSON_OUTPUT = False
@@ -14,7 +14,7 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from ..trigger_box import DeviceError, TriggerBoxError
+    from ..trigger_box import DeviceError
 
     interactive = sys.stdin.isatty()
     if interactive:
@@ -22,9 +22,10 @@ def run(args) -> int:
             import readline  # noqa: F401 - enables line editing and history for input()
         except ImportError:
             pass
-    with open_box(args) as box:
+    with session(args) as box:
         if interactive:
-            print(f"connected to {box.idn} at {args.port}; protocol commands, e.g. TRIG:FREQ? — Ctrl-D quits")
+            print(f"connected to {box.idn} at {args.port}; SCPI commands, e.g. TRIG:FREQ? — errors are shown as "
+                  "ERR lines (read from SYST:ERR?) — Ctrl-D quits")
         while True:
             try:
                 line = input("bb> " if interactive else "")
@@ -34,13 +35,13 @@ def run(args) -> int:
             if not line:
                 continue
             try:
-                print(box.command(line))
+                r = box.command(line, timeout=max(args.timeout, 5.0))
+                if r:
+                    print(r)
             except DeviceError as e:
                 print(f"ERR {e.code},\"{e.message}\"")
-            except TriggerBoxError as e:
-                print(f"error: {e}", file=sys.stderr)
-                return 2
             for ev in box.events:
                 print(ev)
             box.events.clear()
+            say_notes(box)
     return 0

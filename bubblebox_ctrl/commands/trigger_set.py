@@ -1,16 +1,32 @@
-"""`bubblebox-ctrl set FREQ=120 LED_WIDTH=2ms ...`: change settings; each is read back and checked."""
+"""`bubblebox-ctrl set FREQ=120 LED_WIDTH=2ms ...`: change settings, all or none; each is read back and checked."""
 from __future__ import annotations
 
+from .. import protocol as P
 from ..cli_common import InputError
-from ._trigger import ALIASES, add_port, open_box
+from ._trigger import add_port, session
 
-HELP = "change trigger-box settings (FREQ=120 LED_WIDTH=2ms LED_DELAY=-0.5ms LED=ON BURST=600 ...)"
-DESCRIPTION = HELP + """
 
-Names: FREQ (Hz), WIDTH (trigger pulse, s), BURST (frames, 0 = free run), LED_DELAY (s, negative = before the
-exposure), LED_WIDTH (s, <= 5 ms), LED (ON/OFF), DUTY (max LED duty cycle), PATTERN (sync-flash bits), HOLD
-(frames per bit), EVENTS (ON/OFF). Values take units: 2ms, 100us, 0.1kHz. Settings are applied at a frame
-boundary and read back; the firmware rejects inconsistent combinations (exit 1). `save` stores them."""
+def _names() -> str:
+    by_name: dict[str, list[str]] = {}
+    for alias, name in P.ALIASES.items():
+        by_name.setdefault(name, []).append(alias)
+    out = []
+    for name, aliases in by_name.items():
+        c = P.COMMANDS[P.SETTINGS[name]]
+        unit = P.UNITS[name] or {"bool": "ON/OFF", "bits": "bits 0/1"}.get(c.type, "")
+        out.append(f"{'/'.join(aliases)} ({unit}{', ' if unit else ''}{c.help.split(';')[0]})")
+    return "; ".join(out)
+
+
+HELP = "change trigger-box settings, all or none (FREQ=120 LED_WIDTH=2ms LED_DELAY=-0.5ms LED=ON BURST=600 ...)"
+DESCRIPTION = HELP + f"""
+
+Names: {_names()}.
+
+Values take units: 2ms, 100us, 0.1kHz. Settings are applied at a frame boundary and read back. If the firmware
+refuses one (out of range, or an inconsistent combination), the others are put back as they were and nothing
+changes (exit 1). A reset of the box during the sequence is detected and the whole set re-applied. `save`
+stores them."""
 
 
 def add_arguments(p):
@@ -19,30 +35,33 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from .. import protocol as P
     from ..cli_common import emit
-    from ..trigger_box import SETTINGS, DeviceError, TriggerBoxError, parse_value
+    from ..trigger_box import SettingsRefused, parse_value
 
-    todo = []
+    todo = {}
     for item in args.settings:
         name, sep, text = item.partition("=")
-        key = ALIASES.get(name.strip().upper())
+        key = P.ALIASES.get(name.strip().upper())
         if not sep or key is None:
-            raise InputError(f"{item!r}: expected NAME=VALUE with NAME one of {', '.join(sorted(ALIASES))}")
+            raise InputError(f"{item!r}: expected NAME=VALUE with NAME one of {', '.join(sorted(P.ALIASES))}")
         try:
-            todo.append((key, parse_value(text, P.COMMANDS[SETTINGS[key]].type)))
+            todo[key] = parse_value(text, P.COMMANDS[P.SETTINGS[key]].type)
         except ValueError as e:
             raise InputError(f"{name}: {e}") from None
-    applied = {}
-    with open_box(args) as box:
-        for key, value in todo:
-            try:
-                applied[key] = box.set(key, value)
-            except DeviceError as e:
-                emit(args, {"applied": applied, "error": {"setting": key, "code": e.code, "message": e.message}},
-                     f"{key} = {value!r} refused: {e.code} {e.message}")
-                return 1
-            except TriggerBoxError as e:
-                raise InputError(str(e)) from None
-    emit(args, {"applied": applied}, "\n".join(f"{k} = {v}" for k, v in applied.items()))
+    name_of = {h: n for n, h in P.SETTINGS.items()}
+    with session(args) as box:
+        try:
+            got = box.apply(todo)
+        except SettingsRefused as e:
+            refused = {name_of[h]: {"code": d.code, "message": d.message, "asked": todo[name_of[h]]}
+                       for h, d in e.refused.items()}
+            text = "\n".join(f"{n} = {r['asked']!r} refused: {r['code']} {r['message']}" for n, r in refused.items())
+            text += "\n" + ("could not restore: " + ", ".join(f"{name_of[h]} (now {v!r})"
+                                                              for h, v in e.unrestored.items())
+                            if e.unrestored else "nothing was changed")
+            emit(args, {"applied": {}, "refused": refused,
+                        "unrestored": {name_of[h]: v for h, v in e.unrestored.items()}, "resets": box.resets}, text)
+            return 1
+        applied = {name_of[h]: v for h, v in got.items()}
+        emit(args, {"applied": applied, "resets": box.resets}, "\n".join(f"{k} = {v}" for k, v in applied.items()))
     return 0

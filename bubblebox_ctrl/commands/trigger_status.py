@@ -1,9 +1,9 @@
-"""`bubblebox-ctrl status`: every setting of the trigger box as applied, and whether it is triggering."""
+"""`bubblebox-ctrl status`: every setting of the trigger box as applied, whether it is triggering, its errors."""
 from __future__ import annotations
 
-from ._trigger import add_port, open_box
+from ._trigger import add_port, session
 
-HELP = "show the trigger box's settings (as applied) and state"
+HELP = "show the trigger box's settings (as applied), state and queued errors (exit 1 if there are errors)"
 
 
 def add_arguments(p):
@@ -11,17 +11,23 @@ def add_arguments(p):
 
 
 def run(args) -> int:
+    from .. import protocol as P
     from ..cli_common import emit
 
-    with open_box(args) as box:
+    with session(args) as box:
         doc = box.status()
         errs = box.errors()
+        doc["power_on"] = box.power_on
+        doc["resets"] = box.resets
     doc["errors"] = [{"code": c, "message": m} for c, m in errs]
     lines = [f"{doc['idn']} at {doc['url']}"]
-    units = {"frequency": "Hz", "trigger_width": "s", "led_delay": "s", "led_width": "s", "time_s": "s"}
+    units = dict(P.UNITS, time_s="s")
     for k, v in doc.items():
         if k not in ("idn", "url", "errors"):
-            lines.append(f"  {k:14s} {v}{' ' + units[k] if k in units else ''}")
+            u = units.get(k, "")
+            lines.append(f"  {k:14s} {v}{' ' + u if u else ''}")
     lines += [f"  error {c}: {m}" for c, m in errs]
+    if errs:
+        lines.append(f"  {len(errs)} error(s) were queued in the box (read and cleared now)")
     emit(args, doc, "\n".join(lines))
-    return 0
+    return 1 if errs else 0
