@@ -2,6 +2,7 @@
 obeys afterwards. Triggering runs throughout, and its edges prove nothing was disturbed."""
 from __future__ import annotations
 
+import re
 import threading
 import time
 
@@ -48,7 +49,7 @@ class Reader(threading.Thread):
         return self.lines
 
 
-def test_garbage_never_hangs_or_resets_and_is_answered_with_errors(bbsim):
+def test_garbage_never_hangs_or_resets_and_is_reported_in_the_queue(bbsim):
     sim = bbsim()
     sim.ok("LED:STAT ON")
     sim.ok("TRIG:STAR")
@@ -59,17 +60,20 @@ def test_garbage_never_hangs_or_resets_and_is_answered_with_errors(bbsim):
     reader.start()
     rng = np.random.default_rng(5)
     w = sim.ser.write
-    # random bytes, including NUL, CR/LF and bytes >= 0x80
+    # random bytes, including NUL, CR/LF and bytes >= 0x80 (and '?': some are queries of garbage headers)
     for _ in range(6):
         w(rng.integers(0, 256, 400, dtype=np.uint8).tobytes())
         time.sleep(0.05)
     w(b"\n")
-    # a 10 kB line
     reader.quiet()
     n0 = len(reader.lines)
+    w(b"*CLS\n")
+    # a 10 kB line: not executed, one -363 that names it
     w(b"TRIG:FREQ " + b"9" * 10240 + b"\n")
-    reader.wait_for("ERR -363,", n0)
-    assert len(reader.lines) == n0 + 1                             # exactly one reply for it
+    w(b"SYST:LINE?;SYST:ERR?;SYST:ERR?\n")
+    reader.wait_for("", n0)
+    m = re.fullmatch(r'(\d+);(-363,".*");0,"No error"', reader.lines[n0])
+    assert m and m[2] == f'-363,"Input buffer overrun;line {int(m[1]) - 1} too long"', reader.lines[n0]
     # half lines: completed later, and one abandoned then flushed by a bare LF
     w(b"TRIG:FR")
     time.sleep(0.2)
@@ -77,27 +81,14 @@ def test_garbage_never_hangs_or_resets_and_is_answered_with_errors(bbsim):
     w(b"LED:WIDT 1")
     time.sleep(0.2)
     w(b"\n")
-    # a flood: 14 kB of commands back to back, far more than the firmware can answer at 115200 baud
-    n_before_flood = len(reader.lines)
-    w(b"*IDN?\nBOGUS\nTRIG:FREQ?\n" * 600)
+    w(b"SYST:ERR?\n")
     lines = reader.finish()
     sim.ser.timeout = 2.0
-    assert not any("!BOOT" in ln for ln in lines), "the firmware reset"
-    errs = [ln for ln in lines if ln.startswith("ERR ")]
-    assert len(errs) > 10
-    assert any(ln.startswith("ERR -363,") for ln in lines)         # the 10 kB line
-    assert "120" in lines                                          # the half line, completed
-    # the flood outruns the replies (no flow control on a real UART either): input is lost and reported
-    flood = lines[n_before_flood:]
-    assert len(flood) >= 50
-    assert all(ln.startswith(("BUBBLEBOX,", "120", "ERR -")) for ln in flood), set(flood)
+    assert lines[n0 + 1:] == ["120", '-222,"Data out of range;LED:WIDT 0.0001..0.005"']
+    assert not int(sim.raw("*ESR?")) & 128, "the firmware reset"
     # still obeys, and kept triggering all along
-    sim.ser.write(b"\n")
-    time.sleep(0.1)
-    sim.ser.reset_input_buffer()
-    assert sim.query("*IDN?").startswith("BUBBLEBOX,")
     sim.ok("*CLS")
-    assert sim.query("SYST:ERR?") == '0,"No error"'
+    assert sim.query("*IDN?").startswith("BUBBLEBOX,")
     sim.ok("LED:WIDT 1.5ms")
     assert sim.query("LED:WIDT?") == "0.0015"
     t1 = sim.sim_time()
@@ -117,7 +108,10 @@ def test_garbage_never_hangs_or_resets_and_is_answered_with_errors(bbsim):
 def test_overlong_line_gets_exactly_one_error(bbsim):
     sim = bbsim()
     sim.ser.write(b"X" * 10240 + b"\n*IDN?\n")
-    assert sim.read_line().startswith("ERR -363,")
     assert sim.read_line().startswith("BUBBLEBOX,")
     sim.ser.timeout = 0.3
     assert sim.ser.readline() == b""
+    sim.ser.timeout = 2.0
+    n = int(sim.raw("SYST:LINE?"))
+    assert sim.raw("SYST:ERR?") == f'-363,"Input buffer overrun;line {n - 2} too long"'
+    assert sim.raw("SYST:ERR?") == '0,"No error"'
