@@ -109,10 +109,12 @@ def open_port(url: str, timeout: float):
     """pyserial port for `url`, with a write timeout where the transport has one (not rfc2217://)."""
     import serial
 
+    # pyserial's RFC 2217 client raises NotImplementedError("write_timeout is currently not supported")
+    wt = None if url.lower().startswith("rfc2217://") else _WRITE_TIMEOUT
     try:
         try:
-            return serial.serial_for_url(url, baudrate=P.BAUD, timeout=timeout, write_timeout=_WRITE_TIMEOUT)
-        except NotImplementedError:  # pyserial's RFC 2217 client: "write_timeout is currently not supported"
+            return serial.serial_for_url(url, baudrate=P.BAUD, timeout=timeout, write_timeout=wt)
+        except NotImplementedError:  # another transport without one
             return serial.serial_for_url(url, baudrate=P.BAUD, timeout=timeout)
     except (serial.SerialException, ValueError, OSError) as e:
         raise TriggerBoxError(f"cannot open the trigger box at {url}: {e}") from None
