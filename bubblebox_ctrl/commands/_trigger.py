@@ -5,8 +5,8 @@ import contextlib
 import os
 import sys
 
-from ..cli_common import InputError
-from ..protocol import ALIASES  # noqa: F401 - CLI names (upper case) -> setting names, generated
+from bubblebox_core.errors import InputError
+from bubblebox_ctrl.trigger.protocol import ALIASES  # noqa: F401 - CLI names (upper case) -> setting names, generated
 
 DEFAULT_PORT = os.environ.get("BUBBLEBOX_TRIGGER", "/dev/ttyUSB0")
 
@@ -21,7 +21,7 @@ def add_port(p):
 
 
 def open_box(args):
-    from ..trigger_box import TriggerBox, TriggerBoxError
+    from bubblebox_ctrl.trigger.box import TriggerBox, TriggerBoxError
 
     try:
         return TriggerBox(args.port, timeout=args.timeout, boot_wait=args.boot_wait)
@@ -32,7 +32,7 @@ def open_box(args):
 @contextlib.contextmanager
 def session(args):
     """The box for one command: a lost or failing box becomes InputError (exit 2); resets are said on stderr."""
-    from ..trigger_box import DeviceError, TriggerBoxError
+    from bubblebox_ctrl.trigger.box import DeviceError, TriggerBoxError
 
     box = open_box(args)
     try:
@@ -58,8 +58,8 @@ def simple(line_method: str, help_text: str):
         add_port(p)
 
     def run(args) -> int:
-        from ..cli_common import emit
-        from ..trigger_box import DeviceError
+        from bubblebox_core.cli import emit
+        from bubblebox_ctrl.trigger.box import DeviceError
 
         with session(args) as box:
             try:

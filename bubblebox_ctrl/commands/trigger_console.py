@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import sys
 
-from ._trigger import add_port, say_notes, session
+from bubblebox_ctrl.commands._trigger import add_port, say_notes, session
 
 HELP = "interactive protocol console to the trigger box (history with the arrow keys; Ctrl-D quits)"
 JSON_OUTPUT = False
@@ -14,7 +14,7 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from ..trigger_box import DeviceError
+    from bubblebox_ctrl.trigger.box import DeviceError
 
     interactive = sys.stdin.isatty()
     if interactive:

@@ -1,9 +1,9 @@
 """`bubblebox-ctrl set FREQ=120 LED_WIDTH=2ms ...`: change settings, all or none; each is read back and checked."""
 from __future__ import annotations
 
-from .. import protocol as P
-from ..cli_common import InputError
-from ._trigger import add_port, session
+from bubblebox_ctrl.trigger import protocol as P
+from bubblebox_core.errors import InputError
+from bubblebox_ctrl.commands._trigger import add_port, session
 
 
 def _names() -> str:
@@ -35,8 +35,8 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from ..cli_common import emit
-    from ..trigger_box import SettingsRefused, parse_value
+    from bubblebox_core.cli import emit
+    from bubblebox_ctrl.trigger.box import SettingsRefused, parse_value
 
     todo = {}
     for item in args.settings:

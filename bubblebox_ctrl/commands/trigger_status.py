@@ -1,7 +1,7 @@
 """`bubblebox-ctrl status`: every setting of the trigger box as applied, whether it is triggering, its errors."""
 from __future__ import annotations
 
-from ._trigger import add_port, session
+from bubblebox_ctrl.commands._trigger import add_port, session
 
 HELP = "show the trigger box's settings (as applied), state and queued errors (exit 1 if there are errors)"
 
@@ -11,8 +11,8 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from .. import protocol as P
-    from ..cli_common import emit
+    from bubblebox_ctrl.trigger import protocol as P
+    from bubblebox_core.cli import emit
 
     with session(args) as box:
         doc = box.status()
