@@ -149,14 +149,12 @@ class StereoCapture:
                                "--out folder or remove it first")
         devices = discover()
         cams = []
-        for ident in o.cameras:
-            try:
-                cams.append(open_camera(ident, devices))
-            except CameraError:
-                for c in cams:
-                    c.close()
-                raise
+        saved = []
+        self.restore_problems: list[str] = []
         try:
+            for ident in o.cameras:
+                cams.append(open_camera(ident, devices))
+                saved.append(_camera_trigger_state(cams[-1]))
             settings = CameraSettings(exposure_s=o.exposure_s, gain=o.gain, pixel_format=o.pixel_format,
                                       roi=o.roi, trigger={"software": "Software", "free-run": None}.get(
                                           o.mode, o.trigger_line), frame_rate_hz=o.rate_hz)
@@ -175,8 +173,15 @@ class StereoCapture:
                 box = _open_trigger_box(box_cls, o.trigger)
             self.writer = SessionWriter(o.out, infos, source="capture", medium=o.medium, meta=meta,
                                         durable=o.durable)
-            return self._run_streams(applied, finder, box)
+            try:
+                return self._run_streams(applied, finder, box)
+            finally:
+                box = None                              # _run_streams stopped, restored and closed it
         finally:
+            if box is not None:                         # opened, but the streams never ran
+                self.restore_problems += _stop_trigger_box(box, None)
+            for c, state in zip(cams, saved):           # after errors and Ctrl-C too
+                self.restore_problems += _restore_camera_trigger(c, state)
             for c in cams:
                 c.close()
 
@@ -195,6 +200,7 @@ class StereoCapture:
             threads.append(threading.Thread(target=self._receive_loop, args=(st, q), daemon=True,
                                             name=f"recv-{st.name}"))
         error = None
+        box_saved = None
         t_start = time.monotonic()
         try:
             for st in self.states:
@@ -208,15 +214,18 @@ class StereoCapture:
                 self._software_loop()
             else:
                 if box is not None:
+                    box_saved = _box_train(box)
                     _start_trigger_box(box, o.rate_hz, o.frames)
                 self._wait_timestamped()
         except CameraError as e:
             error = str(e)
         except KeyboardInterrupt:
             error = "interrupted by the user (Ctrl-C)"
+        except HardwareError as e:                  # the trigger box refused, was lost or kept resetting
+            error = str(e)
         finally:
             if box is not None:
-                _stop_trigger_box(box)
+                self.restore_problems += _stop_trigger_box(box, box_saved)
             self._drain(error)
             for st in self.states:
                 st.cam.stop()
@@ -277,7 +286,7 @@ class StereoCapture:
             self._poll_temperatures()
             for st in self.states:
                 st.cam.software_trigger()
-            timeout = FIRST_FRAME_TIMEOUT_S if k == 0 else o.timeout_s()
+            timeout = (o.frame_timeout_s or FIRST_FRAME_TIMEOUT_S) if k == 0 else o.timeout_s()
             for st in self.states:
                 self._wait_for(st, k, timeout)
 
@@ -313,10 +322,15 @@ class StereoCapture:
             now = time.monotonic()
             for st in self.states:
                 waited = now - st.last_arrival
-                limit = FIRST_FRAME_TIMEOUT_S if st.received == 0 else o.timeout_s()
+                first = st.received == 0
+                limit = (o.frame_timeout_s or FIRST_FRAME_TIMEOUT_S) if first else o.timeout_s()
                 if st.cam.control_lost.is_set() or waited > limit:
+                    if first:
+                        raise CameraLost(f"camera {st.cam.label} ({st.name}) delivered no frame within "
+                                         f"{limit:g} s of the start; check its trigger source "
+                                         f"{o.trigger_line if o.mode == 'hardware' else ''} and the trigger wiring")
                     raise CameraLost(f"camera {st.cam.label} ({st.name}) stopped delivering frames after frame "
-                                     f"{st.max_index} (nothing for {waited:.1f} s)")
+                                     f"{st.max_index} (nothing for {limit:g} s)")
             if now > deadline:
                 return
             self._poll_temperatures()
@@ -539,18 +553,73 @@ def _open_trigger_box(cls, url):
 
 
 def _start_trigger_box(box, rate_hz, frames):
-    """Burst of exactly `frames` triggers at `rate_hz` (each setting read back by the client)."""
-    box.set_frequency(rate_hz)
-    box.set_burst(frames)
+    """Burst of exactly `frames` triggers at `rate_hz` (all or none, each read back by the client)."""
+    box.apply({"TRIG:FREQ": rate_hz, "TRIG:BURS": frames})
     box.start()
 
 
-def _stop_trigger_box(box):
+_BOX_TRAIN = ("TRIG:FREQ", "TRIG:BURS")
+
+
+def _box_train(box) -> dict:
+    """The box's train settings before the capture changes them."""
+    return {h: box.query(h) for h in _BOX_TRAIN}
+
+
+def _stop_trigger_box(box, saved: dict | None) -> list[str]:
+    """Stop the train, put back `saved`, close; what could not be done, as sentences."""
+    problems = []
     try:
         box.stop()
-    except Exception:  # noqa: BLE001 - best effort on the way out (the box may already be idle or gone)
-        pass
+        box.wait_complete(timeout=5.0)
+        if saved:
+            unrestored = box._restore(saved)
+            if unrestored:
+                problems.append("trigger box: could not restore " + ", ".join(
+                    f"{h} {saved[h]!r} (now {v!r})" for h, v in unrestored.items()))
+    except HardwareError as e:
+        problems.append(f"trigger box: could not stop it / restore its train settings "
+                        f"{saved or {}}: {e}")
+    except KeyboardInterrupt:
+        problems.append(f"trigger box: interrupted while restoring its train settings {saved or {}}")
+    for n in box.notes:
+        problems.append(f"trigger box: {n}")
     box.close()
+    return problems
+
+
+_CAM_TRIGGER = ("TriggerSelector", "TriggerMode", "TriggerSource", "TriggerActivation")
+
+
+def _camera_trigger_state(cam) -> dict:
+    """The camera's trigger features (and frame rate) before the capture configures it."""
+    state = {}
+    for f in _CAM_TRIGGER:
+        if cam.has(f):
+            state[f] = cam._call(f"read {f}", cam._cam.get_string, f)
+    if cam._call("check frame rate", cam._cam.is_frame_rate_available):
+        state["frame_rate_hz"] = float(cam._call("read frame rate", cam._cam.get_frame_rate))
+    return state
+
+
+def _restore_camera_trigger(cam, state: dict) -> list[str]:
+    """Put the frame rate and the trigger features back (the rate first: Aravis may switch the trigger off to
+    set it; the mode last, so source and edge are in place when it turns on), then check them."""
+    problems = []
+    try:
+        if "frame_rate_hz" in state:
+            cam._call("restore frame rate", cam._cam.set_frame_rate, state["frame_rate_hz"])
+        for f in ("TriggerSelector", "TriggerSource", "TriggerActivation", "TriggerMode"):
+            if f in state and cam._call(f"read {f}", cam._cam.get_string, f) != state[f]:
+                cam._call(f"restore {f}", cam._cam.set_string, f, state[f])
+        now = _camera_trigger_state(cam)
+        wrong = {k: (v, now.get(k)) for k, v in state.items() if k != "frame_rate_hz" and now.get(k) != v}
+        if wrong:
+            problems.append(f"camera {cam.label}: trigger settings not restored: " + ", ".join(
+                f"{k} is {b!r}, was {a!r}" for k, (a, b) in wrong.items()))
+    except CameraError as e:
+        problems.append(f"camera {cam.label}: could not restore its trigger settings {state}: {e}")
+    return problems
 
 
 def unwrap_frame_ids(raw_ids) -> np.ndarray:

@@ -82,6 +82,7 @@ def run(args) -> int:
         cov = "  ".join(f"{c} {t}" for c, t in coverage.items())
         bar.write(f"frame {idx:6d}  {marks}   coverage {cov}", file=sys.stderr)
 
+    cap = None
     try:
         cap = StereoCapture(opts, on_progress=progress, on_board=board if args.target else None)
         report = cap.run()
@@ -92,8 +93,12 @@ def run(args) -> int:
         bar.close()
         print(f"bubblebox-ctrl: capture failed: {e}", file=sys.stderr)
         return 1
-    bar.close()
+    finally:
+        bar.close()
+        for problem in getattr(cap, "restore_problems", []):   # also after errors and Ctrl-C
+            print(f"bubblebox-ctrl: {problem}", file=sys.stderr)
     report["session"] = str(opts.out)
+    report["restore_problems"] = list(cap.restore_problems)
     lines = [f"session {opts.out}: {report['complete_sets']}/{report['frames_requested']} synchronized sets "
              f"({report['trigger']} trigger, {report['achieved_rate_hz']} sets/s, "
              f"{report['received_mb_per_s']} MB/s received)"]
@@ -108,6 +113,7 @@ def run(args) -> int:
         lines.append(f"  board found: {report['board']['found']}")
     if report["error"]:
         lines.append(f"  ERROR: {report['error']}")
+    lines += [f"  NOT RESTORED: {p}" for p in report["restore_problems"]]
     emit(args, report, "\n".join(lines))
     return 0 if report["ok"] else 1
 
