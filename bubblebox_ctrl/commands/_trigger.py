@@ -18,13 +18,16 @@ def add_port(p):
     p.add_argument("--timeout", type=float, default=1.0, help="reply timeout, s (1)")
     p.add_argument("--boot-wait", type=float, default=3.0,
                    help="how long to keep asking while the box boots after opening (Arduino reset on open), s (3)")
+    p.add_argument("--reconnect-timeout", type=float, default=5.0,
+                   help="how long to wait for a lost port to come back (unplugged cable, USB reset), s (5)")
 
 
 def open_box(args):
     from bubblebox_ctrl.trigger.box import TriggerBox, TriggerBoxError
 
     try:
-        return TriggerBox(args.port, timeout=args.timeout, boot_wait=args.boot_wait)
+        return TriggerBox(args.port, timeout=args.timeout, boot_wait=args.boot_wait,
+                          reconnect_timeout=args.reconnect_timeout)
     except TriggerBoxError as e:
         raise InputError(str(e)) from None
 

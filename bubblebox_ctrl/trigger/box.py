@@ -400,6 +400,7 @@ class TriggerBox:
         applied: dict = {}
         refused: dict = {}
         while todo:
+            n = len(todo)
             refused = {}
             for h, v in list(todo.items()):
                 try:
@@ -407,7 +408,7 @@ class TriggerBox:
                     del todo[h]
                 except DeviceError as e:
                     refused[h] = e
-            if len(refused) == len(todo) and refused:
+            if len(todo) == n:                     # a pass without progress: these stay refused
                 break
         if not todo:
             return applied
