@@ -6,7 +6,6 @@ import os
 import sys
 
 from bubblebox_core.errors import InputError
-from bubblebox_ctrl.trigger.protocol import ALIASES  # noqa: F401 - CLI names (upper case) -> setting names, generated
 
 DEFAULT_PORT = os.environ.get("BUBBLEBOX_TRIGGER", "/dev/ttyUSB0")
 

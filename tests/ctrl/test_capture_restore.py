@@ -81,3 +81,37 @@ def test_hardware_capture_error_restores_cameras_and_the_box_through_rfc2217(fak
     with TriggerBox(sim.port, boot_wait=0.3) as box:
         assert box.query("TRIG:FREQ") == 90 and box.query("TRIG:BURS") == 7 and not box.running()
         assert box.count() > 0                                  # the capture did run the box's train
+
+
+@pytest.mark.parametrize("event", ["kill", "reset"])
+def test_box_killed_or_reset_during_a_hardware_capture(fake_cameras, bbsim, tmp_path, event):
+    """The box dies or resets while the capture waits for frames: exit 1, the report says what happened to the
+    box, the cameras are put back; after a reset the box is idle with its old train settings."""
+    sim = bbsim(connect=False)
+    with TriggerBox(sim.port, boot_wait=0.3) as box:
+        box.apply({"TRIG:FREQ": 90, "TRIG:BURS": 7})
+    before = {s: arv(s) for s in ("A", "B")}
+    p = subprocess.Popen(capture(tmp_path / "s", "--trigger", sim.port, "--rate", "30", "--frame-timeout", "6"),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while arv("A")["TriggerMode"] != "On":
+        assert time.monotonic() < deadline and p.poll() is None
+        time.sleep(0.2)
+    time.sleep(2.0)
+    if event == "kill":
+        sim.kill()
+    else:
+        sim.proc.send_signal(signal.SIGUSR1)
+    out, err = p.communicate(timeout=120)
+    assert "Traceback" not in err
+    rep = json.loads(out)
+    assert p.returncode == 1 and rep["error"]
+    assert {s: arv(s) for s in ("A", "B")} == before
+    problems = " ".join(rep["restore_problems"])
+    if event == "kill":
+        assert "trigger box: could not stop it" in problems and "lost the trigger box" in problems
+        assert "trigger box" in err
+    else:
+        assert "reset (power-on)" in problems
+        with TriggerBox(sim.port, boot_wait=0.3) as box:
+            assert box.query("TRIG:FREQ") == 90 and box.query("TRIG:BURS") == 7 and not box.running()

@@ -132,3 +132,15 @@ def test_cli_set_status_start_stop_console(bbsim):
     assert lines[1].startswith("ERR -222") and lines[2].startswith("BUBBLEBOX,TRIGGER-LED")
     r = _ctrl("status", "--port", "/dev/nonexistent-bubblebox", "--boot-wait", "0")
     assert r.returncode == 2 and "cannot open" in r.stderr
+
+
+def test_status_reports_errors_queued_by_others_and_exits_1(bbsim):
+    sim = bbsim()                                     # a plain pyserial user, as pyvisa would be
+    sim.ser.write(b"BOGUS\nTRIG:FREQ 999\n")
+    sim.ser.close()
+    r = _ctrl("status", "--port", sim.port, "--boot-wait", "0.2", "--json")
+    assert r.returncode == 1
+    doc = json.loads(r.stdout)
+    assert [e["code"] for e in doc["errors"]] == [-113, -222] and doc["errors"][0]["message"].endswith("BOGUS")
+    r = _ctrl("status", "--port", sim.port, "--boot-wait", "0.2")
+    assert r.returncode == 0 and "error" not in r.stdout      # read and cleared by the first status
