@@ -94,10 +94,9 @@ def test_box_killed_or_reset_during_a_hardware_capture(fake_cameras, bbsim, tmp_
     p = subprocess.Popen(capture(tmp_path / "s", "--trigger", sim.port, "--rate", "30", "--frame-timeout", "6"),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
-    while arv("A")["TriggerMode"] != "On":
+    while len(sim.edges_so_far().cycle) == 0:          # the capture has started the box's train
         assert time.monotonic() < deadline and p.poll() is None
-        time.sleep(0.2)
-    time.sleep(2.0)
+    time.sleep(1.0)
     if event == "kill":
         sim.kill()
     else:
