@@ -62,7 +62,9 @@ class _Lost(Exception):
 
 
 class _NoReply(Exception):
-    pass
+    def __str__(self):
+        got = self.args[0] if self.args else b""
+        return f"no complete reply (got {got!r})" if got else "no reply"
 
 
 def parse_value(text: str, kind: str):
@@ -138,14 +140,21 @@ class TriggerBox:
         self.wanted: dict[str, object] = {}   # header -> value asked for (re-applied after a reset/reconnect)
         self.resets = 0
         self.ser = open_port(url, timeout)
-        try:
-            self._sync(first=True)
-        except (_Lost, _Reset, _NoReply) as e:
-            self.close()
-            raise TriggerBoxError(f"lost the trigger box at {url} while connecting: {e}") from None
-        except TriggerBoxError:
-            self.close()
-            raise
+        for attempt in range(3):       # a reset while connecting (DTR, power): ask again
+            try:
+                self._sync(first=True)
+                break
+            except (_Reset, _NoReply) as e:
+                if attempt == 2:
+                    self.close()
+                    raise TriggerBoxError(f"the trigger box at {url} did not answer while connecting "
+                                          f"({e or 'no reply'})") from None
+            except _Lost as e:
+                self.close()
+                raise TriggerBoxError(f"lost the trigger box at {url} while connecting: {e}") from None
+            except TriggerBoxError:
+                self.close()
+                raise
 
     # -- wire
     def _write(self, data: bytes) -> None:

@@ -83,6 +83,7 @@ def test_reset_during_a_set_sequence_is_detected_and_the_whole_set_reapplied(bbs
         return
     assert running
     assert state == {k: v for k, (_, v) in WANT.items()}
+    assert doc["applied"] == {P.ALIASES[k]: v for k, v in state.items()}     # as the client reported it
     if doc["resets"]:
         assert "reset" in err and "re-applying" in err
 
@@ -120,19 +121,49 @@ def test_set_with_several_values_is_all_or_none(bbsim):
     assert state["FREQ"] == 150 and state["DUTY"] == 0.31 and state["LED_WIDTH"] == 0.002
 
 
-@pytest.mark.parametrize("delay", DELAYS[:3])
-def test_reset_during_start_runs_with_the_wanted_settings(bbsim, delay):
+@pytest.mark.parametrize("delay", np.linspace(0.12, 0.36, 9))
+def test_reset_during_start_is_said_and_the_box_runs(bbsim, delay):
     sim = bbsim(connect=False)
     port = _port(sim)
     assert subprocess.run(CLI + ["set", *port, "FREQ=50"], capture_output=True, timeout=60).returncode == 0
-    p = subprocess.Popen(CLI + ["start", *port], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(delay - 0.2)
+    p = subprocess.Popen(CLI + ["start", *port, "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    time.sleep(delay)
     sim.proc.send_signal(signal.SIGUSR1)
     out, err = p.communicate(timeout=60)
-    assert p.returncode in (0, 2) and "Traceback" not in err
+    assert p.returncode == 0 and "Traceback" not in err, err
+    doc = json.loads(out)
+    ser = serial.Serial(sim.port, P.BAUD, timeout=2)
+    try:
+        time.sleep(0.1)
+        ser.reset_input_buffer()
+        ser.write(b"\n*ESR?;:TRIG:STAT?;FREQ?\n")
+        esr, running, freq = ser.readline().decode().strip().split(";")
+    finally:
+        ser.close()
+    if int(esr) & P.ESR["PON"]:                # the reset came after the client's last line: idle again
+        assert running == "0"
+        return
+    assert running == "1"                      # started, also when the reset came in between
+    if doc["resets"]:                          # said, and the unsaved FREQ=50 of an earlier run is gone
+        assert "reset" in err and float(freq) == 120
+    else:
+        assert float(freq) in (50, 120)        # 120: the reset came before this client connected
+
+
+def test_reset_just_before_start_restarts_with_the_wanted_settings(bbsim):
+    """PON in the response to TRIG:STAR: the train runs on defaults; the client stops it, re-applies and
+    starts again, and says so."""
+    sim = bbsim(connect=False)
     with TriggerBox(sim.port, boot_wait=0.3) as box:
-        running = box.running()
-        freq = box.query("TRIG:FREQ")
-    if box.power_on is None or not running:
-        return                                 # the reset came before start or after the client: idle box
-    assert freq in (50, 120)
+        box.apply({"frequency": 50, "burst": 0})
+        sim.proc.send_signal(signal.SIGUSR1)
+        time.sleep(0.2)
+        box.start()
+        assert box.resets == 1 and any("reset" in n and "TRIG:STAR" in n for n in box.notes)
+        assert box.running() and box.query("TRIG:FREQ") == 50
+        t0, n0 = box.time(), box.count()
+        time.sleep(1.0)
+        rate = (box.count() - n0) / (box.time() - t0)
+        assert rate == pytest.approx(50, abs=2)                  # the box really runs at the wanted rate
+        box.stop()
