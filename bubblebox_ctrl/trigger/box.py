@@ -177,7 +177,8 @@ class TriggerBox:
                 raw = self.ser.readline()
                 if not raw.endswith(b"\n"):
                     raise _NoReply(raw)
-                line = raw.decode("ascii", "replace").strip("\r\n\x11\x13")
+                # XON/XOFF bytes appear when a previous user left SYST:COMM:SER:PACE XON on
+                line = raw.decode("ascii", "replace").replace("\x11", "").replace("\x13", "").strip("\r\n")
                 if line.startswith(P.EVENT_PREFIX):
                     self.events.append(line)
                     continue

@@ -24,6 +24,7 @@ from firmware_sim import Sim, bbsim  # noqa: F401  (fixture)
 
 pytestmark = pytest.mark.firmware
 
+ENTRY = re.compile(r'^-?\d+,".*"$')
 LOST = re.compile(r'^-363,"Input buffer overrun;lines? (\d+)(?:-(\d+))? lost"$')
 
 
@@ -68,12 +69,19 @@ def settle(sim, reader, timeout=120.0) -> int:
 
 
 def drain_errors(sim, reader) -> list[str]:
-    out = []
+    """SYST:ERR? until 0,"No error" (late responses to settling queries are skipped)."""
+    out, seen = [], len(reader.lines)
     while True:
-        n = len(reader.lines)
         sim.ser.write(b"SYST:ERR?\n")
-        reader.wait_lines(n + 1, 5)
-        e = reader.lines[n]
+        deadline = time.monotonic() + 5
+        while True:
+            hit = next((i for i in range(seen, len(reader.lines)) if ENTRY.match(reader.lines[i])), None)
+            if hit is not None:
+                break
+            assert time.monotonic() < deadline, "no SYST:ERR? response"
+            time.sleep(0.02)
+        seen = hit + 1
+        e = reader.lines[hit]
         if e.startswith("0,"):
             return out
         out.append(e)
