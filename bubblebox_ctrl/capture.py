@@ -573,7 +573,7 @@ def _stop_trigger_box(box, saved: dict | None) -> list[str]:
         box.stop()
         box.wait_complete(timeout=5.0)
         if saved:
-            unrestored = box._restore(saved)
+            unrestored = box.restore(saved)
             if unrestored:
                 problems.append("trigger box: could not restore " + ", ".join(
                     f"{h} {saved[h]!r} (now {v!r})" for h, v in unrestored.items()))
@@ -588,38 +588,15 @@ def _stop_trigger_box(box, saved: dict | None) -> list[str]:
     return problems
 
 
-_CAM_TRIGGER = ("TriggerSelector", "TriggerMode", "TriggerSource", "TriggerActivation")
-
-
 def _camera_trigger_state(cam) -> dict:
-    """The camera's trigger features (and frame rate) before the capture configures it."""
-    state = {}
-    for f in _CAM_TRIGGER:
-        if cam.has(f):
-            state[f] = cam._call(f"read {f}", cam._cam.get_string, f)
-    if cam._call("check frame rate", cam._cam.is_frame_rate_available):
-        state["frame_rate_hz"] = float(cam._call("read frame rate", cam._cam.get_frame_rate))
-    return state
+    return cam.trigger_state()
 
 
 def _restore_camera_trigger(cam, state: dict) -> list[str]:
-    """Put the frame rate and the trigger features back (the rate first: Aravis may switch the trigger off to
-    set it; the mode last, so source and edge are in place when it turns on), then check them."""
-    problems = []
     try:
-        if "frame_rate_hz" in state:
-            cam._call("restore frame rate", cam._cam.set_frame_rate, state["frame_rate_hz"])
-        for f in ("TriggerSelector", "TriggerSource", "TriggerActivation", "TriggerMode"):
-            if f in state and cam._call(f"read {f}", cam._cam.get_string, f) != state[f]:
-                cam._call(f"restore {f}", cam._cam.set_string, f, state[f])
-        now = _camera_trigger_state(cam)
-        wrong = {k: (v, now.get(k)) for k, v in state.items() if k != "frame_rate_hz" and now.get(k) != v}
-        if wrong:
-            problems.append(f"camera {cam.label}: trigger settings not restored: " + ", ".join(
-                f"{k} is {b!r}, was {a!r}" for k, (a, b) in wrong.items()))
+        return cam.restore_trigger(state)
     except CameraError as e:
-        problems.append(f"camera {cam.label}: could not restore its trigger settings {state}: {e}")
-    return problems
+        return [f"camera {cam.label}: could not restore its trigger settings {state}: {e}"]
 
 
 def unwrap_frame_ids(raw_ids) -> np.ndarray:

@@ -138,10 +138,13 @@ def gen_c(spec: dict, h: str) -> str:
                 out.append(f"#define BB_{i}_DEFAULT_LEN {dl}")
         elif "default" in c:
             out.append(f"#define BB_{ident(c['short'])}_DEFAULT {int(c['default'])}")
-    out += ["", "/* settings fields of bb_settings_t: X(command id, field) */", "#define BB_SETTING_FIELDS(X) \\"]
+    out += ["", "/* settings fields of bb_settings_t: X(command id, field, default, min, max, short header) */",
+            "#define BB_SETTING_FIELDS(X) \\"]
     for c in spec["command"]:
         if "field" in c:
-            out.append(f"    X(BB_CMD_{ident(c['short'])}, {c['field']}) \\")
+            i = ident(c["short"])
+            lo, hi = (f"BB_{i}_MIN", f"BB_{i}_MAX") if "min" in c else ("0", "1")
+            out.append(f"    X(BB_CMD_{i}, {c['field']}, BB_{i}_DEFAULT, {lo}, {hi}, \"{c['short']}\") \\")
     out += ["", "", "enum bb_error {"]
     for code, msg in spec["errors"].items():
         name = "NONE" if int(code) == 0 else "".join(ch if ch.isalnum() else "_" for ch in msg.upper())

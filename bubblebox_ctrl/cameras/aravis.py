@@ -315,6 +315,29 @@ class GigECamera:
             out["temperature_c"] = t
         return out
 
+    _TRIGGER_FEATURES = ("TriggerSelector", "TriggerMode", "TriggerSource", "TriggerActivation")
+
+    def trigger_state(self) -> dict:
+        """The trigger features and the frame rate, to put back later with restore_trigger()."""
+        c = self._cam
+        state = {f: self._call(f"read {f}", c.get_string, f) for f in self._TRIGGER_FEATURES if self.has(f)}
+        if self._call("check frame rate", c.is_frame_rate_available):
+            state["frame_rate_hz"] = float(self._call("read frame rate", c.get_frame_rate))
+        return state
+
+    def restore_trigger(self, state: dict) -> list[str]:
+        """Put trigger_state() back: the rate first (Aravis may switch the trigger off to set it), the mode last
+        (source and edge in place when it turns on); read back, the features that differ, as sentences."""
+        c = self._cam
+        if "frame_rate_hz" in state:
+            self._call("restore frame rate", c.set_frame_rate, state["frame_rate_hz"])
+        for f in ("TriggerSelector", "TriggerSource", "TriggerActivation", "TriggerMode"):
+            if f in state and self._call(f"read {f}", c.get_string, f) != state[f]:
+                self._call(f"restore {f}", c.set_string, f, state[f])
+        now = self.trigger_state()
+        return [f"camera {self.label}: {k} is {now.get(k)!r}, was {v!r} (not restored)"
+                for k, v in state.items() if k != "frame_rate_hz" and now.get(k) != v]
+
     def _string_or_none(self, feature):
         if not self.has(feature):
             return None

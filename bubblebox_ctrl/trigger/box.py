@@ -422,14 +422,15 @@ class TriggerBox:
                 break
         if not todo:
             return applied
-        unrestored = self._restore({h: before[h] for h in applied})
+        unrestored = self.restore({h: before[h] for h in applied})
         self.wanted = wanted_before
         for h, v in unrestored.items():
             self.wanted[h] = v
         raise SettingsRefused(refused, unrestored)
 
-    def _restore(self, values: dict) -> dict:
-        """Put settings back (retrying refused combinations); header -> value in effect for those it could not."""
+    def restore(self, values: dict) -> dict:
+        """Put settings (header -> value) back, retrying refused combinations, without making them wanted;
+        header -> value in effect for those it could not."""
         todo = dict(values)
         while todo:
             progress = False

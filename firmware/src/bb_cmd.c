@@ -180,7 +180,7 @@ static uint8_t is_word(const char *p, const char *shortw, const char *longw)
 /* settings field of a command, as int64 (the table is generated from protocol.toml) */
 static int64_t get_setting(const bb_cmd_t *c, const bb_settings_t *s, uint8_t id)
 {
-#define BB_GET(cmd, f) case cmd: return s->f;
+#define BB_GET(cmd, f, def, lo, hi, name) case cmd: return s->f;
     switch (id) {
     BB_SETTING_FIELDS(BB_GET)
     case BB_CMD_ESE: return c->ese;
@@ -192,7 +192,7 @@ static int64_t get_setting(const bb_cmd_t *c, const bb_settings_t *s, uint8_t id
 
 static void set_setting(bb_settings_t *s, uint8_t id, int64_t v)
 {
-#define BB_SET(cmd, f) case cmd: s->f = (__typeof__(s->f))v; break;
+#define BB_SET(cmd, f, def, lo, hi, name) case cmd: s->f = (__typeof__(s->f))v; break;
     switch (id) {
     BB_SETTING_FIELDS(BB_SET)
     default: break;

@@ -113,16 +113,16 @@ enum bb_cmd_id {
 #define BB_SYNC_HOLD_MAX 255L
 #define BB_SYNC_HOLD_DEFAULT 1L
 
-/* settings fields of bb_settings_t: X(command id, field) */
+/* settings fields of bb_settings_t: X(command id, field, default, min, max, short header) */
 #define BB_SETTING_FIELDS(X) \
-    X(BB_CMD_TRIG_FREQ, freq_mhz) \
-    X(BB_CMD_TRIG_WIDT, trig_width) \
-    X(BB_CMD_TRIG_BURS, burst) \
-    X(BB_CMD_LED_DEL, led_delay) \
-    X(BB_CMD_LED_WIDT, led_width) \
-    X(BB_CMD_LED_STAT, led_on) \
-    X(BB_CMD_LED_DUTY, duty_pm) \
-    X(BB_CMD_SYNC_HOLD, sync_hold) \
+    X(BB_CMD_TRIG_FREQ, freq_mhz, BB_TRIG_FREQ_DEFAULT, BB_TRIG_FREQ_MIN, BB_TRIG_FREQ_MAX, "TRIG:FREQ") \
+    X(BB_CMD_TRIG_WIDT, trig_width, BB_TRIG_WIDT_DEFAULT, BB_TRIG_WIDT_MIN, BB_TRIG_WIDT_MAX, "TRIG:WIDT") \
+    X(BB_CMD_TRIG_BURS, burst, BB_TRIG_BURS_DEFAULT, BB_TRIG_BURS_MIN, BB_TRIG_BURS_MAX, "TRIG:BURS") \
+    X(BB_CMD_LED_DEL, led_delay, BB_LED_DEL_DEFAULT, BB_LED_DEL_MIN, BB_LED_DEL_MAX, "LED:DEL") \
+    X(BB_CMD_LED_WIDT, led_width, BB_LED_WIDT_DEFAULT, BB_LED_WIDT_MIN, BB_LED_WIDT_MAX, "LED:WIDT") \
+    X(BB_CMD_LED_STAT, led_on, BB_LED_STAT_DEFAULT, 0, 1, "LED:STAT") \
+    X(BB_CMD_LED_DUTY, duty_pm, BB_LED_DUTY_DEFAULT, BB_LED_DUTY_MIN, BB_LED_DUTY_MAX, "LED:DUTY") \
+    X(BB_CMD_SYNC_HOLD, sync_hold, BB_SYNC_HOLD_DEFAULT, BB_SYNC_HOLD_MIN, BB_SYNC_HOLD_MAX, "SYNC:HOLD") \
 
 
 enum bb_error {

@@ -8,16 +8,11 @@
 void bb_settings_default(bb_settings_t *s)
 {
     memset(s, 0, sizeof *s);
-    s->freq_mhz = BB_TRIG_FREQ_DEFAULT;
-    s->trig_width = BB_TRIG_WIDT_DEFAULT;
-    s->led_delay = BB_LED_DEL_DEFAULT;
-    s->led_width = BB_LED_WIDT_DEFAULT;
-    s->burst = BB_TRIG_BURS_DEFAULT;
-    s->duty_pm = BB_LED_DUTY_DEFAULT;
+#define BB_DEFAULT(cmd, f, def, lo, hi, name) s->f = def;
+    BB_SETTING_FIELDS(BB_DEFAULT)
+#undef BB_DEFAULT
     s->sync_bits = BB_SYNC_PATT_DEFAULT;
     s->sync_len = BB_SYNC_PATT_DEFAULT_LEN;
-    s->sync_hold = BB_SYNC_HOLD_DEFAULT;
-    s->led_on = 0;
     bb_settings_derive(s);
 }
 
@@ -33,15 +28,13 @@ void bb_settings_derive(bb_settings_t *s)
 bb_check_t bb_settings_validate(bb_settings_t *s)
 {
     bb_check_t c = {0, 0};
-    if (!RANGE(s->freq_mhz, BB_TRIG_FREQ_MIN, BB_TRIG_FREQ_MAX)) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = BB_PSTR("TRIG:FREQ"); return c; }
-    if (!RANGE(s->trig_width, BB_TRIG_WIDT_MIN, BB_TRIG_WIDT_MAX)) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = BB_PSTR("TRIG:WIDT"); return c; }
-    if (!RANGE(s->led_delay, BB_LED_DEL_MIN, BB_LED_DEL_MAX)) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = BB_PSTR("LED:DEL"); return c; }
-    if (!RANGE(s->led_width, BB_LED_WIDT_MIN, BB_LED_WIDT_MAX) || s->led_width > BB_LED_WIDTH_ABS_MAX_TICKS) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = BB_PSTR("LED:WIDT"); return c; }
-    if (!RANGE(s->burst, BB_TRIG_BURS_MIN, BB_TRIG_BURS_MAX)) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = BB_PSTR("TRIG:BURS"); return c; }
-    if (!RANGE(s->duty_pm, BB_LED_DUTY_MIN, BB_LED_DUTY_MAX)) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = BB_PSTR("LED:DUTY"); return c; }
+    /* each field in its range (the table is generated from protocol.toml), then the rules between them */
+#define BB_RANGE(cmd, f, def, lo, hi, name) \
+    if (!RANGE(s->f, lo, hi)) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = BB_PSTR(name); return c; }
+    BB_SETTING_FIELDS(BB_RANGE)
+#undef BB_RANGE
+    if (s->led_width > BB_LED_WIDTH_ABS_MAX_TICKS) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = BB_PSTR("LED:WIDT"); return c; }
     if (!RANGE(s->sync_len, BB_SYNC_PATT_MIN, BB_SYNC_PATT_MAX) || (s->sync_len < 32 && (s->sync_bits >> s->sync_len))) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = BB_PSTR("SYNC:PATT"); return c; }
-    if (!RANGE(s->sync_hold, BB_SYNC_HOLD_MIN, BB_SYNC_HOLD_MAX)) { c.code = BB_E_DATA_OUT_OF_RANGE; c.detail = BB_PSTR("SYNC:HOLD"); return c; }
-    if (s->led_on > 1) { c.code = BB_E_ILLEGAL_PARAMETER_VALUE; c.detail = BB_PSTR("LED:STAT"); return c; }
     bb_settings_derive(s);
     int32_t p = (int32_t)s->period_q;   /* shortest frame period in ticks */
     c.code = BB_E_SETTINGS_CONFLICT;
