@@ -6,22 +6,33 @@ from bubblebox_core.errors import InputError
 from bubblebox_ctrl.commands._trigger import add_port, session
 
 
+def _num(v) -> str:
+    return str(int(v)) if float(v).is_integer() else f"{v:g}"
+
+
 def _names() -> str:
+    """One line per setting, from the generated protocol tables."""
     by_name: dict[str, list[str]] = {}
     for alias, name in P.ALIASES.items():
         by_name.setdefault(name, []).append(alias)
     out = []
     for name, aliases in by_name.items():
         c = P.COMMANDS[P.SETTINGS[name]]
-        unit = P.UNITS[name] or {"bool": "ON/OFF", "bits": "bits 0/1"}.get(c.type, "")
-        out.append(f"{'/'.join(aliases)} ({unit}{', ' if unit else ''}{c.help.split(';')[0]})")
-    return "; ".join(out)
+        if c.type == "bool":
+            what = f"ON/OFF, default {'ON' if c.default else 'OFF'}"
+        elif c.type == "bits":
+            what = f"{c.minimum}-{c.maximum} bits of 0/1, default {c.default}"
+        else:
+            what = f"{_num(c.minimum)}..{_num(c.maximum)} {P.UNITS[name]}".rstrip() + f", default {_num(c.default)}"
+        out.append(f"  {'/'.join(aliases):26s} {what}: {c.help.split(';')[0].split(' (')[0]}")
+    return "\n".join(out)
 
 
 HELP = "change trigger-box settings, all or none (FREQ=120 LED_WIDTH=2ms LED_DELAY=-0.5ms LED=ON BURST=600 ...)"
 DESCRIPTION = HELP + f"""
 
-Names: {_names()}.
+Names:
+{_names()}
 
 Values take units: 2ms, 100us, 0.1kHz. Settings are applied at a frame boundary and read back. If the firmware
 refuses one (out of range, or an inconsistent combination), the others are put back as they were and nothing
