@@ -38,10 +38,15 @@ def test_status_set_start_stop_through_rfc2217(bbsim):
         assert _ctrl("start", *port).returncode == 0
         r = _ctrl("status", *port, "--json")
         assert json.loads(r.stdout)["running"] is True
+        assert _ctrl("flash", *port).returncode == 0
         assert _ctrl("stop", *port).returncode == 0
         r = _ctrl("set", *port, "FREQ=60", "DUTY=0.9")
         assert r.returncode == 1 and "nothing was changed" in r.stdout and "led_duty" in r.stdout
-        assert srv.connections == 6
+        assert _ctrl("save", *port).returncode == 0
+        r = subprocess.run([sys.executable, "-m", "bubblebox_ctrl", "console", *port], input="TRIG:FREQ?\nBOGUS\n",
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and r.stdout.splitlines() == ["60", 'ERR -113,"Undefined header;BOGUS"']
+        assert srv.connections == 9
     with TriggerBox(sim.port, boot_wait=0.3) as box:            # what the server's clients left behind
         assert box.query("TRIG:FREQ") == 60 and box.query("TRIG:BURS") == 3000 and box.query("LED:DUTY") == 0.25
 
