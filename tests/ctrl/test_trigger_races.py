@@ -51,10 +51,12 @@ def _read_box(sim) -> tuple[dict, bool]:
         ser.close()
 
 
+@pytest.mark.parametrize("command", ["set", "start", "status"])
 @pytest.mark.parametrize("delay", DELAYS[:5])
-def test_kill_at_a_random_moment_is_a_clean_exit_2(bbsim, delay):
+def test_kill_at_a_random_moment_is_a_clean_exit_2(bbsim, delay, command):
     sim = bbsim(connect=False)
-    p = subprocess.Popen(CLI + ["set", *_port(sim), *(f"{k}={v}" for k, (v, _) in WANT.items())],
+    extra = [f"{k}={v}" for k, (v, _) in WANT.items()] if command == "set" else []
+    p = subprocess.Popen(CLI + [command, *_port(sim), *extra],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(delay)
     sim.kill()
