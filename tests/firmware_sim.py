@@ -196,6 +196,8 @@ class Sim:
                 raw = self.ser.readline()
                 if raw.endswith(b"\n") and raw.strip().isdigit() and int(raw) & 128:
                     break
+            while self.ser.readline():       # late answers to earlier tries
+                pass
         finally:
             self.ser.timeout = old
         self.banner = self.raw("SYST:ERR?")
