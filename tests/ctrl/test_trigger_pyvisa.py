@@ -5,12 +5,11 @@ import signal
 import time
 
 import pytest
+import pyvisa
+import pyvisa_py  # noqa: F401 - the "@py" backend: a test dependency (pyproject [test])
 
-pyvisa = pytest.importorskip("pyvisa")
-pytest.importorskip("pyvisa_py")
-
-from bubblebox_ctrl.trigger import protocol as P  # noqa: E402
-from firmware_sim import bbsim  # noqa: E402,F401  (fixture)
+from bubblebox_ctrl.trigger import protocol as P
+from firmware_sim import bbsim  # noqa: F401  (fixture)
 
 pytestmark = pytest.mark.firmware
 
