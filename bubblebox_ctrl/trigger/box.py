@@ -53,15 +53,20 @@ class SettingsRefused(TriggerBoxError):
         super().__init__(msg)
 
 
-class _Reset(Exception):
+class _Trouble(TriggerBoxError):
+    """A line without its confirmation; recovered inside the client (a TriggerBoxError should one escape)."""
+
+
+class _Reset(_Trouble):
+    def __str__(self):
+        return f"the box reset during {self.args[0]!r}" if self.args else "the box reset"
+
+
+class _Lost(_Trouble):
     pass
 
 
-class _Lost(Exception):
-    pass
-
-
-class _NoReply(Exception):
+class _NoReply(_Trouble):
     def __str__(self):
         got = self.args[0] if self.args else b""
         return f"no complete reply (got {got!r})" if got else "no reply"
@@ -271,21 +276,29 @@ class TriggerBox:
 
     # -- recovery
     def _call(self, line: str, *, timeout: float | None = None, on_reset=None) -> str:
-        """`_exchange` with recovery: a reset re-applies the wanted settings (then `on_reset`, if given, decides:
-        it returns True to send `line` again), a silent box is probed, a lost port reopened."""
+        """`_exchange` with recovery (see `_recover`); after a recovery `on_reset`, if given, decides: it returns
+        True to send `line` again (the default)."""
+        last = None
         for _ in range(4):
             try:
                 return self._exchange(line, timeout)
-            except _Reset:
-                self._recover_reset(line)
-            except _NoReply:
-                if self._probe():
-                    self._recover_reset(line)
-            except _Lost as e:
-                self._reconnect(str(e))
+            except _Trouble as e:
+                last = e
+                try:
+                    self._recover(e, line)
+                except _Trouble as again:    # trouble while recovering: the next round starts over
+                    last = again
+                    continue
             if on_reset is not None and not on_reset():
                 return ""
-        raise TriggerBoxError(f"{self.url}: the box kept resetting during {line!r}")
+        raise TriggerBoxError(f"{self.url}: no confirmed reply to {line!r} after 4 tries ({last})")
+
+    def _recover(self, e: _Trouble, line: str) -> None:
+        """A reset re-applies the wanted settings, a silent box is probed (reset or gone), a lost port reopened."""
+        if isinstance(e, _Lost):
+            self._reconnect(str(e))
+        elif isinstance(e, _Reset) or self._probe():
+            self._recover_reset(line)
 
     def _probe(self) -> bool:
         """The box did not answer: True if it reset meanwhile (PON), TriggerBoxError if it is gone."""
@@ -373,19 +386,19 @@ class TriggerBox:
         return applied
 
     def _set(self, header: str, value, remember: bool = True):
+        last = None
         for _ in range(4):
             try:
                 applied = self._set_once(header, value)
                 break
-            except _Reset:
-                self._recover_reset(f"{header} {value!r}")
-            except _NoReply:
-                if self._probe():
-                    self._recover_reset(f"{header} {value!r}")
-            except _Lost as e:
-                self._reconnect(str(e))
+            except _Trouble as e:
+                last = e
+                try:
+                    self._recover(e, f"{header} {value!r}")
+                except _Trouble as again:
+                    last = again
         else:
-            raise TriggerBoxError(f"{self.url}: the box kept resetting while setting {header}")
+            raise TriggerBoxError(f"{self.url}: {header} {value!r} not confirmed after 4 tries ({last})")
         if remember:
             self.wanted[header] = value
         return applied
