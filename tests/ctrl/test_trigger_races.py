@@ -169,3 +169,23 @@ def test_reset_just_before_start_restarts_with_the_wanted_settings(bbsim):
         rate = (box.count() - n0) / (box.time() - t0)
         assert rate == pytest.approx(50, abs=2)                  # the box really runs at the wanted rate
         box.stop()
+
+
+def test_resets_at_random_moments_during_apply(bbsim):
+    """Resets at random moments of a client's setting sequences: afterwards (its next line sees any late PON)
+    the box holds every value asked for, and each reset the client saw is in its notes."""
+    import threading
+
+    sim = bbsim(connect=False)
+    rng = np.random.default_rng(3)
+    with TriggerBox(sim.port, boot_wait=0.3, timeout=0.5) as box:
+        for _ in range(12):
+            want = {"TRIG:FREQ": float(rng.choice([30, 60, 90])), "TRIG:BURS": int(rng.integers(1, 100)),
+                    "LED:WIDT": float(rng.choice([1e-3, 2e-3])), "SYNC:HOLD": int(rng.integers(1, 5))}
+            t = threading.Timer(rng.uniform(0, 0.06), lambda: sim.proc.send_signal(signal.SIGUSR1))
+            t.start()
+            box.apply(want)
+            t.join()
+            for h, v in want.items():
+                assert box.query(h) == pytest.approx(v), h
+        assert box.resets == 12 and len([n for n in box.notes if "reset" in n]) == 12   # every one seen
