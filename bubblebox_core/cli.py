@@ -1,7 +1,8 @@
 """Shared CLI plumbing for `bubblebox-cal` and `bubblebox-ctrl`.
 
 Exit codes: 0 ok, 1 check failed, 2 usage or input error (`bubblebox_core.errors`), 70 an internal error
-(a bug: one line on stderr, the traceback in a file named there), 130 interrupted. Each subcommand lives in its own module with
+(a bug: one line on stderr, the traceback in a file named there), 130 interrupted, 141 stdout closed by
+the reader. Each subcommand lives in its own module with
 `HELP` (one line), `add_arguments(parser)` and `run(args) -> int`; heavy imports go inside `run` so that
 `--help` stays fast.
 """
@@ -17,6 +18,8 @@ import traceback
 from typing import Sequence
 
 from bubblebox_core.errors import EXIT_CHECK_FAILED, EXIT_INTERNAL, EXIT_OK, EXIT_USAGE, BubbleboxError
+
+EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE
 
 
 def build_parser(prog: str, description: str, commands: Sequence[tuple[str, str]], version: str):
@@ -48,9 +51,10 @@ def run_cli(prog: str, description: str, commands, version: str, argv=None) -> i
         print(f"{prog}: {word}: {e}", file=sys.stderr)
         return e.exit_code
     except BrokenPipeError:
-        # the reader went away (`| head -1`): stop quietly, as Unix tools do
+        # the reader went away (`| head -1`): stop quietly with the status of a tool killed by SIGPIPE, as
+        # Unix tools do, so that `set -o pipefail` still sees the output was cut
         _silence_stdout()
-        return EXIT_OK
+        return EXIT_BROKEN_PIPE
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130

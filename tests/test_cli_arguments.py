@@ -12,9 +12,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from bubblebox_cal.cli import COMMANDS as CAL_COMMANDS
-from bubblebox_ctrl.cli import COMMANDS as CTRL_COMMANDS
 from bubblebox_core.cli import build_parser
 from bubblebox_core.errors import EXIT_INTERNAL
+from bubblebox_ctrl.cli import COMMANDS as CTRL_COMMANDS
 
 PARSERS = {"bubblebox-cal": build_parser("bubblebox-cal", "", CAL_COMMANDS, "test"),
            "bubblebox-ctrl": build_parser("bubblebox-ctrl", "", CTRL_COMMANDS, "test")}
@@ -60,11 +60,12 @@ def _parse(option, value):
         return 2, str(e)
 
 
-@pytest.mark.parametrize("i", range(len(OPTIONS)), ids=IDS)
+RANGED = [i for i, (_, _, a) in enumerate(OPTIONS) if not a.choices]  # fixed-choice options: argparse's own check
+
+
+@pytest.mark.parametrize("i", RANGED, ids=[IDS[i] for i in RANGED])
 def test_bad_numbers_are_refused_while_parsing(i):
     prog, words, a = OPTIONS[i]
-    if a.choices:
-        pytest.skip("fixed choices")
     kind, low, high, low_open = a.type.bubblebox_range
     for text in BAD + ([str(low - 1)] if low is not None else []) + ([str(high * 2 + 1)] if high else []):
         rc, msg = _parse(a, text)

@@ -27,7 +27,9 @@ from hypothesis import strategies as st
 from bundle_helpers import stereo_rig
 
 EXAMPLES = int(os.environ.get("BUBBLEBOX_FUZZ_EXAMPLES", "40"))
+# CI replays the same examples every run (derandomize): a red CI is then a reproducible finding, not a draw
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, database=None, print_blob=True,
+                derandomize=bool(os.environ.get("CI")),
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow,
                                        HealthCheck.data_too_large])
 DEEP = "__bubblebox_deep__"  # replaced in the text by a nesting far deeper than any parser's recursion limit
@@ -252,8 +254,13 @@ def test_mrcal_cameramodel(work, data):
 @FUZZ
 @given(data=st.data())
 def test_opencv_yaml(work, data):
-    from bubblebox_cal.io.opencv import (OpenCVIOError, read_opencv_camera, read_opencv_stereo,
-                                         write_opencv_camera, write_opencv_stereo)
+    from bubblebox_cal.io.opencv import (
+        OpenCVIOError,
+        read_opencv_camera,
+        read_opencv_stereo,
+        write_opencv_camera,
+        write_opencv_stereo,
+    )
     rig = stereo_rig("OPENCV")
     lens = rig.cameras["cam0"].lens
     if data.draw(st.booleans(), label="stereo"):
@@ -318,8 +325,9 @@ def test_bundle(work, data):
 @FUZZ
 @given(data=st.data())
 def test_rig_toml(work, data):
-    from bubblebox_cal.simulation.rig_file import RigFileError, load_rig, parse_rig, preset_path
     import tomllib
+
+    from bubblebox_cal.simulation.rig_file import RigFileError, load_rig, parse_rig, preset_path
     text = preset_path("bubblebox-flatport").read_text()
     if data.draw(st.booleans(), label="structural"):
         doc, _ = mutate_doc(data, tomllib.loads(text))
@@ -338,8 +346,11 @@ def test_rig_toml(work, data):
 @given(data=st.data())
 def test_correspondences(work, data):
     from bubblebox_cal.calibration.adjustment import View
-    from bubblebox_cal.calibration.correspondences import (CorrespondenceError, correspondences_document,
-                                                           load_correspondences)
+    from bubblebox_cal.calibration.correspondences import (
+        CorrespondenceError,
+        correspondences_document,
+        load_correspondences,
+    )
     rig = stereo_rig()
     X = np.array([[0, 0, 0], [0.02, 0, 0], [0, 0.02, 0], [0.02, 0.02, 0.0]])
     views = [View(n, 0, X, rig.cameras[n].project(X + [0, 0, 0.3])) for n in rig.names]
@@ -351,9 +362,9 @@ def test_correspondences(work, data):
 @FUZZ
 @given(data=st.data())
 def test_observations(work, data):
-    from bubblebox_core.errors import InputError
-    from bubblebox_cal.cli.validate import _check_ids, _observations_file
     from bubblebox_cal.calibration.targets import parse_target
+    from bubblebox_cal.cli.validate import _check_ids, _observations_file
+    from bubblebox_core.errors import InputError
     board = parse_target("checkerboard:9x6:0.02")
     seed = {"target": board.spec, "observations": {
         c: {"0": {"ids": [0, 1, 2], "pixels": [[10.0, 20.0], [30.0, 20.0], [10.0, 40.0]]},

@@ -9,11 +9,9 @@ import pytest
 
 from bubblebox_cal.bundle import load_bundle
 from bubblebox_cal.bundle.errors import BundleError
-from bubblebox_cal.bundle.format import make_bundle, read_bundle, seal, with_validation, write_bundle
+from bubblebox_cal.bundle.format import make_bundle, seal, with_validation, write_bundle
 from bubblebox_cal.io.calibmar import CameraFileError, read_calibmar, write_calibmar
 from bundle_helpers import stereo_rig
-from fakecam import fake_cameras  # noqa: F401  (fixture)
-from firmware_sim import bbsim  # noqa: F401  (fixture)
 
 CAL = [sys.executable, "-m", "bubblebox_cal"]
 CTRL = [sys.executable, "-m", "bubblebox_ctrl"]
@@ -159,9 +157,9 @@ def test_malformed_observations(tmp_path, obs, msg):
 
 def test_nan_pixels_are_dropped_and_named(tmp_path):
     """A NaN corner is not counted (not in coverage, not triangulated) and the output names it."""
-    from bubblebox_cal.cli.validate import _observations_file
-    from bubblebox_cal.calibration.targets import parse_target
     from bubblebox_cal.bundle.validation import validate_observations
+    from bubblebox_cal.calibration.targets import parse_target
+    from bubblebox_cal.cli.validate import _observations_file
     from bubblebox_cal.geometry.rig import Rig
     rig = stereo_rig()
     board = parse_target("checkerboard:9x6:0.02")
@@ -219,6 +217,7 @@ def test_session_info_reports_missing_files(tmp_path):
 
 def test_images_of_another_size_or_unreadable_are_refused_and_named(tmp_path):
     import cv2
+
     from bubblebox_cal.calibration.board_detection import detect_session
     s = _session(tmp_path / "s")
     cv2.imwrite(str(s / "cam0" / "000001.png"), np.full((32, 40), 100, np.uint8))  # another camera's size

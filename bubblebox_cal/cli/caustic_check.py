@@ -1,10 +1,9 @@
 """`bubblebox-cal caustic-check CAMERA --range NEAR:FAR`: perspective or refractive? (docs/caustic-check.md)"""
 from __future__ import annotations
 
-from bubblebox_core.arg_types import number_in, positive_float
-
 import math
 
+from bubblebox_core.arg_types import number_in, positive_float
 from bubblebox_core.cli import emit
 from bubblebox_core.errors import InputError
 

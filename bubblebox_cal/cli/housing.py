@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 from bubblebox_core.arg_types import nonneg_float, number_in, positive_float
-
 from bubblebox_core.cli import emit
 
 HELP = "calibrate a camera's housing (flat-port normal + distance, or dome centre) from underwater views"

@@ -1,9 +1,9 @@
 """`bubblebox-cal reconstruct`: 3D bubbles, rise speeds and flux from a stereo sequence and a bundle."""
 from __future__ import annotations
 
-from bubblebox_core.arg_types import finite_float, number_in, positive_float
-
 import sys
+
+from bubblebox_core.arg_types import finite_float, number_in, positive_float
 
 HELP = "reconstruct 3D bubbles, rise speeds and gas flux from a stereo sequence with a calibration bundle"
 DESCRIPTION = """SEQUENCE is a session folder or two folders LEFT_DIR RIGHT_DIR of frames matched by file

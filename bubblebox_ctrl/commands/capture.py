@@ -1,10 +1,9 @@
 """`bubblebox-ctrl capture`: synchronized stereo capture into a crash-safe session."""
 from __future__ import annotations
 
-from bubblebox_core.arg_types import finite_float, positive_float, positive_int
-
 import sys
 
+from bubblebox_core.arg_types import finite_float, positive_float, positive_int
 from bubblebox_core.cli import emit
 from bubblebox_core.errors import InputError
 

@@ -1,10 +1,9 @@
 """`bubblebox-ctrl sync-videos LEFT RIGHT --out SESSION`: align two videos on the sync flash, extract pairs."""
 from __future__ import annotations
 
-from bubblebox_core.arg_types import fraction, nonneg_int, number_in, positive_int
-
 import sys
 
+from bubblebox_core.arg_types import fraction, nonneg_int, number_in, positive_int
 from bubblebox_core.cli import emit
 from bubblebox_core.errors import CheckFailed, InputError
 

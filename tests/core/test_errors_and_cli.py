@@ -71,9 +71,10 @@ def test_a_bug_is_exit_70_with_the_traceback_in_a_named_file(tmp_path):
 
 def test_a_closed_pipe_is_a_quiet_exit(tmp_path):
     _write_command(tmp_path, "for i in range(200000):\n    print('line', i)\nreturn 0")
-    p = subprocess.run(f'{sys.executable} -c "{_cli_code(tmp_path)}" | head -1', shell=True, capture_output=True,
-                       text=True, timeout=60)
+    p = subprocess.run(["bash", "-o", "pipefail", "-c", f'{sys.executable} -c "{_cli_code(tmp_path)}" | head -1'],
+                       capture_output=True, text=True, timeout=60)
     assert p.stdout == "line 0\n" and "Traceback" not in p.stderr and "BrokenPipe" not in p.stderr, p.stderr
+    assert p.returncode == 141  # what a tool killed by SIGPIPE reports: pipefail sees the output was cut
 
 
 @pytest.mark.parametrize("mask", [0o022, 0o002, 0o077])
