@@ -128,14 +128,14 @@ _MISSING = object()
 
 
 def instrument(rig):
-    from bubblebox_cal.reconstruction import detection, matching, shape, tracking
+    from bubblebox_cal.reconstruction import detection, frame, matching, shape, tracking
 
     t = StageTimer()
     t.wrap(detection, "detect", "detection")
     t.wrap_module(matching, "matching")
-    t.wrap(pipeline, "triangulate_midpoint", "triangulation")
+    t.wrap(frame, "triangulate_midpoint", "triangulation")
     t.wrap_module(shape, "size", skip=("ellipsoid_volume", "equivalent_diameter"))
-    t.wrap(pipeline, "monocular_centre", "monocular")
+    t.wrap(frame, "monocular_centre", "monocular")
     t.wrap_module(tracking, "tracking")
     t.wrap_camera_model(rig)
     return t

@@ -55,20 +55,19 @@ def add_arguments(p):
 def run(args) -> int:
     from bubblebox_core.errors import InputError
     from bubblebox_core.cli import emit
-    from bubblebox_core.session import SessionError, open_session
+    from bubblebox_core.session import open_session
 
-    from bubblebox_cal.bundle.errors import BundleError
+    from bubblebox_cal.bundle.errors import BundleNotValidatedError
     from bubblebox_cal.bundle.loader import load_bundle
     from bubblebox_cal.reconstruction.outputs import merged_summary, write_outputs
-    from bubblebox_cal.reconstruction.pipeline import ReconstructionError, reconstruct
+    from bubblebox_cal.reconstruction.pipeline import ReconstructionOptions, reconstruct
 
     if args.fps is not None and args.fps <= 0:
         raise InputError(f"--fps {args.fps}: give a positive frame rate in Hz")
     try:
         rig = load_bundle(args.bundle, allow_unvalidated=args.allow_unvalidated)
-    except BundleError as e:
-        raise InputError(f"{e}" + ("" if args.allow_unvalidated else
-                                   " (or pass --allow-unvalidated to reconstruct anyway, flagged)")) from None
+    except BundleNotValidatedError as e:
+        raise BundleNotValidatedError(f"{e} (or pass --allow-unvalidated to reconstruct anyway, flagged)") from None
     unvalidated = rig.verdict == "NOT_VALIDATED"
     if unvalidated:
         print(f"WARNING: bundle {rig.info.bundle_id} is NOT VALIDATED; results are flagged as unvalidated",
@@ -92,23 +91,20 @@ def run(args) -> int:
     deblur = {"off": False, "auto": "auto", "on": True}[args.deblur]
     if args.workers < 1:
         raise InputError(f"--workers {args.workers}: give a number of processes >= 1")
+    options = ReconstructionOptions(cams=cams, fps=args.fps, mono_distance_m=args.mono_distance_m,
+                                    flux_plane_z_m=args.flux_plane_z_m, roi=roi, deblur=deblur,
+                                    shape_method=args.shape, workers=args.workers)
+    session = open_session(args.sequence)
+    n = len(session.synchronized_frames(list(cams)))
+    bar = None
+    if not args.no_progress and not args.json:
+        from tqdm import tqdm
+        bar = tqdm(total=n, desc="reconstructing", unit="frame")
     try:
-        session = open_session(args.sequence)
-        n = len(session.synchronized_frames(list(cams)))
-        bar = None
-        if not args.no_progress and not args.json:
-            from tqdm import tqdm
-            bar = tqdm(total=n, desc="reconstructing", unit="frame")
-        try:
-            result = reconstruct(rig, session, fps=args.fps, cams=cams, mono_distance_m=args.mono_distance_m,
-                                 flux_plane_z_m=args.flux_plane_z_m, roi=roi, deblur=deblur,
-                                 shape_method=args.shape, workers=args.workers,
-                                 progress=(lambda i: bar.update(1)) if bar else None)
-        finally:
-            if bar:
-                bar.close()
-    except (SessionError, ReconstructionError) as e:
-        raise InputError(str(e)) from None
+        result = reconstruct(rig, session, options, progress=(lambda i: bar.update(1)) if bar else None)
+    finally:
+        if bar:
+            bar.close()
     s = result["summary"]
     s["bundle"] = {"path": str(rig.info.path), "bundle_id": rig.info.bundle_id, "verdict": rig.verdict,
                    "sha256": rig.info.sha256}

@@ -19,9 +19,10 @@ from bubblebox_cal.reconstruction import statistics
 
 BUBBLES_FORMAT = "bubblebox-bubbles"
 BUBBLES_VERSION = 1
-# the first columns of bubbles.csv, in this order (pipeline.CSV_FIELDS: the same names)
+# the first columns of bubbles.csv, in this order, then the pipeline's further per-bubble columns
 CSV_FIELDS = ("id", "n_frames", "first_frame", "last_frame", "volume_m3", "equivalent_diameter_m",
               "rise_speed_m_s", "monocular")
+PIPELINE_FIELDS = ("volume_noprior_m3", "sized_frames", "overlap_frames", "crossing_time_s")
 # row fields expanded into their own columns (vectors) or kept out of the CSV (paths, per-frame lists)
 _VECTOR_COLUMNS = {"semi_axes_m": ("semi_axis_0_m", "semi_axis_1_m", "semi_axis_2_m"),
                    "mean_centre_m": ("mean_x_m", "mean_y_m", "mean_z_m")}
@@ -72,11 +73,9 @@ def orientation_columns(R) -> dict:
 
 
 def csv_rows(rows) -> tuple[list[str], list[dict]]:
-    """(column names, rows) for bubbles.csv: CSV_FIELDS, semi-axes / mean centre / orientation columns
-    where the rows have them, then any other scalar fields in order of first appearance."""
-    from bubblebox_cal.reconstruction import pipeline
-
-    first = list(dict.fromkeys(CSV_FIELDS + tuple(getattr(pipeline, "CSV_FIELDS", ()))))
+    """(column names, rows) for bubbles.csv: CSV_FIELDS, PIPELINE_FIELDS, semi-axes / mean centre / orientation
+    columns where the rows have them, then any other scalar fields in order of first appearance."""
+    first = list(CSV_FIELDS + PIPELINE_FIELDS)
     cols: list[str] = list(first)
     out = []
     for r in rows:

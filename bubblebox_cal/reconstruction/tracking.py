@@ -15,7 +15,7 @@ class Track:
     id: int
     frames: list = dataclasses.field(default_factory=list)
     times: list = dataclasses.field(default_factory=list)
-    obs: list = dataclasses.field(default_factory=list)   # dicts with centre_m, volume_m3, monocular, axes
+    obs: list = dataclasses.field(default_factory=list)   # observation.Observation
 
     def velocity(self, prior_rise_m_s: float, n: int = 8) -> np.ndarray:
         """Mean velocity (m/s) over the last `n` observations (least squares: averages the zig-zag out); the
@@ -23,7 +23,7 @@ class Track:
         if len(self.obs) < 2:
             return np.array([0.0, 0.0, prior_rise_m_s])
         t = np.asarray(self.times[-n:])
-        X = np.array([o["centre_m"] for o in self.obs[-n:]])
+        X = np.array([o.centre_m for o in self.obs[-n:]])
         return np.polyfit(t - t[-1], X, 1)[0]
 
     def predict(self, t: float, prior_rise_m_s: float) -> np.ndarray:
@@ -37,14 +37,14 @@ def _vertical_speeds(frames, max_horizontal_m: float, max_log_volume: float | No
     for (f0, t0, a), (f1, t1, b) in zip(frames[:-1], frames[1:]):
         if not a or not b or t1 <= t0:
             continue
-        A = np.array([o["centre_m"] for o in a])
-        B = np.array([o["centre_m"] for o in b])
+        A = np.array([o.centre_m for o in a])
+        B = np.array([o.centre_m for o in b])
         dh = np.linalg.norm(B[None, :, :2] - A[:, None, :2], axis=2)
         dz = (B[None, :, 2] - A[:, None, 2]) / (t1 - t0)
         ok = (dh < max_horizontal_m) & keep(dz)
         if max_log_volume is not None:
-            va = np.log([o["volume_m3"] for o in a])
-            vb = np.log([o["volume_m3"] for o in b])
+            va = np.log([o.volume_m3 for o in a])
+            vb = np.log([o.volume_m3 for o in b])
             ok &= np.abs(vb[None] - va[:, None]) < max_log_volume
         v.append(dz[ok])
     return np.concatenate(v) if v else np.zeros(0)
@@ -91,8 +91,8 @@ def track(frames: list[tuple[int, float, list[dict]]], *, gate_z_m: float = 0.00
         pairs = []
         if active and obs:
             C = np.full((len(active), len(obs)), INFEASIBLE)
-            X = np.array([o["centre_m"] for o in obs])
-            lv = np.log([o["volume_m3"] for o in obs])
+            X = np.array([o.centre_m for o in obs])
+            lv = np.log([o.volume_m3 for o in obs])
             for i, tr in enumerate(active):
                 pred = tr.predict(t, prior_rise_m_s)
                 dt = t - tr.times[-1]
@@ -121,8 +121,8 @@ def track(frames: list[tuple[int, float, list[dict]]], *, gate_z_m: float = 0.00
 
 
 def _track_volume(tr: Track) -> float:
-    v = [o["volume_m3"] for o in tr.obs if o.get("sized", True)]
-    return float(np.median(v if v else [o["volume_m3"] for o in tr.obs]))
+    v = [o.volume_m3 for o in tr.obs if o.sized]
+    return float(np.median(v if v else [o.volume_m3 for o in tr.obs]))
 
 
 def merge_fragments(tracks: list[Track], *, prior_rise_m_s: float, max_gap_s: float = 0.5,
@@ -184,7 +184,7 @@ def merge_fragments(tracks: list[Track], *, prior_rise_m_s: float, max_gap_s: fl
 def rise_speed(tr: Track) -> float:
     """Vertical speed (m/s): least-squares slope of z(t) over the observations that carry a 3D position
     (`positioned`, default True); NaN with fewer than two."""
-    sel = [(t, o["centre_m"][2]) for t, o in zip(tr.times, tr.obs) if o.get("positioned", True)]
+    sel = [(t, o.centre_m[2]) for t, o in zip(tr.times, tr.obs) if o.positioned]
     if len(sel) < 2:
         return float("nan")
     t, z = np.array(sel).T

@@ -1,6 +1,7 @@
 """Reconstruction outputs: stream statistics against hand-computed values, the output folder (CSV, JSON,
 summary, PNGs) and the plots read back from their figures / pixels."""
 import csv
+import io
 import json
 import math
 import struct
@@ -135,11 +136,31 @@ def test_bad_result_fails_before_anything_is_written(tmp_path):
     assert {p.name: p.read_bytes() for p in o.iterdir()} == before
 
 
+_OLD_CSV_FIELDS = ("id", "n_frames", "first_frame", "last_frame", "volume_m3", "equivalent_diameter_m",
+                   "rise_speed_m_s", "monocular", "volume_noprior_m3", "sized_frames", "overlap_frames",
+                   "crossing_time_s")
+
+
+def _old_writer(result, out):
+    """The first output writer of the pipeline (bubbles.csv, bubbles.json, summary.json), kept as the
+    reference the output folder must stay a superset of."""
+    out.mkdir(parents=True, exist_ok=True)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=_OLD_CSV_FIELDS, extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    for r in result["rows"]:
+        w.writerow({k: (str(r[k]).lower() if isinstance(r[k], bool) else "" if r[k] is None else r[k])
+                    for k in _OLD_CSV_FIELDS})
+    (out / "bubbles.csv").write_text(buf.getvalue())
+    (out / "bubbles.json").write_text(json.dumps({"bubbles": json.loads(json.dumps(result["rows"], default=float))}))
+    (out / "summary.json").write_text(json.dumps(result["summary"]))
+
+
 def test_superset_of_the_pipeline_writer(tmp_path):
-    """Same files and the same fields with the same values as pipeline.write_outputs (NaN -> null)."""
-    rows = [dict({k: 0 for k in pipeline.CSV_FIELDS}, **r) for r in ROWS]   # every field the old writer needs
+    """Same files and the same fields with the same values as the first pipeline writer (NaN -> null)."""
+    rows = [dict({k: 0 for k in _OLD_CSV_FIELDS}, **r) for r in ROWS]   # every field the old writer needs
     res = _result(rows)
-    pipeline.write_outputs(res, tmp_path / "old")
+    _old_writer(res, tmp_path / "old")
     outputs.write_outputs(res, tmp_path / "new", plots=False)
     for name in ("bubbles.csv", "bubbles.json", "summary.json"):
         assert (tmp_path / "new" / name).exists()
@@ -324,9 +345,8 @@ def test_empty_result_still_writes_every_file(tmp_path):
     written = outputs.write_outputs(res, tmp_path / "o")
     lines = (tmp_path / "o" / "bubbles.csv").read_text().splitlines()
     header = lines[0].split(",")
-    from bubblebox_cal.reconstruction import pipeline
     assert len(lines) == 1 and header[:len(outputs.CSV_FIELDS)] == list(outputs.CSV_FIELDS)
-    assert set(pipeline.CSV_FIELDS) <= set(header)
+    assert set(_OLD_CSV_FIELDS) <= set(header)
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert s["count"] == 0 and s["mean_volume_m3"] is None and s["flux_ml_min"] == 0.0
     assert sum(s["diameter_histogram"]["counts"]) == 0 and s["flags"] == ["empty"]

@@ -1,0 +1,270 @@
+"""One stereo (or single) frame -> bubble observations: detection, refractive epipolar matching, triangulation,
+size from both silhouettes, overlaps resolved one-to-many, leftover single-view silhouettes.
+
+Positions are in the frame of the rig it is given (the bundle's world frame in the pipeline: +z up), metres.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from bubblebox_cal.geometry.triangulation import triangulate_midpoint
+from bubblebox_cal.reconstruction import detection, matching, shape
+from bubblebox_cal.reconstruction import roi as _roi
+from bubblebox_cal.reconstruction.observation import Observation
+from bubblebox_cal.reconstruction.options import EPIPOLAR_DEPTHS_M, SHAPE_METHODS, ReconstructionError
+
+
+def _bbox(det) -> tuple:
+    """(x, y, w, h) of a detection's silhouette pixels."""
+    x0, y0 = det.pixels.min(0)
+    x1, y1 = det.pixels.max(0)
+    return int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1)
+
+
+def monocular_centre(rig, cam: str, px: np.ndarray) -> np.ndarray:
+    """Single-view position: the point of the pixel's ray nearest the corridor axis (rig z axis)."""
+    o, d = rig.backproject(cam, px.reshape(1, 2))
+    o, d = o[0], d[0]
+    dh = d[:2]
+    s = -float(o[:2] @ dh) / max(float(dh @ dh), 1e-12)
+    return o + max(s, 0.0) * d
+
+
+def mono_scale_m_per_px(rig, cam: str, distance_m: float) -> float:
+    """The fixed pixel-to-metre ratio of `cam` at `distance_m` along its optical axis (paper §3.4 / Table 1
+    'Mono'): the spacing of the rays of pixels +-10 px around the principal point on the plane normal to the
+    optical axis at that distance (refraction included, so it is the scale at the image centre)."""
+    pp = np.asarray(rig.cameras[cam].lens.intrinsics()[2:4], float)
+    P = _plane_points(rig, cam, np.array([pp - [10, 0], pp + [10, 0], pp - [0, 10], pp + [0, 10]]), distance_m)
+    return float(0.5 * (np.linalg.norm(P[1] - P[0]) + np.linalg.norm(P[3] - P[2])) / 20.0)
+
+
+def _plane_points(rig, cam, px, distance_m):
+    """Rig-frame points where the pixels' rays meet the plane normal to `cam`'s optical axis at `distance_m`
+    from its centre."""
+    T = rig.rig_from_camera[cam]
+    c, axis = T[:3, 3], T[:3, 2]
+    o, d = rig.backproject(cam, np.asarray(px, float).reshape(-1, 2))
+    s = ((c + distance_m * axis - o) @ axis) / (d @ axis)
+    return o + s[:, None] * d
+
+
+def corridor_distance_m(rig, cam: str) -> float:
+    """Distance (m) from `cam`'s centre to the corridor centre (rig origin) along its optical axis."""
+    T = rig.rig_from_camera[cam]
+    return float(-T[:3, 3] @ T[:3, 2])
+
+
+def _stereo_size(rig, a, det_a, rays_a, b, det_b, rays_b, x):
+    """Size of one bubble from its two silhouettes at centre `x` (rig, m) -> (semi-axes (3,), volume with the
+    prior, volume without the prior, vertical-extent ratio, horizontal-extent ratio).
+
+    With the prior (vertical symmetry axis, horizontal cross-section with its axes across the two views): each
+    view gives one horizontal semi-axis h and the vertical one; V = 4/3 pi h_a h_b mean(v_a, v_b).
+    Without the prior: the largest ellipsoid with a vertical axis inside the intersection of the two viewing
+    cones; its horizontal cross-section is the largest ellipse in the parallelogram the two silhouette strips
+    (half-widths h_a, h_b, crossing at the angle theta between the views) form: area pi h_a h_b / sin(theta).
+    The two coincide at 90 deg; the gap (the two-view ambiguity) grows as 1/sin(theta) at small baselines."""
+    ha, va, ua = shape.silhouette_axes(rig, a, det_a.pixels, x, rays_a)
+    hb, vb, ub = shape.silhouette_axes(rig, b, det_b.pixels, x, rays_b)
+    v = 0.5 * (va + vb)
+    sin_t = max(float(np.linalg.norm(np.cross(ua, ub))), 1e-3)
+    vol = shape.ellipsoid_volume(ha, hb, v)
+    r = max(va, vb) / max(min(va, vb), 1e-12)
+    rh = max(ha, hb) / max(min(ha, hb), 1e-12)
+    return np.array([ha, hb, v]), vol, vol / sin_t, r, rh
+
+
+def _mono_obs(rig, cam, det, scale, distance_m):
+    """Monocular observation at the assumed distance with the fixed pixel-to-metre ratio: rotationally
+    symmetric about the vertical (prior) or the sphere of the same projected area (no prior)."""
+    u, v = det.pixels[:, 0], det.pixels[:, 1]
+    ah, av = 2 * np.sqrt(np.var(u)) * scale, 2 * np.sqrt(np.var(v)) * scale
+    x = _plane_points(rig, cam, det.centre_px, distance_m)[0]
+    return Observation(centre_m=x, semi_axes_m=np.array([ah, ah, av]), volume_m3=shape.ellipsoid_volume(ah, ah, av),
+                       volume_noprior_m3=float(4 / 3 * np.pi * (ah * av) ** 1.5), monocular=True, camera=cam)
+
+
+def _chord_midpoint(poly, det, step_px=0.5):
+    """Midpoint (px) of the part of polyline `poly` (D,2) inside the silhouette `det`, its length (px); None when
+    the polyline misses it."""
+    P = poly[np.all(np.isfinite(poly), 1)]
+    if len(P) < 2:
+        return None, 0.0
+    seg = np.diff(P, axis=0)
+    n = np.maximum(np.ceil(np.linalg.norm(seg, axis=1) / step_px).astype(int), 1)
+    pts = np.concatenate([P[k] + np.linspace(0, 1, n[k], endpoint=False)[:, None] * seg[k] for k in range(len(seg))])
+    x0, y0 = det.pixels.min(0)
+    x1, y1 = det.pixels.max(0)
+    pts = pts[(pts[:, 0] >= x0 - 0.5) & (pts[:, 0] <= x1 + 0.5) & (pts[:, 1] >= y0 - 0.5) & (pts[:, 1] <= y1 + 0.5)]
+    if len(pts) == 0:
+        return None, 0.0
+    W = int(x1 - x0 + 1)
+    inside = set(((det.pixels[:, 1] - y0) * W + (det.pixels[:, 0] - x0)).astype(int).tolist())
+    q = np.rint(pts).astype(int)
+    key = (q[:, 1] - int(y0)) * W + (q[:, 0] - int(x0))
+    ok = np.array([k in inside for k in key.tolist()]) & (q[:, 0] >= x0) & (q[:, 0] <= x1)
+    if ok.sum() < 2:
+        return None, 0.0
+    inn = pts[ok]
+    return 0.5 * (inn[0] + inn[-1]), float(np.linalg.norm(inn[-1] - inn[0]))
+
+
+def merged_silhouette(det, *, min_solidity: float = 0.93, min_ellipse_ratio: float = 1.05) -> bool:
+    """True when a silhouette looks like two overlapping bubbles: not convex enough (area over the area of its
+    convex hull grown by half a pixel < `min_solidity`) or not filling its fitted ellipse (area over the
+    cv2.fitEllipse area < `min_ellipse_ratio`; a single back-lit ellipse fills ~1.09 of it because the fit runs
+    through the boundary pixel centres). On the Table 1 scene: 0.6 % of single silhouettes and 81 % of merged
+    ones are flagged."""
+    hull = cv2.convexHull(det.contour.reshape(-1, 1, 2).astype(np.int32))
+    sol = det.area_px / max(cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True) + 1.0, 1.0)
+    (_, _), (ma, mi), _ = det.ellipse
+    return bool(sol < min_solidity or det.area_px / max(np.pi * ma * mi / 4, 1e-9) < min_ellipse_ratio)
+
+
+def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: float = 4.0,
+                      max_size_ratio: float = 1.35, max_ray_gap_m: float = 0.003,
+                      mono_distance_m: float | None = None, rois: dict | None = None,
+                      shape_method: str = "cone") -> dict:
+    """One frame -> {"bubbles": [Observation], "detections": {cam: n}, "edge": n, "overlap": n}.
+
+    Observations (`observation.Observation`) in `rig`'s frame; overlap = one silhouette of a merged pair:
+    position from the clean view's ray and the merged view's silhouette, size from the clean view with the
+    prior. Detections touching the image border are counted
+    and excluded (their silhouettes are cut), and so are those touching the camera's region of interest
+    `rois[cam]` (x, y, w, h) when given. `rig` is best a `ray_cache.CachedRig` (silhouette pixels are
+    back-projected once per sequence). `shape_method`: "moments" (second moments of each back-projected
+    silhouette, the prior) or "cone" (`shape.ellipsoids_from_silhouettes`: a vertical spheroid tangent to the
+    rays of both contours, sub-pixel edges from the images)."""
+    if shape_method not in SHAPE_METHODS:
+        raise ReconstructionError(f"shape_method {shape_method!r}: use one of {SHAPE_METHODS}")
+    dets, n_edge = {}, 0
+    for c in cams:
+        ds = detection.detect(images[c])
+        cut = [d.touches_edge or (rois is not None and rois.get(c) is not None
+                                  and _roi.touches_roi_border(_bbox(d), rois[c])) for d in ds]
+        n_edge += sum(cut)
+        dets[c] = [d for d, k in zip(ds, cut) if not k]
+    if len(cams) == 1:
+        c = cams[0]
+        D = mono_distance_m if mono_distance_m is not None else corridor_distance_m(rig, c)
+        scale = mono_scale_m_per_px(rig, c, D)
+        # a silhouette of two bubbles is neither a size nor a position: the tracks bridge it
+        keep = [d for d in dets[c] if not merged_silhouette(d)]
+        return {"bubbles": [_mono_obs(rig, c, d, scale, D) for d in keep], "detections": {c: len(dets[c])},
+                "edge": n_edge, "overlap": len(dets[c]) - len(keep)}
+    a, b = cams
+    merged = {c: [merged_silhouette(d) for d in dets[c]] for c in cams}
+    ca = np.array([d.centre_px for d in dets[a]]).reshape(-1, 2)
+    cb = np.array([d.centre_px for d in dets[b]]).reshape(-1, 2)
+    ray_cache = {}
+
+    def rays(c, k):
+        if (c, k) not in ray_cache:
+            ray_cache[(c, k)] = rig.backproject(c, dets[c][k].pixels)
+        return ray_cache[(c, k)]
+
+    for c in cams:   # one batch per camera: a CachedRig fills the tiles not yet cached in one call
+        if dets[c]:
+            rig.backproject(c, np.concatenate([d.pixels for d in dets[c]]))
+
+    depths = EPIPOLAR_DEPTHS_M
+    polys = (matching.epipolar_polylines(rig, a, ca, b, depths) if len(ca) else np.zeros((0, len(depths), 2)))
+    cost = (np.stack([matching.polyline_distance(p, cb) for p in polys]) if len(ca) and len(cb)
+            else np.zeros((len(ca), len(cb))))
+    gate = cost <= gate_px
+    gate &= ~np.array(merged[a], bool).reshape(-1, 1) & ~np.array(merged[b], bool).reshape(1, -1)
+    # candidate pairs: triangulate, measure both silhouettes, refuse inconsistent sizes
+    cand = {}
+    idx = np.argwhere(gate)
+    if len(idx):
+        oa, da = rig.backproject(a, ca[idx[:, 0]])
+        ob, db = rig.backproject(b, cb[idx[:, 1]])
+        X, gap, ok = triangulate_midpoint(oa, da, ob, db)
+        for (i, j), x, g, k in zip(idx, X, gap, ok):
+            if not k or g > max_ray_gap_m:
+                gate[i, j] = False
+                continue
+            axes, vol, vol_np, r, rh = _stereo_size(rig, a, dets[a][i], rays(a, i), b, dets[b][j], rays(b, j), x)
+            # a silhouette of two bubbles merged in one view fails the extent ratios and is not measured as one
+            if not np.isfinite(r * rh * vol) or r > max_size_ratio or rh > max_size_ratio:
+                gate[i, j] = False
+                continue
+            cost[i, j] += 20.0 * (r - 1.0)
+            cand[(i, j)] = (x, axes, vol, vol_np)
+    pairs = matching.assign(cost, gate)
+    obs = []
+    used = {a: set(), b: set()}
+    fits = [None] * len(pairs)
+    if shape_method == "cone" and pairs:
+        thr = {c: 0.5 * (detection.background_level(images[c]) + detection.DARK_LEVEL) for c in cams}
+        fits = shape.ellipsoids_from_silhouettes(
+            rig, [([(a, dets[a][i].contour, images[a], thr[a]), (b, dets[b][j].contour, images[b], thr[b])],
+                   cand[(i, j)][0]) for i, j in pairs], prior="vertical-axis", ambiguity=False)
+    for (i, j), fit in zip(pairs, fits):
+        x, axes, vol, vol_np = cand[(i, j)]
+        o = Observation(centre_m=x, semi_axes_m=axes, volume_m3=vol, volume_noprior_m3=vol_np)
+        if fit is not None:
+            o.volume_moments_m3 = vol
+            if fit.success:   # the cone fit's spheroid; its centre is a 3D measurement too
+                o.centre_m, o.semi_axes_m, o.volume_m3 = fit.centre_m, fit.semi_axes_m, fit.volume_m3
+                o.volume_noprior_m3 = fit.volume_m3 * vol_np / vol
+            else:             # no size from this pair (NaN + flag upstream, never the other method silently)
+                o.sized, o.shape_failed = False, True
+        obs.append(o)
+        used[a].add(i)
+        used[b].add(j)
+    # one-to-many: clean silhouettes of one view whose epipolar curves run through ONE silhouette of the other
+    # view that none of them matched alone (two bubbles merged there)
+    n_overlap = 0
+    for (c1, c2, P12) in ((a, b, polys), (b, a, None)):
+        free1 = [i for i in range(len(dets[c1])) if i not in used[c1] and not merged[c1][i]]
+        free2 = [j for j in range(len(dets[c2])) if j not in used[c2]]
+        if not free1 or not free2:
+            continue
+        cen1 = np.array([dets[c1][i].centre_px for i in free1])
+        P = P12[free1] if P12 is not None else matching.epipolar_polylines(rig, c1, cen1, c2, depths)
+        hits = {}
+        for k, i in enumerate(free1):
+            for j in free2:
+                m, L = _chord_midpoint(P[k], dets[c2][j])
+                if m is not None:
+                    hits.setdefault(j, []).append((i, m, L))
+        for j, lst in hits.items():
+            if len(lst) < (1 if merged[c2][j] else 2):
+                continue
+            placed = []
+            for i, m, L in lst:
+                o1, d1 = rig.backproject(c1, dets[c1][i].centre_px.reshape(1, 2))
+                o2, d2 = rig.backproject(c2, m.reshape(1, 2))
+                X, g, ok = triangulate_midpoint(o1, d1, o2, d2)
+                if not ok[0] or g[0] > max_ray_gap_m:
+                    continue
+                h, v, _ = shape.silhouette_axes(rig, c1, dets[c1][i].pixels, X[0], rays(c1, i))
+                if not np.isfinite(h * v):
+                    continue
+                vol = shape.ellipsoid_volume(h, h, v)
+                placed.append((i, Observation(centre_m=X[0], semi_axes_m=np.array([h, h, v]), volume_m3=vol,
+                                              volume_noprior_m3=vol, overlap=True, sized=False)))
+            if len(placed) >= (1 if merged[c2][j] else 2):
+                for i, o in placed:
+                    obs.append(o)
+                    used[c1].add(i)
+                used[c2].add(j)
+                n_overlap += len(placed)
+    for c in cams:
+        for k, d in enumerate(dets[c]):
+            if k in used[c]:
+                continue
+            x = monocular_centre(rig, c, d.centre_px)
+            h, v, _ = shape.silhouette_axes(rig, c, d.pixels, x, rays(c, k))
+            if not np.isfinite(h * v):
+                continue
+            o, dr = rig.backproject(c, d.centre_px.reshape(1, 2))
+            vol = shape.ellipsoid_volume(h, h, v)
+            obs.append(Observation(centre_m=x, semi_axes_m=np.array([h, h, v]), volume_m3=vol,
+                                   volume_noprior_m3=vol, monocular=True, camera=c, ray=(o[0], dr[0]),
+                                   merged=merged[c][k], positioned=False))
+    return {"bubbles": obs, "detections": {c: len(dets[c]) for c in cams}, "edge": n_edge, "overlap": n_overlap}
+

@@ -1,0 +1,190 @@
+"""From per-frame observations to bubbles: tracking the 3D observations, joining fragments, trimming track ends,
+dropping tracks of two merged bubbles, single-view tracks, and one row per bubble.
+
+Heights are world z (+z up), metres; times in seconds.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from bubblebox_cal.reconstruction import shape, tracking
+
+
+@dataclasses.dataclass
+class Linked:
+    """The tracks of a sequence and what linking them did (counts for the summary)."""
+    tracks: list
+    rise_speed_prior_m_s: float
+    rise_speed_spread_m_s: float
+    fragments_joined: int = 0
+    ends_trimmed: int = 0
+    merged_tracks_dropped: int = 0
+    single_view_absorbed: int = 0
+    merged_single_view: int = 0
+
+
+def link(per_frame, options) -> Linked:
+    """per_frame: [(frame, time s, [Observation])] in time order -> the bubbles' tracks.
+
+    3D observations (stereo pairs and one-to-many overlaps) are tracked together; single-view ones join a
+    stereo track they shadow or are tracked per camera (their depth is a guess)."""
+    mono_mode = options.mono
+    groups = [(f, t, [o for o in obs if not o.monocular or mono_mode]) for f, t, obs in per_frame]
+    sized_groups = [(f, t, [o for o in g if o.sized]) for f, t, g in groups]
+    prior = tracking.estimate_rise_speed(sized_groups)
+    spread = tracking.rise_speed_spread(sized_groups, prior)
+    tracks = tracking.track(groups, prior_rise_m_s=prior, rise_spread_m_s=spread, max_gap=options.max_gap)
+    n_fragments = len(tracks)
+    tracks = tracking.merge_fragments(tracks, prior_rise_m_s=prior)
+    out = Linked(tracks, prior, spread, fragments_joined=n_fragments - len(tracks))
+    out.ends_trimmed = sum(_trim_ends(tr) for tr in tracks) if not mono_mode else 0
+    merged = _merged_tracks(tracks) if not mono_mode else set()
+    out.merged_tracks_dropped = len(merged)
+    tracks = [tr for k, tr in enumerate(tracks) if k not in merged]
+    if not mono_mode:
+        stereo_tracks = [tr for tr in tracks if len(tr.obs) >= options.min_track_frames]
+        for c in options.cams:
+            mono = []
+            for f, t, obs in per_frame:
+                keep = []
+                for o in obs:
+                    if o.monocular and o.camera == c:
+                        if o.merged:
+                            out.merged_single_view += 1   # two bubbles in one silhouette, unresolved: not a bubble
+                        elif _near_stereo_track(f, o, stereo_tracks):
+                            out.single_view_absorbed += 1    # an overlapping view of a tracked 3D bubble
+                        else:
+                            keep.append(o)
+                mono.append((f, t, keep))
+            mtr = tracking.track(mono, prior_rise_m_s=prior, rise_spread_m_s=spread, max_gap=options.max_gap)
+            tracks += [tr for tr in mtr if len(tr.obs) >= options.min_monocular_frames
+                       and not _shadows_stereo(tr, stereo_tracks)]
+    out.tracks = [tr for tr in tracks if len(tr.obs) >= (options.min_monocular_frames if tr.obs[0].monocular
+                                                         else options.min_track_frames)]
+    return out
+
+
+def bubble_rows(tracks, options) -> list[dict]:
+    """One row per bubble (ordered by first frame): volume = median over its clean stereo observations, rise
+    speed = slope of z(t), the upward crossing time of the flux plane, its path (world frame, m)."""
+    mono_mode, cams = options.mono, options.cams
+    rows = []
+    for k, tr in enumerate(sorted(tracks, key=lambda tr: (tr.frames[0], tr.id))):
+        sized = [o for o in tr.obs if o.sized and (mono_mode or not o.monocular)]
+        use = sized or [o for o in tr.obs if not o.monocular] or tr.obs
+        vol = float(np.median([o.volume_m3 for o in use]))
+        vol_np = float(np.median([o.volume_noprior_m3 for o in use]))
+        monocular = mono_mode or all(o.monocular for o in tr.obs)
+        path = np.array([o.centre_m for o in tr.obs])
+        tc = crossing_time(tr, options.flux_plane_z_m)
+        cam_of = {cams[0]} if mono_mode else {o.camera for o in tr.obs} if monocular else {None}
+        rows.append({"id": k, "camera": cam_of.pop() if len(cam_of) == 1 else None, "n_frames": len(tr.obs),
+                     "first_frame": tr.frames[0], "last_frame": tr.frames[-1],
+                     "volume_m3": vol, "volume_noprior_m3": vol_np,
+                     "equivalent_diameter_m": shape.equivalent_diameter(vol),
+                     "rise_speed_m_s": tracking.rise_speed(tr), "monocular": bool(monocular),
+                     "sized_frames": len(sized), "overlap_frames": int(sum(o.overlap for o in tr.obs)),
+                     "crossing_time_s": tc,
+                     "mean_centre_m": path.mean(0).tolist(), "frames": list(tr.frames), "path_m": path.tolist(),
+                     "semi_axes_m": np.median([o.semi_axes_m for o in use], axis=0).tolist()})
+    return rows
+
+
+def _shadows_stereo(mono, stereo_tracks) -> bool:
+    """True when most rays of a single-view track pass through a stereo track at the same frames: the
+    silhouette is a stereo bubble overlapping another in that view, not a separate bubble."""
+    hits = 0
+    for f, o in zip(mono.frames, mono.obs):
+        if _near_stereo_track(f, o, stereo_tracks):
+            hits += 1
+    return hits > 0.5 * len(mono.obs)
+
+
+def _track_position(st, f, max_extrapolate: int = 2):
+    """A stereo track's centre at frame f (linear inter-/extrapolation of its positioned observations), or
+    None when f is more than `max_extrapolate` frames outside it."""
+    if f < st.frames[0] - max_extrapolate or f > st.frames[-1] + max_extrapolate:
+        return None
+    fr = np.array([g for g, o in zip(st.frames, st.obs) if o.positioned], float)
+    X = np.array([o.centre_m for o in st.obs if o.positioned])
+    if len(fr) == 0:
+        return None
+    if len(fr) == 1:
+        return X[0]
+    if f < fr[0] or f > fr[-1]:   # the mean velocity of the 8 nearest observations (averages the zig-zag)
+        k = slice(0, 8) if f < fr[0] else slice(-8, None)
+        v = np.polyfit(fr[k], X[k], 1)[0]
+        ref = 0 if f < fr[0] else -1
+        return X[ref] + v * (f - fr[ref])
+    return np.array([np.interp(f, fr, X[:, k]) for k in range(3)])
+
+
+def _trim_ends(tr, *, max_dz_m: float = 0.002, max_trim: int = 3) -> int:
+    """Drop up to `max_trim` observations at either end of a track (>= 5 observations) whose height is off the
+    straight z(t) line of the rest by more than `max_dz_m` (a bubble rises steadily: such an end is a merged
+    silhouette or another bubble picked up while the track was young). Returns the number dropped."""
+    n = 0
+    for _ in range(2 * max_trim):
+        if len(tr.obs) < 5:
+            break
+        t = np.asarray(tr.times)
+        z = np.array([o.centre_m[2] for o in tr.obs])
+        res = {}
+        for end, keep in ((0, slice(1, None)), (-1, slice(None, -1))):
+            p = np.polyfit(t[keep], z[keep], 1)
+            res[end] = abs(np.polyval(p, t[end]) - z[end])
+        end = max(res, key=res.get)
+        if res[end] <= max_dz_m:
+            break
+        for lst in (tr.frames, tr.times, tr.obs):
+            lst.pop(end)
+        n += 1
+    return n
+
+
+def _merged_tracks(tracks) -> set:
+    """Indices of 3D tracks that are two bubbles merged in both views: at most of their frames the centre of
+    another, at least as long, track (interpolated, or extrapolated up to 3 frames: a blob that splits into two
+    tracks) lies inside their (median) ellipsoid's largest semi-axis."""
+    out = set()
+    for i, a in enumerate(tracks):
+        r = float(np.max(np.median([o.semi_axes_m for o in a.obs], axis=0)))
+        hits = 0
+        for f, o in zip(a.frames, a.obs):
+            for j, b in enumerate(tracks):
+                if j == i or j in out or len(b.obs) < len(a.obs):
+                    continue
+                X = _track_position(b, f, max_extrapolate=3)
+                if X is not None and np.linalg.norm(X - o.centre_m) < r:
+                    hits += 1
+                    break
+        if hits > 0.5 * len(a.obs):
+            out.add(i)
+    return out
+
+
+def _near_stereo_track(f, o, stereo_tracks) -> bool:
+    r = 1.5 * float(np.max(o.semi_axes_m))
+    for st in stereo_tracks:
+        X = _track_position(st, f)
+        if X is not None and _ray_point_distance(*o.ray, X) < r:
+            return True
+    return False
+
+
+def _ray_point_distance(o, d, X) -> float:
+    w = X - o
+    return float(np.linalg.norm(w - (w @ d) * d))
+
+
+def crossing_time(tr, z_ref):
+    """Time (s) at which a track's positioned path first crosses z = z_ref upwards (linear interpolation between
+    the observations on either side), or None when the path does not span the plane."""
+    sel = [(t, o.centre_m[2]) for t, o in zip(tr.times, tr.obs) if o.positioned]
+    for (t0, z0), (t1, z1) in zip(sel[:-1], sel[1:]):
+        if z0 < z_ref <= z1:
+            return t0 + (z_ref - z0) / (z1 - z0) * (t1 - t0)
+    return None
+
