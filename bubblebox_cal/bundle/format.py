@@ -1,7 +1,7 @@
 """The calibration bundle document: build, seal (checksum), write atomically, read + migrate + validate.
 
 A bundle is one JSON file (`bundle.json`); wherever a bundle path is expected, a directory holding
-`bundle.json` is accepted too. Layout: docs/bundle-format.md; schema: schema/bundle-v1.schema.json.
+`bundle.json` is accepted too. Layout: docs/bundle-format.md; schema: schema/bundle-v2.schema.json.
 Dependencies: numpy, jsonschema, stdlib (this module is imported by `load_bundle` on the box).
 """
 from __future__ import annotations
@@ -16,6 +16,7 @@ import socket
 from pathlib import Path
 
 from bubblebox_cal.bundle import canonical
+from bubblebox_cal.bundle import world as _world
 from bubblebox_cal.bundle.errors import BundleCorruptError, BundleError, BundleVersionError
 from bubblebox_cal.bundle.migrations import CURRENT_VERSION, MIGRATIONS, detect_version
 
@@ -78,8 +79,10 @@ def seal(doc: dict) -> dict:
 
 def make_bundle(rig, *, water, method: str, acquisition: dict | None = None, inputs: list | None = None,
                 operator: str | None = None, notes: str | None = None, validation: dict | None = None,
-                bundle_id: str | None = None, rig_description: str | None = None) -> dict:
+                bundle_id: str | None = None, rig_description: str | None = None, world: dict | None = None) -> dict:
     """A sealed bundle document from a `Rig`.
+
+    world: the `world` section (`world.section(...)`); default unknown (reconstruct then needs `--up auto`).
 
     water: refractive index (float) or a dict with at least `refractive_index` (the water the housings were
     calibrated in). inputs: [{"kind": "session"|"calibmar-camera"|..., "path": ..., "sha256": ...}].
@@ -105,6 +108,7 @@ def make_bundle(rig, *, water, method: str, acquisition: dict | None = None, inp
         "bundle_id": bundle_id or f"bb-{now[:19].replace('-', '').replace(':', '')}Z-{secrets.token_hex(3)}",
         "created_utc": now,
         "rig": rig_d,
+        "world": dict(world) if world else dict(_world.UNKNOWN),
         "water": dict(water),
         "acquisition": dict(acquisition or {}),
         "provenance": {"software": {"name": "bubblebox", "version": __version__}, "created_utc": now,
@@ -137,6 +141,18 @@ def with_validation(doc: dict, validation: dict) -> dict:
     prov = dict(new["provenance"])
     prov["history"] = list(prov.get("history", [])) + [
         {"event": "validated", "utc": validation.get("validated_utc", utc_now()), "verdict": validation["verdict"]}]
+    new["provenance"] = prov
+    return seal(new)
+
+
+def with_world(doc: dict, world: dict) -> dict:
+    """A re-sealed copy of `doc` with a new `world` section (and a provenance history entry). The verdict is
+    kept: the world frame does not change the rig the gates checked."""
+    new = {k: v for k, v in doc.items() if k != canonical.CHECKSUM_FIELD}
+    new["world"] = dict(world)
+    prov = dict(new["provenance"])
+    prov["history"] = list(prov.get("history", [])) + [
+        {"event": "world-frame-set", "utc": utc_now(), "source": world["source"]}]
     new["provenance"] = prov
     return seal(new)
 

@@ -58,9 +58,63 @@ def read_rig_json(path, names: list[str]) -> dict:
     return out
 
 
+def read_world_file(path) -> np.ndarray:
+    """world_from_rig (4x4) from a JSON file: {"world_from_rig": 4x4} or a bare 4x4 list; checked rigid."""
+    from bubblebox_cal.bundle.world import WorldFrameError, check_world_from_rig
+
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise WorldFrameError(f"--world-from-rig {p}: cannot read it ({e.strerror})") from None
+    except json.JSONDecodeError as e:
+        raise WorldFrameError(f"--world-from-rig {p}: not valid JSON (line {e.lineno}: {e.msg})") from None
+    T = d.get("world_from_rig") if isinstance(d, dict) else d
+    if T is None:
+        raise WorldFrameError(f"--world-from-rig {p}: missing field 'world_from_rig' (a 4x4 matrix, rig -> world)")
+    return check_world_from_rig(T, f"{p}: world_from_rig")
+
+
+def world_section(rig, *, up=None, world_from_rig_file=None, rig_json=None, board_view=None) -> dict | None:
+    """The `world` section from at most one of: `up` ("X,Y,Z" in the rig frame; origin where the optical axes
+    meet), a 4x4 file, a reference board view ((session, frame, board, mount)), or a RIG.json that carries
+    one (`bubblebox-cal stereo --world-board`). None when none is given."""
+    from bubblebox_cal.bundle import world
+
+    given = [k for k, v in (("--up", up), ("--world-from-rig", world_from_rig_file),
+                            ("--world-board", board_view)) if v is not None]
+    if len(given) > 1:
+        raise world.WorldFrameError(f"{' and '.join(given)}: give one way to set the world frame")
+    if up is not None:
+        u = world.parse_up(up)
+        return world.section(world.world_from_up(u, world.optical_axes_meeting_point(rig)), "given",
+                             description=f"up = {up} (rig frame) given at import; origin where the cameras' "
+                                         "optical axes meet")
+    if world_from_rig_file is not None:
+        return world.section(read_world_file(world_from_rig_file), "given",
+                             description=f"world_from_rig from {world_from_rig_file}")
+    if board_view is not None:
+        from bubblebox_cal.calibration.world_board import world_from_session
+
+        session, frame, board, mount = board_view
+        return world_from_session(rig, session, frame, board, mount)
+    if rig_json is not None:
+        d = json.loads(Path(rig_json).read_text(encoding="utf-8"))
+        if isinstance(d, dict) and isinstance(d.get("world"), dict) and d["world"].get("world_from_rig"):
+            w = d["world"]
+            return world.section(w["world_from_rig"], w["source"], up_sigma_deg=w.get("up_sigma_deg"),
+                                 origin_sigma_m=w.get("origin_sigma_m"), description=w.get("description"),
+                                 details=w.get("details"), where=f"{rig_json}: world.world_from_rig")
+    return None
+
+
 def import_bundle(cameras: list[tuple[str | None, str]], rig_json=None, *, water_index: float | None = None,
-                  operator: str | None = None, notes: str | None = None, session=None) -> dict:
-    """cameras: [(name or None, camera file)] in rig order -> a sealed, NOT_VALIDATED bundle document."""
+                  operator: str | None = None, notes: str | None = None, session=None, up=None,
+                  world_from_rig_file=None, world_board: tuple | None = None) -> dict:
+    """cameras: [(name or None, camera file)] in rig order -> a sealed, NOT_VALIDATED bundle document.
+
+    The world frame (`world_section`): `up`, `world_from_rig_file`, `world_board` = (frame, board, mount) of
+    a reference view in `session`, or the one `rig_json` carries; unknown otherwise."""
     from bubblebox_cal.io.calibmar import CameraFileError, read_calibmar_with_pose
     from bubblebox_cal.io.camera_files import load_camera
     from bubblebox_cal.geometry.rig import Rig
@@ -109,6 +163,15 @@ def import_bundle(cameras: list[tuple[str | None, str]], rig_json=None, *, water
         inputs.append(session_fingerprint(session))
         acquisition = acquisition_from_session(session)
     rig = Rig(cams, T)
+    if world_board is not None and session is None:
+        from bubblebox_cal.bundle.world import WorldFrameError
+
+        raise WorldFrameError("--world-board needs --session (the calibration session holding the reference view)")
+    world = world_section(rig, up=up, world_from_rig_file=world_from_rig_file, rig_json=rig_json,
+                          board_view=None if world_board is None else (session, *world_board))
+    if world_from_rig_file is not None:
+        inputs.append({"kind": "world-from-rig", "path": str(world_from_rig_file),
+                       "sha256": _sha(Path(world_from_rig_file))})
     return make_bundle(rig, water={"refractive_index": float(water_index), "source": "import"},
                        method="import", inputs=inputs, operator=operator, notes=notes,
-                       rig_description=source, acquisition=acquisition)
+                       rig_description=source, acquisition=acquisition, world=world)

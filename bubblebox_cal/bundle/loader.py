@@ -9,7 +9,10 @@ import dataclasses
 import os
 from pathlib import Path
 
+import numpy as np
+
 from bubblebox_cal.geometry.rig import Rig
+from bubblebox_cal.bundle.world import HOW_TO_SET, UNKNOWN, WorldFrameError
 from bubblebox_cal.bundle.errors import BundleNotValidatedError
 from bubblebox_cal.bundle.format import read_bundle, rig_of
 
@@ -28,6 +31,7 @@ class BundleInfo:
     provenance: dict
     acquisition: dict
     document: dict = dataclasses.field(repr=False)
+    world: dict = dataclasses.field(default_factory=lambda: dict(UNKNOWN))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +48,20 @@ class BundleRig(Rig):
     @property
     def verdict(self) -> str:
         return self.info.verdict
+
+    @property
+    def world_from_rig(self) -> np.ndarray | None:
+        """The bundle's world frame (4x4; +z up against gravity), None when the bundle does not know it."""
+        T = self.info.world.get("world_from_rig") if self.info else None
+        return None if T is None else np.asarray(T, float)
+
+    def in_world(self, world_from_rig=None) -> Rig:
+        """The same cameras with poses `world_from_camera` (this bundle's world frame, or the 4x4 given):
+        every position the rig projects or back-projects is then in the world frame."""
+        W = self.world_from_rig if world_from_rig is None else np.asarray(world_from_rig, float)
+        if W is None:
+            raise WorldFrameError(f"{self.info.path}: the bundle has no world frame (where up is); {HOW_TO_SET}")
+        return Rig(dict(self.cameras), {k: W @ T for k, T in self.rig_from_camera.items()})
 
     def with_water(self, water) -> "BundleRig":
         """The same rig for other water: a refractive index, or an object with `refractive_index`
@@ -86,6 +104,7 @@ def load_bundle(path: str | os.PathLike, *, allow_unvalidated: bool = False,
     rig = rig_of(doc, str(f))
     info = BundleInfo(path=f, bundle_id=doc["bundle_id"], sha256=doc["checksum"]["sha256"], verdict=v["verdict"],
                       reason=v["reason"], created_utc=doc["created_utc"], water_at_calibration=doc["water"],
-                      validation=v, provenance=doc["provenance"], acquisition=doc["acquisition"], document=doc)
+                      validation=v, provenance=doc["provenance"], acquisition=doc["acquisition"], document=doc,
+                      world=doc["world"])
     return BundleRig(rig.cameras, rig.rig_from_camera, info=info,
                      water_index=float(doc["water"]["refractive_index"]))

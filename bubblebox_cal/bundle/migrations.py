@@ -9,7 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 
-CURRENT_VERSION = 1
+CURRENT_VERSION = 2
 
 
 def detect_version(doc: dict):
@@ -69,7 +69,31 @@ def migrate_v0_to_v1(doc: dict) -> dict:
     }
 
 
+# ------------------------------------------------------------------------------------------ version 1
+def v1_checksum_problem(doc: dict):
+    """v1 kept the RFC 8785 content checksum of the current format."""
+    from bubblebox_cal.bundle import canonical
+
+    return canonical.checksum_problem(doc)
+
+
+def migrate_v1_to_v2(doc: dict) -> dict:
+    """v2 adds the `world` section (world_from_rig, source, uncertainty); a v1 bundle's world is unknown. The
+    verdict is kept: v1 recorded its thresholds, and the rig did not change."""
+    from bubblebox_cal.bundle.world import UNKNOWN
+
+    new = {k: v for k, v in doc.items() if k != "checksum"}
+    new["version"] = 2
+    new["world"] = dict(UNKNOWN)
+    prov = dict(new["provenance"])
+    prov["history"] = list(prov.get("history", [])) + [
+        {"event": "migrated", "from_version": 1, "to_version": 2, "world": "unknown"}]
+    new["provenance"] = prov
+    return new
+
+
 # `MIGRATIONS[v]`: (schema file of version v, integrity check of version v, migration v -> v+1)
 MIGRATIONS = {
     0: ("bundle-v0.schema.json", v0_checksum_problem, migrate_v0_to_v1),
+    1: ("bundle-v1.schema.json", v1_checksum_problem, migrate_v1_to_v2),
 }

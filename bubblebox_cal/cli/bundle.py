@@ -25,6 +25,14 @@ def add_arguments(p):
     i.add_argument("--notes", help="free text kept in the provenance")
     i.add_argument("--session", help="the calibration session: its trigger/exposure settings and fingerprint "
                    "go into the bundle")
+    i.add_argument("--up", metavar="X,Y,Z", help="world frame: the up direction (against gravity) in the rig frame; "
+                   "the origin is the point nearest the cameras' in-water optical axes")
+    i.add_argument("--world-from-rig", metavar="FILE", help="world frame: JSON with a 4x4 world_from_rig (rigid)")
+    i.add_argument("--world-board", type=int, metavar="VIEW", help="world frame: the frame index of a reference "
+                   "board view in --session (board hung plumb or laid level at the world origin)")
+    i.add_argument("--world-board-mount", choices=("plumb", "level"), default="plumb",
+                   help="how the reference board was mounted (default plumb: vertical, rows horizontal, top up)")
+    i.add_argument("--target", help="board spec of the reference view (with --world-board)")
     i.add_argument("--force", action="store_true", help="overwrite an existing bundle")
     e = sub.add_parser("export", help="write mrcal .cameramodel, OpenCV FileStorage YAML or calibmar yaml")
     e.add_argument("bundle")
@@ -56,11 +64,22 @@ def run(args) -> int:
             dest = Path(args.out) if args.out.endswith(".json") else Path(args.out) / "bundle.json"
             if dest.exists() and not args.force:
                 raise InputError(f"{dest} exists; choose another --out or pass --force")
+            board = None
+            if args.world_board is not None:
+                if not args.target:
+                    raise InputError("--world-board: give --target SPEC (the board of the reference view)")
+                from bubblebox_cal.calibration.targets import load_target
+
+                board = load_target(args.target)
             doc = import_bundle(cams, args.rig, water_index=args.water_index, operator=args.operator,
-                                notes=args.notes, session=args.session)
+                                notes=args.notes, session=args.session, up=args.up,
+                                world_from_rig_file=args.world_from_rig,
+                                world_board=None if board is None else (args.world_board, board,
+                                                                        args.world_board_mount))
             f = write_bundle(doc, args.out)
             emit(args, {"bundle": str(f), "bundle_id": doc["bundle_id"], "sha256": doc["checksum"]["sha256"],
-                        "verdict": doc["validation"]["verdict"], "cameras": [c["name"] for c in doc["rig"]["cameras"]]},
+                        "verdict": doc["validation"]["verdict"], "cameras": [c["name"] for c in doc["rig"]["cameras"]],
+                        "world": doc["world"]},
                  f"wrote {f} ({doc['bundle_id']}, sha {short_id(doc)}), verdict NOT_VALIDATED: run "
                  f"`bubblebox-cal validate {f} --session SESSION --target SPEC`")
             return 0
@@ -78,6 +97,9 @@ def run(args) -> int:
                  f"{doc['provenance']['software']['name']} {doc['provenance']['software']['version']} "
                  f"({doc['provenance']['method']})",
                  f"water at calibration: n = {doc['water']['refractive_index']}",
+                f"world frame: {doc['world']['source']}" + (
+                    f", up in rig {[round(x, 4) for x in doc['world']['world_from_rig'][2][:3]]}"
+                    if doc['world']['world_from_rig'] else " (reconstruct needs --up auto)"),
                  f"verdict: {v['verdict']} — {v['reason']}"]
         for c in doc["rig"]["cameras"]:
             h = c.get("housing", {}).get("kind", "none")

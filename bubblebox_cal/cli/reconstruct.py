@@ -9,8 +9,10 @@ name (give --fps when frames carry no timestamps). DIR receives bubbles.csv, bub
 (docs/reconstruction.md). A bundle not validated is refused unless --allow-unvalidated.
 
 --cameras picks the pair (any two cameras of the bundle) or one camera for monocular mode (fixed
-pixel-to-mm ratio at --mono-distance-m, default the corridor centre). flux_m3_s counts the bubbles crossing
-the plane z = --flux-plane-z-m (rig frame) upwards, per second.
+pixel-to-mm ratio at --mono-distance-m, default the corridor centre). Everything vertical (rise speeds, the
+flux plane, the size prior, the tracking gates) is in the bundle's world frame (+z up); a bundle without one is
+refused unless --up auto (the vertical from the bubbles' mean rise direction, flagged). flux_m3_s counts the
+bubbles crossing the plane z = --flux-plane-z-m (world frame) upwards, per second.
 
 examples:
   bubblebox-cal reconstruct bundle.json seq --out result
@@ -33,7 +35,7 @@ def add_arguments(p):
                    help="monocular mode: assumed camera-to-bubble distance along the optical axis (m); default "
                         "the camera's distance to the corridor centre")
     p.add_argument("--flux-plane-z-m", type=float, default=0.0,
-                   help="height (rig frame, m) of the horizontal plane whose crossings give the flux (default 0, "
+                   help="height (world frame, m) of the horizontal plane whose crossings give the flux (default 0, "
                         "the corridor centre)")
     p.add_argument("--roi", default="none", metavar="auto|none|X,Y,W,H",
                    help="region of interest per camera: 'auto' (motion heat map, paper §3.1; heat-map PNGs in "
@@ -48,6 +50,9 @@ def add_arguments(p):
     p.add_argument("--workers", type=int, default=1,
                    help="processes for the per-frame work (default 1; frames are independent up to tracking, "
                         "so N cores give ~N times the frames per second, docs/benchmarks.md)")
+    p.add_argument("--up", choices=("auto",), default=None,
+                   help="'auto': estimate the vertical from the bubbles' mean rise direction (flagged) where the "
+                        "bundle has no world frame; default: the bundle's world frame (refused without one)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -59,8 +64,9 @@ def run(args) -> int:
 
     from bubblebox_cal.bundle.errors import BundleNotValidatedError
     from bubblebox_cal.bundle.loader import load_bundle
+    from bubblebox_cal.reconstruction import vertical
     from bubblebox_cal.reconstruction.outputs import merged_summary, write_outputs
-    from bubblebox_cal.reconstruction.pipeline import ReconstructionOptions, reconstruct
+    from bubblebox_cal.reconstruction.pipeline import ReconstructionOptions, reconstruct_bundle
 
     if args.fps is not None and args.fps <= 0:
         raise InputError(f"--fps {args.fps}: give a positive frame rate in Hz")
@@ -94,6 +100,8 @@ def run(args) -> int:
     options = ReconstructionOptions(cams=cams, fps=args.fps, mono_distance_m=args.mono_distance_m,
                                     flux_plane_z_m=args.flux_plane_z_m, roi=roi, deblur=deblur,
                                     shape_method=args.shape, workers=args.workers)
+    if args.up is None:
+        vertical.world_frame(rig)   # refuses a bundle without a world frame before any work
     session = open_session(args.sequence)
     n = len(session.synchronized_frames(list(cams)))
     bar = None
@@ -101,7 +109,8 @@ def run(args) -> int:
         from tqdm import tqdm
         bar = tqdm(total=n, desc="reconstructing", unit="frame")
     try:
-        result = reconstruct(rig, session, options, progress=(lambda i: bar.update(1)) if bar else None)
+        result = reconstruct_bundle(rig, session, options, up=args.up or "bundle",
+                                    progress=(lambda i: bar.update(1)) if bar else None)
     finally:
         if bar:
             bar.close()

@@ -17,6 +17,11 @@ def add_arguments(p):
     p.add_argument("--target", required=True, help="board spec")
     p.add_argument("--cameras", required=True, help="comma-separated camera files, in session camera order")
     p.add_argument("--refine-housings", action="store_true", help="estimate the housings jointly")
+    p.add_argument("--world-board", type=int, metavar="VIEW", help="frame index of a reference board view in the "
+                   "session (board hung plumb or laid level at the world origin): result.json gains the world "
+                   "frame (world_from_rig, +z up), which `bundle import --rig result.json` carries into the bundle")
+    p.add_argument("--world-board-mount", choices=("plumb", "level"), default="plumb",
+                   help="how the reference board was mounted (default plumb: vertical, rows horizontal, top up)")
     p.add_argument("--out", required=True, help="output folder")
 
 
@@ -40,12 +45,24 @@ def run(args) -> int:
         rep = calibrate_stereo(dict(zip(names, cams)), views, refine_housings=args.refine_housings)
     except (TargetSpecError, InitializationError, DegenerateInputError, ValueError, OSError) as e:
         raise InputError(str(e)) from None
-    doc = write_outputs(rep, args.out)
+    extra = None
+    if args.world_board is not None:
+        from bubblebox_cal.calibration.world_board import world_from_views
+        from bubblebox_cal.geometry.rig import Rig
+
+        r = rep.result
+        extra = {"world": world_from_views(Rig(dict(r.cameras), dict(r.rig_from_camera)), views, args.world_board,
+                                           board, args.world_board_mount, source_name=" ".join(args.session))}
+    doc = write_outputs(rep, args.out, extra=extra)
     lines = [f"stereo: RMS {doc['rms_px']:.3f} px over {len(views)} views -> {args.out}"]
     for k, T in rep.result.rig_from_camera.items():
         t = np.asarray(T)[:3, 3] * 1e3
         lines.append(f"  rig_from_{k}: t = [{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] mm")
     lines.append(f"  triangulation std at the corridor centre: {rep.triangulation_std_m * 1e3:.4f} mm")
+    if extra:
+        w = extra["world"]
+        lines.append(f"  world frame from board view {args.world_board} ({args.world_board_mount}): up in rig "
+                     f"{np.round(np.asarray(w['world_from_rig'])[2, :3], 4).tolist()} +- {w['up_sigma_deg']:.3f} deg")
     if rep.trust:
         lines.append(f"  trust: {rep.trust}")
     lines += [f"  warning: {w}" for w in doc.get("warnings", [])]

@@ -191,8 +191,9 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
             if not np.isfinite(r * rh * vol) or r > max_size_ratio or rh > max_size_ratio:
                 gate[i, j] = False
                 continue
+            epi = float(cost[i, j])
             cost[i, j] += 20.0 * (r - 1.0)
-            cand[(i, j)] = (x, axes, vol, vol_np)
+            cand[(i, j)] = (x, axes, vol, vol_np, epi, float(g))
     pairs = matching.assign(cost, gate)
     obs = []
     used = {a: set(), b: set()}
@@ -203,8 +204,9 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
             rig, [([(a, dets[a][i].contour, images[a], thr[a]), (b, dets[b][j].contour, images[b], thr[b])],
                    cand[(i, j)][0]) for i, j in pairs], prior="vertical-axis", ambiguity=False)
     for (i, j), fit in zip(pairs, fits):
-        x, axes, vol, vol_np = cand[(i, j)]
-        o = Observation(centre_m=x, semi_axes_m=axes, volume_m3=vol, volume_noprior_m3=vol_np)
+        x, axes, vol, vol_np, epi, gap = cand[(i, j)]
+        o = Observation(centre_m=x, semi_axes_m=axes, volume_m3=vol, volume_noprior_m3=vol_np, epipolar_px=epi,
+                        ray_gap_m=gap)
         if fit is not None:
             o.volume_moments_m3 = vol
             if fit.success:   # the cone fit's spheroid; its centre is a 3D measurement too

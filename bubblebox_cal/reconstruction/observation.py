@@ -17,6 +17,8 @@ class Observation:
     sized: its size may enter the bubble's volume. positioned: its centre is a 3D measurement.
     merged: a single-view silhouette that looks like two bubbles. shape_failed: the cone fit failed (no size).
     volume_moments_m3: the second-moment volume where the cone fit replaced it.
+    epipolar_px / ray_gap_m (stereo pairs): distance of the second view's centre from the first view's
+    refractive epipolar curve (px), and the distance between the two centre rays (m).
 
     Read access by field name (`obs["centre_m"]`, `obs.get("camera")`) serves record-style consumers.
     """
@@ -33,6 +35,8 @@ class Observation:
     merged: bool = False
     shape_failed: bool = False
     volume_moments_m3: float | None = None
+    epipolar_px: float | None = None
+    ray_gap_m: float | None = None
 
     def __getitem__(self, key: str):
         if key not in _FIELDS:

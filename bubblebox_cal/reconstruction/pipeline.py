@@ -17,7 +17,7 @@ from bubblebox_cal.reconstruction.observation import Observation
 from bubblebox_cal.reconstruction.options import SHAPE_METHODS, ReconstructionError, ReconstructionOptions
 from bubblebox_cal.reconstruction.summary import FrameStats, summarize
 
-__all__ = ["reconstruct", "reconstruct_frame", "ReconstructionOptions", "ReconstructionError", "Observation",
+__all__ = ["reconstruct", "reconstruct_bundle", "reconstruct_frame", "ReconstructionOptions", "ReconstructionError", "Observation",
            "SHAPE_METHODS"]
 
 
@@ -68,6 +68,33 @@ def reconstruct(rig, session, options: ReconstructionOptions | None = None, *, p
     rows = _tracks.bubble_rows(linked.tracks, opt)
     summary = summarize(rows, linked, stats, opt, rig=rig, preprocessor=pre)
     return {"tracks": linked.tracks, "rows": rows, "summary": summary, "preprocessor": pre}
+
+
+def reconstruct_bundle(bundle_rig, session, options: ReconstructionOptions | None = None, *, up: str = "bundle",
+                       progress=None) -> dict:
+    """`reconstruct` in the world frame of a loaded bundle (`up="bundle"`; refused when the bundle has none) or
+    of the vertical estimated from the bubbles (`up="auto"`: a first pass with second-moment sizes, then the
+    reconstruction in the estimated frame). The summary says which vertical was used (`up_in_rig`,
+    `up_source`, `up_sigma_deg`) and how far the bubbles' mean rise direction is from it (`up_deviation_deg`,
+    flagged above `vertical.UP_DEVIATION_FLAG_DEG` + 3 standard errors)."""
+    from bubblebox_cal.reconstruction import vertical
+
+    opt = options or ReconstructionOptions()
+    world = vertical.world_frame(bundle_rig, up)
+    if world["world_from_rig"] is None:
+        world, _ = vertical.estimate_world(bundle_rig, session, opt, reconstruct)
+    result = reconstruct(bundle_rig.in_world(world["world_from_rig"]), session, opt, progress=progress)
+    fields, flags = vertical.vertical_check(result["tracks"], world)
+    s = result["summary"]
+    s.update(fields)
+    s["world_from_rig"] = np.asarray(world["world_from_rig"]).tolist()
+    if world["up_source"] == "estimated-from-bubbles":
+        s["up_tracks"] = world.get("up_tracks")
+        s["flags"].append(f"vertical estimated from the bubbles' mean rise direction ({world.get('up_tracks')} tracks,"
+                          f" +- {world['up_sigma_deg']:.2f} deg): currents tilt it; set the bundle's world frame "
+                          "for results you can trust")
+    s["flags"] += flags
+    return result
 
 
 def _check(opt: ReconstructionOptions, rig, session) -> None:

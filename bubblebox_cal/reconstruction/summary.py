@@ -104,7 +104,7 @@ def summarize(rows, linked, stats: FrameStats, options, *, rig, preprocessor=Non
         "flux_m3_s": flux, "flux_ml_s": flux * 1e6, "flux_ml_min": flux * 6e7,
         "flux_reference_plane_z_m": options.flux_plane_z_m, "flux_crossing_count": len(crossing),
         "flux_definition": "volume of the tracked bubbles crossing the horizontal plane z = "
-                           "flux_reference_plane_z_m (rig frame) upwards, per second of sequence",
+                           "flux_reference_plane_z_m (world frame, +z up) upwards, per second of sequence",
         "flux_tracked_m3_s": float(vols.sum() / duration) if len(rows) and duration > 0 else 0.0,
         "flux_tracked_definition": "total volume of the distinct bubbles tracked / sequence duration",
         "duration_s": duration, "frames": len(stats.frames), "detections": stats.detections,

@@ -44,7 +44,7 @@ def simulate_session(out: str | Path, vrig: VirtualRig, board: Board, n_poses: i
                      medium: str = "water", housing: str = "housing", kind: str = "good", supersample: int = 3,
                      noise_sigma: float = 1.0, blur_sigma_px: float = 0.6, realistic: bool = True,
                      jpeg_quality: int | None = None, video_codec: str | None = None, defocus=None,
-                     overwrite: bool = False,
+                     overwrite: bool = False, reference: str | None = None,
                      progress: bool = True, durable: bool = True) -> dict:
     """Plan `n_poses` board poses of `kind`, render every camera, write the session to `out`; returns a summary.
 
@@ -55,6 +55,9 @@ def simulate_session(out: str | Path, vrig: VirtualRig, board: Board, n_poses: i
     video_codec: pass each camera's frame sequence through that video codec (FourCC, e.g. "mp4v"); the images
     are then written after all frames are rendered (a video is compressed as a whole).
     defocus: `render.Defocus` (depth of field) for every frame.
+    reference: "plumb" or "level": one more, last frame with the board hung plumb (rows horizontal, top up)
+    or laid level (face up) at the corridor centre, seen by every camera: the reference view a world frame
+    is set from (its frame index is `summary["reference_frame"]`).
     """
     from tqdm import tqdm
 
@@ -63,6 +66,9 @@ def simulate_session(out: str | Path, vrig: VirtualRig, board: Board, n_poses: i
     names = rig.names
     plans = pose_generators.plan_session(rig, board, n_poses, kind=kind, medium=medium,
                                          corridor=vrig.corridor, rng=rng)
+    if reference is not None:
+        plans.append(pose_generators.FramePlan(pose_generators.reference_board_pose(rig, board, reference),
+                                               list(names), mode=f"reference:{reference}"))
     lighting = Lighting.water(realistic) if medium == "water" else Lighting.air(realistic)
     if medium == "water":
         lighting = Lighting(background=lighting.background, vignetting=lighting.vignetting)
@@ -146,6 +152,8 @@ def simulate_session(out: str | Path, vrig: VirtualRig, board: Board, n_poses: i
             np.ones(sum(len(c) for c in coverage_px[n]), bool)) for n in names}
         summary["stereo_frames"] = sum(
             1 for p in plans if len(p.cameras) > 1 and p.mode == "stereo")
+        if reference is not None:
+            summary["reference_frame"] = len(plans) - 1
         summary["seconds"] = round(time.monotonic() - t0, 2)
         atomic_write_json(gt / "summary.json", summary, durable=durable)
     return summary
@@ -161,8 +169,12 @@ def _rig_truth(rig, vrig: VirtualRig, medium: str, housing: str) -> dict:
     first = rig.names[0]
     for c in d["cameras"]:
         c[f"{first}_from_camera"] = (rig.camera_from_rig(first) @ rig.rig_from_camera[c["name"]]).tolist()
+        c["world_from_camera"] = rig.rig_from_camera[c["name"]].tolist()
+    # the virtual tank's rig frame is the world (+z up, origin at the corridor centre): a calibrated rig in
+    # camera 0's frame has the true world_from_rig = world_from_camera of camera 0
     d.update(medium=medium, housing=housing, water_index=vrig.water_index if medium == "water" else 1.0,
-             rig_frame="corridor centre, +z up (docs/rig-format.md)", description=vrig.to_dict())
+             rig_frame="corridor centre, +z up (docs/rig-format.md)", description=vrig.to_dict(),
+             world_from_rig=np.eye(4).tolist())
     return d
 
 

@@ -603,6 +603,8 @@ def simulate_sequence(rig, out, bubbles: list[BubbleSpec], *, frames: int, fps: 
         if ray_cache else {c: None for c in cameras}
     truth = {"format": "bubblebox-bubble-truth", "version": 2, "rig": rig_name, "fps": fps, "frames": frames,
              "frame": "rig", "units": "m, s", "cameras": list(cameras), "scene": scene,
+             "world_from_rig": np.eye(4).tolist(),   # the virtual tank's rig frame is the world (+z up)
+             "world_from_camera": {c: rig.rig_from_camera[c].tolist() for c in cameras},
              "scene_meta": scene_meta or {}, "supersample": supersample, "noise_dn": noise,
              "blur": blur.to_dict(),
              "rise_speed_definition": "mean vertical speed dz/dt of the centre (exact: z is linear in t)",

@@ -93,6 +93,20 @@ def board_pose(board: Board, centre, facing, up=(0.0, 0.0, 1.0), spin_rad: float
     return T
 
 
+def reference_board_pose(rig: Rig, board: Board, mount: str) -> np.ndarray:
+    """`rig_from_board` of a reference view at the rig origin (the corridor centre; rig +z up): "plumb" =
+    vertical, facing the mean horizontal viewing direction of the cameras, rows horizontal, top row up;
+    "level" = face up, rows along the cameras' mean horizontal viewing direction."""
+    look = sum(T[:3, 2] for T in rig.rig_from_camera.values())
+    look = np.array([look[0], look[1], 0.0])
+    look /= np.linalg.norm(look)
+    if mount == "plumb":
+        return board_pose(board, (0.0, 0.0, 0.0), -look, up=(0.0, 0.0, 1.0))
+    if mount == "level":
+        return board_pose(board, (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), up=look)
+    raise ValueError(f"reference board mount {mount!r}: use plumb or level")
+
+
 def _tilt(f: np.ndarray, angle: float, azimuth: float) -> np.ndarray:
     """`f` tilted by `angle` towards the direction `azimuth` around it."""
     a = np.array([1.0, 0.0, 0.0]) if abs(f[0]) < 0.9 else np.array([0.0, 1.0, 0.0])

@@ -167,7 +167,8 @@ def test_v0_bundles_are_migrated_on_read(tmp_path):
     f = tmp_path / "old.json"
     f.write_text(json.dumps(_v0_document(rig)))
     doc, _ = read_bundle(f)
-    assert doc["version"] == 1 and doc["water"]["refractive_index"] == 1.337
+    assert doc["version"] == 2 and doc["water"]["refractive_index"] == 1.337
+    assert doc["world"]["source"] == "unknown" and doc["world"]["world_from_rig"] is None
     assert doc["validation"]["verdict"] == "NOT_VALIDATED"  # v0 kept no thresholds: re-validate
     loaded = load_bundle(f, allow_unvalidated=True)
     pts = np.array([[0.01, 0.02, 0.3], [-0.03, 0.01, 0.28]])

@@ -10,15 +10,19 @@ import pytest
 
 from bubblebox_cal.bundle.format import make_bundle, with_validation, write_bundle
 from bubblebox_cal.cli import main
+from bubblebox_cal.bundle import world
 from bubblebox_cal.simulation.rig_file import load_rig
 
 N_BUBBLES, N_FRAMES = 15, 12
+# a virtual-tank rig's frame is the world (+z up, origin at the corridor centre)
+NOMINAL_WORLD = world.section(np.eye(4), "nominal-rig-file")
 pytestmark = pytest.mark.xdist_group("reconstruction")  # one worker renders the shared sequence once
 
 
 def _bundle(path, validated=True):
     vr = load_rig("bubblebox-flatport")
-    doc = make_bundle(vr.rig("water"), water=vr.water_index, method="test: true rig", operator="tester")
+    doc = make_bundle(vr.rig("water"), water=vr.water_index, method="test: true rig", operator="tester",
+                      world=NOMINAL_WORLD)
     if validated:
         doc = with_validation(doc, {"verdict": "PASS", "reason": "test verdict", "checks": [],
                                     "validated_utc": "2026-01-01T00:00:00Z", "profile": {"name": "test"}})
@@ -167,7 +171,8 @@ def test_missing_sequence_is_a_clear_input_error(run, tmp_path, capsys):
 def test_wrong_bundle_is_flagged_or_refused(run, tmp_path, capsys):
     # same image size, other rig (dome ports, other geometry): the epipolar curves miss -> flagged
     vr = load_rig("bubblebox-deepsea")
-    doc = make_bundle(vr.rig("water"), water=vr.water_index, method="test: wrong rig", operator="tester")
+    doc = make_bundle(vr.rig("water"), water=vr.water_index, method="test: wrong rig", operator="tester",
+                      world=NOMINAL_WORLD)
     wrong = write_bundle(doc, tmp_path / "deepsea.json")
     out = tmp_path / "o"
     assert main(["reconstruct", str(wrong), str(run["seq"]), "--out", str(out), "--allow-unvalidated",
@@ -177,7 +182,8 @@ def test_wrong_bundle_is_flagged_or_refused(run, tmp_path, capsys):
     assert run["summary"]["stereo_match_rate"] > 0.8
     # other image size: refused with the sizes named
     vr = load_rig("gopro-tank")
-    doc = make_bundle(vr.rig("water"), water=vr.water_index, method="test: wrong rig", operator="tester")
+    doc = make_bundle(vr.rig("water"), water=vr.water_index, method="test: wrong rig", operator="tester",
+                      world=NOMINAL_WORLD)
     gopro = write_bundle(doc, tmp_path / "gopro.json")
     capsys.readouterr()
     assert main(["reconstruct", str(gopro), str(run["seq"]), "--out", str(tmp_path / "o2"), "--allow-unvalidated",
