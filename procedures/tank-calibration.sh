@@ -1,19 +1,25 @@
 #!/usr/bin/env bash
 # Tank calibration of the Bubble Box, before a dive.
 #
-#   procedures/tank-calibration.sh AIR_SESSION WATER_SESSION OUT_DIR [TARGET] [PORT]
+#   procedures/tank-calibration.sh AIR_SESSION WATER_SESSION OUT_DIR [TARGET] [PORT] [WORLD_VIEW [MOUNT]]
 #
 # AIR_SESSION: each camera in air (housing off) looking at the board, 20-40 views at varied tilt and distance.
 # WATER_SESSION: both cameras in their housings in the tank, the board seen by both at once (ChArUco partial
 # views are fine). Sessions are capture folders (bubblebox-ctrl capture) or image folders.
 # TARGET: board spec (default the 20 x 14 cm ChArUco that fits the corridor). PORT: flat or dome.
+# WORLD_VIEW: the frame index in WATER_SESSION of the reference view that sets the world frame (where up is):
+# the board hung plumb from its top edge (rows horizontal, checked with a plumb line along one side) at the
+# corridor centre, both cameras seeing it (MOUNT plumb, default), or laid face up on a levelled plate (MOUNT
+# level). Capture it last. Without it the bundle has no world frame and `reconstruct` needs --up auto.
 # Steps: caustic check -> intrinsics per camera -> housings + stereo -> validation -> bundle in OUT_DIR/bundle.
 # Exits non-zero at the first failing step; the bundle is written only when validation passes.
 set -euo pipefail
-[ $# -ge 3 ] || { sed -n '2,12p' "$0"; exit 2; }
+[ $# -ge 3 ] || { sed -n '2,16p' "$0"; exit 2; }
 AIR=$1 WATER=$2 OUT=$3
 TARGET=${4:-charuco:10x7:0.020:0.015:DICT_5X5_100}
 PORT=${5:-flat}
+WORLD=()
+[ -n "${6:-}" ] && WORLD=(--world-board "$6" --world-board-mount "${7:-plumb}")
 CAL=${BUBBLEBOX_CAL:-bubblebox-cal}
 mkdir -p "$OUT"
 
@@ -35,7 +41,9 @@ for c in "${cams[@]}"; do
 done
 
 echo "== 4/5 stereo (rig_from_camera, housings refined jointly)"
-"$CAL" stereo "$WATER" --target "$TARGET" --cameras "$(IFS=,; echo "${starts[*]}")" --refine-housings --out "$OUT/stereo"
+"$CAL" stereo "$WATER" --target "$TARGET" --cameras "$(IFS=,; echo "${starts[*]}")" --refine-housings \
+  ${WORLD[@]+"${WORLD[@]}"} --out "$OUT/stereo"
+[ ${#WORLD[@]} -gt 0 ] || echo "note: no WORLD_VIEW given: the bundle will have no world frame (reconstruct --up auto)"
 
 echo "== 5/5 bundle + validation (k-fold cross-validation included)"
 "$CAL" bundle import $(for c in "$OUT"/stereo/cam*.camera.json; do printf -- '--camera %s ' "$c"; done) \

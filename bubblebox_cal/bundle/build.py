@@ -1,4 +1,4 @@
-"""One call for the calibration (issue 7) and `make demo`: rig + observations -> validated, written bundle.
+"""One call for the calibration and `make demo`: rig + observations -> validated, written bundle.
 
     doc, path = build_bundle(rig, out="demo-output/bundle", water=WaterConditions.tank_fresh_20c(),
                              method="calibration", observations=obs, board=board, session="SESSION")
@@ -9,10 +9,11 @@ from __future__ import annotations
 
 def build_bundle(rig, *, out, water, method: str, observations: dict | None = None, board=None,
                  session=None, profile=None, operator: str | None = None, notes: str | None = None,
-                 inputs: list | None = None, acquisition: dict | None = None):
+                 inputs: list | None = None, acquisition: dict | None = None, world: dict | None = None):
     """Make a bundle of `rig`, validate it against `observations` of `board` when given (else it stays
     NOT_VALIDATED), record `session`'s fingerprint and acquisition settings, write it atomically to `out`.
-    Returns (document, file path). `water`: refractive index, dict or WaterConditions."""
+    Returns (document, file path). `water`: refractive index, dict or WaterConditions. `world`: the bundle's
+    world section (`bundle.world.section`; default unknown)."""
     from bubblebox_cal.bundle.format import make_bundle, water_section, with_validation, write_bundle
     from bubblebox_cal.bundle.provenance import acquisition_from_session, session_fingerprint
     from bubblebox_cal.bundle.validation import load_profile, validate_observations
@@ -24,7 +25,7 @@ def build_bundle(rig, *, out, water, method: str, observations: dict | None = No
             acquisition = acquisition_from_session(session)
     w = water if isinstance(water, dict) else water_section(water)
     doc = make_bundle(rig, water=w, method=method, acquisition=acquisition, inputs=inputs, operator=operator,
-                      notes=notes)
+                      notes=notes, world=world)
     if observations is not None:
         if board is None:
             raise ValueError("build_bundle: observations need the board they show")

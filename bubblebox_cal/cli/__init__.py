@@ -24,6 +24,7 @@ COMMANDS: list[tuple[str, str]] = [
     ("lens-convert", "bubblebox_cal.cli.lens_convert"),
     ("simulate-bubbles", "bubblebox_cal.cli.simulate_bubbles"),
     ("reconstruct", "bubblebox_cal.cli.reconstruct"),
+    ("health", "bubblebox_cal.cli.health"),
 ]
 
 

@@ -1,8 +1,8 @@
-"""`bubblebox-cal demo`: the main job on the built-in Bubble Box (grows with each issue).
+"""`bubblebox-cal demo`: the main job on the built-in Bubble Box, from the tank to the bubbles.
 
 The demo is a list of steps (`STEPS`): each is (name, function(ctx) -> one-line summary), run in order with a
-shared context (`ctx["out"]` the output folder, `ctx["json"]`, results stored under the step's name). Later
-issues append steps (render a virtual tank session, calibrate, validate, deploy, reconstruct).
+shared context (`ctx["out"]` the output folder, `ctx["json"]`, results stored under the step's name): render
+the calibration sessions, calibrate, set the world frame, validate, deploy, simulate bubbles, reconstruct.
 """
 from __future__ import annotations
 
@@ -52,6 +52,11 @@ DEMO_RIG = "bubblebox-flatport"
 DEMO_TARGET = "charuco:10x7:0.020:0.015:DICT_5X5_100"  # 20 x 14 cm: fits the 20 cm corridor
 
 
+DEMO_BUBBLES = {"bubbles": 15, "frames": 40, "seed": 4}
+# the demo's targets for the reconstruction against the truth (docs/reconstruction.md)
+TARGETS = {"rise_speed_rel": 0.01, "volume_rel": 0.03, "recall": 0.97}
+
+
 def _session_step(medium: str, n_poses: int):
     """Render a virtual-tank session of the flat-port Bubble Box: in air without housings (for the lenses), or
     in water through the ports and the acrylic corridor wall (for the housings and the rig)."""
@@ -64,7 +69,8 @@ def _session_step(medium: str, n_poses: int):
         vrig = load_rig(DEMO_RIG)
         s = simulate_session(out, vrig, parse_target(DEMO_TARGET), n_poses, seed=1 if medium == "air" else 2,
                              medium=medium, housing="none" if medium == "air" else "housing", supersample=2,
-                             overwrite=True, progress=not ctx.get("json"), durable=False)
+                             overwrite=True, progress=not ctx.get("json"), durable=False,
+                             reference="plumb" if medium == "water" else None)
         ctx[f"{medium}-session"] = {"session": str(out), **s}
         ctx["vrig"] = vrig
         cov = ", ".join(f"{k} {v:.0%}" for k, v in s["coverage"].items())
@@ -152,20 +158,100 @@ def _bundle_step(ctx) -> str:
     out = ctx["out"]
     from bubblebox_cal.bundle.validation import load_profile
 
+    from bubblebox_cal.calibration.world_board import world_from_views
+
     profile = load_profile(None)
     profile["kfold_folds"] = 3  # held-out frames: does the calibration generalize?
+    ref = ctx["water-session"]["reference_frame"]   # the board hung plumb at the corridor centre
+    world = world_from_views(rig, ctx["views"], ref, parse_target(DEMO_TARGET), "plumb",
+                             source_name=ctx["water-session"]["session"])
     doc, path = build_bundle(rig, out=out / "bundle", water=float(ctx["vrig"].water_index), method="calibration",
                              observations=obs, board=parse_target(DEMO_TARGET), profile=profile,
-                             session=ctx["water-session"]["session"],
+                             session=ctx["water-session"]["session"], world=world,
                              notes="bubblebox demo on the built-in virtual tank (bubblebox-flatport)")
     v = doc["validation"]
-    line = f"bundle {path}: {v['verdict']} ({v.get('reason', '')})"
+    line = (f"bundle {path}: {v['verdict']} ({v.get('reason', '')}); world frame from the plumb board view "
+            f"{ref} (up +- {world['up_sigma_deg']:.4f} deg)")
     if v["verdict"] == "PASS":
         st = deploy_mod.deploy(path, deploy_mod.parse_target(str(out / "box")))
         active = st.get('active') or {}
         line += f"; deployed to {out / 'box'} (active: bundles/{active.get('name', '?')})"
     ctx["verdict"] = v["verdict"]
     return line
+
+
+def _bubbles_step(ctx) -> str:
+    """A bubble sequence through the same virtual rig as the calibration sessions, with its ground truth."""
+    from bubblebox_cal.simulation.bubbles import random_bubbles, simulate_sequence
+
+    out = ctx["out"] / "bubbles"
+    vrig = ctx["vrig"]
+    b = random_bubbles(DEMO_BUBBLES["bubbles"], seed=DEMO_BUBBLES["seed"], frames=DEMO_BUBBLES["frames"])
+    truth = simulate_sequence(vrig.rig("water"), out, b, frames=DEMO_BUBBLES["frames"], seed=DEMO_BUBBLES["seed"],
+                              rig_name=DEMO_RIG, overwrite=True)
+    ctx["bubbles"] = {"session": out, "truth": truth}
+    t = truth["summary"]
+    return (f"{t['bubbles']} bubbles, {DEMO_BUBBLES['frames']} frames in {out} (mean volume "
+            f"{t['mean_volume_m3'] * 1e9:.2f} mm^3, mean rise {t['mean_rise_speed_m_s'] * 100:.2f} cm/s; ground "
+            f"truth in {out}/ground_truth)")
+
+
+def _reconstruct_step(ctx) -> str:
+    """Reconstruct with the bundle as deployed on the demo box; compare with the truth; targets decide."""
+    from bubblebox_core.session import open_session
+
+    from bubblebox_cal.bundle.loader import load_bundle
+    from bubblebox_cal.geometry.poses import invert
+    from bubblebox_cal.reconstruction.outputs import write_outputs
+    from bubblebox_cal.reconstruction.pipeline import reconstruct_bundle
+
+    out = ctx["out"]
+    if ctx.get("verdict") != "PASS":
+        return "skipped: no deployed bundle"
+    rig = load_bundle(out / "box" / "active")
+    seq, truth = ctx["bubbles"]["session"], ctx["bubbles"]["truth"]
+    result = reconstruct_bundle(rig, open_session(seq))
+    s = result["summary"]
+    s["bundle"] = {"path": str(rig.info.path), "bundle_id": rig.info.bundle_id, "verdict": rig.verdict,
+                   "sha256": rig.info.sha256}
+    write_outputs(result, out / "reconstruction", truth=seq / "ground_truth" / "bubbles.json")
+    # the truth in the bundle's world frame: tank -> camera 0 (the calibrated rig's frame) -> bundle world
+    tank_to_world = rig.world_from_rig @ invert(ctx["vrig"].rig("water").rig_from_camera["cam0"])
+    rows = [r for r in result["rows"] if not r["monocular"]]
+    found = set()
+    for r in rows:
+        P = np.asarray(r["path_m"])
+        T = np.array([[b["centre_m"] for b in truth["per_frame"][f]["bubbles"]] for f in r["frames"]])
+        T = T @ tank_to_world[:3, :3].T + tank_to_world[:3, 3]
+        d = np.linalg.norm(T - P[:, None, :], axis=2).mean(0)
+        if d.min() < 0.0015:
+            found.add(int(d.argmin()))
+    z = np.array([[b["centre_m"][2] for b in f["bubbles"]] for f in truth["per_frame"]])
+    true_flux = sum(b["volume_m3"] for b in truth["bubbles"] if z[0, b["id"]] < 0 <= z[-1, b["id"]]) / s["duration_s"]
+    t = truth["summary"]
+    got = {"count": len(rows), "mean_volume_m3": float(np.mean([r["volume_m3"] for r in rows])) if rows else None,
+           "total_volume_m3": float(sum(r["volume_m3"] for r in rows)),
+           "mean_rise_speed_m_s": s["mean_rise_speed_m_s"], "flux_m3_s": s["flux_m3_s"],
+           "recall": len(found) / len(truth["bubbles"])}
+    want = {"count": len(truth["bubbles"]), "mean_volume_m3": t["mean_volume_m3"],
+            "total_volume_m3": t["total_volume_m3"], "mean_rise_speed_m_s": t["mean_rise_speed_m_s"],
+            "flux_m3_s": true_flux}
+    err = {k: (got[k] / want[k] - 1 if got[k] is not None and want[k] else None) for k in want}
+    ok = (err["mean_rise_speed_m_s"] is not None and abs(err["mean_rise_speed_m_s"]) <= TARGETS["rise_speed_rel"]
+          and err["mean_volume_m3"] is not None and abs(err["mean_volume_m3"]) <= TARGETS["volume_rel"]
+          and abs(err["total_volume_m3"]) <= TARGETS["volume_rel"] and got["recall"] >= TARGETS["recall"])
+    ctx["reconstruction"] = {"result": got, "truth": want, "error": err, "targets": TARGETS, "met": ok}
+    if not ok:
+        ctx["verdict"] = "FAIL"
+    lines = [f"count {got['count']} stereo (truth {want['count']}), recall {got['recall']:.1%}"]
+    for k, unit, scale in (("mean_volume_m3", "mm^3", 1e9), ("total_volume_m3", "mm^3", 1e9),
+                           ("mean_rise_speed_m_s", "cm/s", 100), ("flux_m3_s", "mL/min", 6e7)):
+        lines.append(f"{k} {got[k] * scale:.3f} {unit} (truth {want[k] * scale:.3f}, {err[k]:+.2%})")
+    lines.append(f"vertical {s['up_source']}, rise direction {s['up_deviation_deg']:.2f} deg off it; targets "
+                 f"(rise 1 %, volumes 3 %, recall 97 %) {'met' if ok else 'MISSED'}")
+    if not ctx.get("json"):
+        print(f"reconstruction vs truth ({out / 'reconstruction'}):\n  " + "\n  ".join(lines) + "\n")
+    return "; ".join(lines)
 
 
 def _gopro_step(ctx) -> str:
@@ -198,7 +284,9 @@ STEPS[:0] = [("virtual tank: in-air session (bubblebox-flatport lenses, 16 poses
               _session_step("water", 24))]
 STEPS += [("intrinsics from the in-air session", _intrinsics_step),
           ("housings + stereo from the water session (refractive)", _stereo_step),
-          ("validate, write the bundle, deploy", _bundle_step)]
+          ("validate, write the bundle, deploy", _bundle_step),
+          ("virtual tank: bubble sequence through the same rig", _bubbles_step),
+          ("reconstruct with the deployed bundle, against the truth", _reconstruct_step)]
 
 
 def run(args) -> int:
@@ -220,5 +308,6 @@ def run(args) -> int:
                      + [f"outputs in {out}/"])
     verdict = ctx.get("verdict", "NOT_VALIDATED")
     text += f"\nverdict: {verdict}"
-    emit(args, {"out": str(out), "steps": summary, "verdict": verdict}, text)
+    emit(args, {"out": str(out), "steps": summary, "verdict": verdict,
+                "reconstruction": ctx.get("reconstruction")}, text)
     return 0 if verdict == "PASS" else 1

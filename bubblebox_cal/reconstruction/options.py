@@ -29,6 +29,8 @@ class ReconstructionOptions:
     preprocess_frames: frames (spread over the sequence) the preprocessing is fitted on.
     shape_method: "cone" (spheroid tangent to both viewing cones) or "moments" (silhouette second moments).
     workers: processes for the per-frame work; the result does not depend on it.
+    epipolar_gate_px / max_ray_gap_m: a stereo pair's centre within this distance (px) of the other view's
+        refractive epipolar curve, its two centre rays within this distance (m).
     """
     cams: tuple = ("cam0", "cam1")
     fps: float | None = None
@@ -42,6 +44,8 @@ class ReconstructionOptions:
     preprocess_frames: int = 40
     shape_method: str = "cone"
     workers: int = 1
+    epipolar_gate_px: float = 4.0
+    max_ray_gap_m: float = 0.003
 
     def __post_init__(self):
         object.__setattr__(self, "cams", tuple(self.cams))

@@ -55,7 +55,8 @@ def reconstruct(rig, session, options: ReconstructionOptions | None = None, *, p
         if pre is not None:
             images = {c: pre.apply(c, images[c])[0] for c in cams}
         return reconstruct_frame(rig, images, cams, mono_distance_m=opt.mono_distance_m, rois=rois,
-                                 shape_method=opt.shape_method)
+                                 shape_method=opt.shape_method, gate_px=opt.epipolar_gate_px,
+                                 max_ray_gap_m=opt.max_ray_gap_m)
 
     stats = FrameStats(cams, list(idx), times)
     per_frame = []
@@ -67,7 +68,8 @@ def reconstruct(rig, session, options: ReconstructionOptions | None = None, *, p
     linked = _tracks.link(per_frame, opt)
     rows = _tracks.bubble_rows(linked.tracks, opt)
     summary = summarize(rows, linked, stats, opt, rig=rig, preprocessor=pre)
-    return {"tracks": linked.tracks, "rows": rows, "summary": summary, "preprocessor": pre}
+    return {"tracks": linked.tracks, "rows": rows, "summary": summary, "preprocessor": pre,
+            "observations": per_frame}
 
 
 def reconstruct_bundle(bundle_rig, session, options: ReconstructionOptions | None = None, *, up: str = "bundle",
