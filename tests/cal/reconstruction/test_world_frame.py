@@ -200,3 +200,19 @@ def test_v1_bundle_migrates_with_world_unknown(tmp_path):
     assert got["version"] == 2 and got["world"]["world_from_rig"] is None and got["world"]["source"] == "unknown"
     assert got["validation"]["verdict"] == "PASS"
     assert got["provenance"]["history"][-1]["event"] == "migrated"
+
+
+def test_field_health_check_procedure_takes_bubble_footage(tank, tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    b = _validated(tank, tmp_path / "bundle", "--session", str(tank["session"]), "--target", SPEC,
+                   "--world-board", str(tank["ref"]))
+    root = Path(__file__).resolve().parents[3]
+    env = dict(os.environ, BUBBLEBOX_CAL=str(Path(sys.executable).parent / "bubblebox-cal"))
+    r = subprocess.run(["bash", str(root / "procedures" / "field-health-check.sh"), str(b), str(tank["seq"]),
+                        "bubbles"], capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "PASS" in r.stdout
