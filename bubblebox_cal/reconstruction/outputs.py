@@ -132,7 +132,8 @@ def _with_track_times(rows, tracks) -> list[dict]:
 
 def bubbles_document(result) -> dict:
     rows = _with_track_times(result["rows"], result.get("tracks"))
-    return {"format": BUBBLES_FORMAT, "version": BUBBLES_VERSION, "frame": "rig",
+    # "world" (+z up; summary.json has world_from_rig) for a reconstruction from a bundle's world frame
+    return {"format": BUBBLES_FORMAT, "version": BUBBLES_VERSION, "frame": result.get("frame", "rig"),
             "units": {"length": "m", "time": "s", "volume": "m^3", "speed": "m/s"},
             "bubbles": to_jsonable(rows)}
 

@@ -96,6 +96,7 @@ def reconstruct_bundle(bundle_rig, session, options: ReconstructionOptions | Non
                           f" +- {world['up_sigma_deg']:.2f} deg): currents tilt it; set the bundle's world frame "
                           "for results you can trust")
     s["flags"] += flags
+    result["frame"] = "world"
     return result
 
 
