@@ -102,6 +102,9 @@ def estimate_world(bundle_rig, session, options, reconstruct) -> tuple[dict, dic
     """`--up auto`: a first pass (second-moment sizes) in the frame of `upright_guess`, its tracks' robust mean
     rise direction as up (rig frame), the origin where the cameras' optical axes meet. Returns (world dict as
     `world_frame`, the first pass's result). ReconstructionError when too few tracks."""
+    if options.mono:
+        raise ReconstructionError(f"--up auto with one camera ({options.cams[0]}): the rise direction needs 3D "
+                                  "tracks; give two cameras, or set the bundle's world frame")
     W0 = world_from_up(upright_guess(bundle_rig), optical_axes_meeting_point(bundle_rig))
     first = reconstruct(bundle_rig.in_world(W0), session,
                         dataclasses.replace(options, shape_method="moments"))
