@@ -140,10 +140,7 @@ def _fit_preprocessor(session, idx, read, opt):
 
     k = np.unique(np.linspace(0, len(idx) - 1, min(opt.preprocess_frames, len(idx))).astype(int))
     frames = [read(idx[i]) for i in k]
-    try:
-        return Preprocessor.fit({c: [im[c] for im in frames] for c in opt.cams}, roi=opt.roi, deblur=opt.deblur)
-    except ValueError as e:   # the preprocessor names the camera and the field; the session is named here
-        raise ReconstructionError(f"{session.root}: preprocessing: {e}") from None
+    return Preprocessor.fit({c: [im[c] for im in frames] for c in opt.cams}, roi=opt.roi, deblur=opt.deblur)
 
 
 _WORK = None   # the per-frame function, inherited by forked workers

@@ -16,6 +16,11 @@ import numpy as np
 
 from bubblebox_cal.reconstruction import deblur as _deblur
 from bubblebox_cal.reconstruction import roi as _roi
+from bubblebox_core.errors import InputError
+
+
+class PreprocessError(InputError):
+    """Preprocessing settings or frames that cannot be used (names the camera, the field and the fix)."""
 
 
 class Preprocessor:
@@ -43,14 +48,14 @@ class Preprocessor:
         the ROI of the first `psf_frames` frames (static structure is not motion blurred), or of all frames
         when those hold no bubble. No bubble at all: DeblurError for deblur=True, a note for "auto"."""
         if deblur not in (False, True, "auto"):
-            raise ValueError(f"deblur={deblur!r}: use False, True or 'auto'")
+            raise PreprocessError(f"deblur={deblur!r}: use False, True or 'auto'")
         if not (roi in ("auto", None) or isinstance(roi, dict)):
-            raise ValueError(f"roi={roi!r}: use 'auto', None or {{camera: (x, y, w, h)}}")
+            raise PreprocessError(f"roi={roi!r}: use 'auto', None or {{camera: (x, y, w, h)}}")
         rois, debl, heat, bgs, sizes, notes = {}, {}, {}, {}, {}, {}
         for cam, frames in frames_by_camera.items():
             frames = [np.asarray(f) for f in frames]
             if not frames:
-                raise ValueError(f"Preprocessor.fit: no frames for camera {cam}")
+                raise PreprocessError(f"Preprocessor.fit: no frames for camera {cam}")
             H, W = frames[0].shape[:2]
             sizes[cam] = (W, H)
             notes[cam] = []
@@ -58,7 +63,7 @@ class Preprocessor:
             r = None
             if roi == "auto":
                 if len(frames) < 3:
-                    raise ValueError(f"Preprocessor.fit: camera {cam} has {len(frames)} frames; an automatic "
+                    raise PreprocessError(f"Preprocessor.fit: camera {cam} has {len(frames)} frames; an automatic "
                                      "ROI needs at least 3 (give more frames or roi=None)")
                 heat[cam] = _roi.motion_heat_map(frames, method=roi_method)
                 r = _roi.roi_from_heat_map(heat[cam], margin_px=margin_px, min_fraction=min_fraction)
@@ -66,11 +71,12 @@ class Preprocessor:
                     notes[cam].append("no motion found in the fit frames: ROI = whole image")
             elif isinstance(roi, dict):
                 if cam not in roi:
-                    raise ValueError(f"Preprocessor.fit: roi dict has no entry for camera {cam} (has {list(roi)})")
+                    raise PreprocessError(f"Preprocessor.fit: roi dict has no entry for camera {cam} (has {list(roi)})")
                 r = tuple(int(v) for v in roi[cam])
                 x, y, w, h = r
                 if w <= 0 or h <= 0 or x < 0 or y < 0 or x + w > W or y + h > H:
-                    raise ValueError(f"ROI {r} of camera {cam} is not inside its {W}x{H} image")
+                    raise PreprocessError(f"ROI {r} of camera {cam} is not inside its {W}x{H} image: give a "
+                                          "rectangle (x, y, w, h) inside the image")
             rois[cam] = r
             if deblur:
                 mask = None if r is None else _roi.roi_mask((H, W), r)
