@@ -66,12 +66,13 @@ def _plain(obj):
     return json.loads(json.dumps(obj, default=default, allow_nan=False))
 
 
-def seal(doc: dict) -> dict:
-    """A copy of `doc` with its content checksum (re)computed, after checking it against the schema."""
+def seal(doc: dict, schema_name: str = f"bundle-v{CURRENT_VERSION}.schema.json") -> dict:
+    """A copy of `doc` with its content checksum (re)computed, after checking it against the schema (of the
+    current version; a migration step seals against the schema of the version it produced)."""
     body = _plain({k: v for k, v in doc.items() if k != canonical.CHECKSUM_FIELD})
     body[canonical.CHECKSUM_FIELD] = {"algorithm": "sha256", "canonicalization": canonical.CANONICALIZATION,
                                       "sha256": canonical.content_sha256(body)}
-    problems = schema_problems(body)
+    problems = schema_problems(body, schema_name)
     if problems:
         raise BundleError("bundle does not follow the schema: " + "; ".join(problems[:8]))
     return body
@@ -208,7 +209,7 @@ def parse_bundle(data: bytes, source: str = "bundle") -> dict:
         bad = integrity(doc)
         if bad:
             raise BundleCorruptError(f"{source}: {bad}; the file was corrupted or edited")
-        doc = seal(migrate(doc))
+        doc = seal(migrate(doc), f"bundle-v{version + 1}.schema.json")
         version = detect_version(doc)
     # integrity first (a damaged or hand-edited file is reported as such), then the schema
     bad = canonical.checksum_problem(doc)

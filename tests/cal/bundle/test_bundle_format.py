@@ -126,7 +126,7 @@ def test_every_load_validates_the_schema(tmp_path):
 
 def test_unknown_versions_are_refused(tmp_path):
     doc, f = _bundle(tmp_path)
-    newer = dict(doc, version=2)
+    newer = dict(doc, version=3)
     newer["checksum"] = dict(doc["checksum"], sha256=content_sha256(newer))
     f.write_text(json.dumps(newer))
     with pytest.raises(BundleVersionError, match="newer than this software"):
