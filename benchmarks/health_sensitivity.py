@@ -19,8 +19,6 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bubblebox_core.session import open_session  # noqa: E402
-
 from bubblebox_cal.bundle import world  # noqa: E402
 from bubblebox_cal.bundle.format import make_bundle, with_validation, write_bundle  # noqa: E402
 from bubblebox_cal.bundle.loader import load_bundle  # noqa: E402
@@ -29,6 +27,7 @@ from bubblebox_cal.geometry.poses import invert  # noqa: E402
 from bubblebox_cal.geometry.rig import Rig  # noqa: E402
 from bubblebox_cal.reconstruction import health  # noqa: E402
 from bubblebox_cal.simulation.rig_file import load_rig  # noqa: E402
+from bubblebox_core.session import open_session  # noqa: E402
 
 SCENES = [(15, 4), (30, 4), (20, 7)]   # (bubbles, seed), 40 frames each
 

@@ -1,10 +1,15 @@
-"""One call for the calibration and `make demo`: rig + observations -> validated, written bundle.
+"""One call for the calibration workflows and `make demo`: rig + observations -> validated, written bundle.
 
     doc, path = build_bundle(rig, out="demo-output/bundle", water=WaterConditions.tank_fresh_20c(),
                              method="calibration", observations=obs, board=board, session="SESSION")
     # then: deploy.deploy(path, deploy.parse_target("demo-output/box"))
 """
 from __future__ import annotations
+
+from bubblebox_cal.bundle.format import make_bundle, water_section, with_validation, write_bundle
+from bubblebox_cal.bundle.provenance import acquisition_from_session, session_fingerprint
+from bubblebox_cal.bundle.validation import load_profile, validate_observations
+from bubblebox_core.errors import InputError
 
 
 def build_bundle(rig, *, out, water, method: str, observations: dict | None = None, board=None,
@@ -14,9 +19,6 @@ def build_bundle(rig, *, out, water, method: str, observations: dict | None = No
     NOT_VALIDATED), record `session`'s fingerprint and acquisition settings, write it atomically to `out`.
     Returns (document, file path). `water`: refractive index, dict or WaterConditions. `world`: the bundle's
     world section (`bundle.world.section`; default unknown)."""
-    from bubblebox_cal.bundle.format import make_bundle, water_section, with_validation, write_bundle
-    from bubblebox_cal.bundle.provenance import acquisition_from_session, session_fingerprint
-    from bubblebox_cal.bundle.validation import load_profile, validate_observations
 
     inputs = list(inputs or [])
     if session is not None:
@@ -28,7 +30,7 @@ def build_bundle(rig, *, out, water, method: str, observations: dict | None = No
                       notes=notes, world=world)
     if observations is not None:
         if board is None:
-            raise ValueError("build_bundle: observations need the board they show")
+            raise InputError("build_bundle: observations need the board they show")
         v = validate_observations(rig, observations, board, profile if isinstance(profile, dict)
                                   else load_profile(profile))
         if session is not None:

@@ -14,6 +14,11 @@ from pathlib import Path
 import numpy as np
 
 from bubblebox_cal.bundle.errors import BundleError
+from bubblebox_cal.bundle.format import make_bundle
+from bubblebox_cal.geometry.poses import check_pose
+from bubblebox_cal.geometry.rig import Rig
+from bubblebox_cal.io.calibmar import CameraFileError, read_calibmar_with_pose
+from bubblebox_cal.io.camera_files import load_camera
 
 
 def _sha(path: Path) -> str:
@@ -22,7 +27,6 @@ def _sha(path: Path) -> str:
 
 def read_rig_json(path, names: list[str]) -> dict:
     """{name: rig_from_camera 4x4} for `names` (camera order) from a RIG.json file."""
-    from bubblebox_cal.geometry.poses import check_pose
 
     p = Path(path)
     try:
@@ -94,7 +98,7 @@ def world_section(rig, *, up=None, world_from_rig_file=None, rig_json=None, boar
         return world.section(read_world_file(world_from_rig_file), "given",
                              description=f"world_from_rig from {world_from_rig_file}")
     if board_view is not None:
-        from bubblebox_cal.calibration.world_board import world_from_session
+        from bubblebox_cal.bundle.world_board import world_from_session
 
         session, frame, board, mount = board_view
         return world_from_session(rig, session, frame, board, mount)
@@ -115,10 +119,6 @@ def import_bundle(cameras: list[tuple[str | None, str]], rig_json=None, *, water
 
     The world frame (`world_section`): `up`, `world_from_rig_file`, `world_board` = (frame, board, mount) of
     a reference view in `session`, or the one `rig_json` carries; unknown otherwise."""
-    from bubblebox_cal.io.calibmar import CameraFileError, read_calibmar_with_pose
-    from bubblebox_cal.io.camera_files import load_camera
-    from bubblebox_cal.geometry.rig import Rig
-    from bubblebox_cal.bundle.format import make_bundle
 
     if not cameras:
         raise BundleError("give at least one --camera file")

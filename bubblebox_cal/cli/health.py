@@ -18,13 +18,12 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from bubblebox_core.cli import emit
-    from bubblebox_core.errors import InputError
-    from bubblebox_core.session import open_session
-
     from bubblebox_cal.bundle.loader import load_bundle
     from bubblebox_cal.reconstruction import health
     from bubblebox_cal.reconstruction.options import ReconstructionOptions
+    from bubblebox_core.cli import emit
+    from bubblebox_core.errors import InputError
+    from bubblebox_core.session import open_session
 
     if args.fps is not None and not args.fps > 0:
         raise InputError(f"--fps {args.fps}: give a positive frame rate in Hz")

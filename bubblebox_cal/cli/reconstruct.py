@@ -58,15 +58,14 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from bubblebox_core.errors import InputError
-    from bubblebox_core.cli import emit
-    from bubblebox_core.session import open_session
-
     from bubblebox_cal.bundle.errors import BundleNotValidatedError
     from bubblebox_cal.bundle.loader import load_bundle
     from bubblebox_cal.reconstruction import vertical
     from bubblebox_cal.reconstruction.outputs import merged_summary, write_outputs
     from bubblebox_cal.reconstruction.pipeline import ReconstructionOptions, reconstruct_bundle
+    from bubblebox_core.cli import emit
+    from bubblebox_core.errors import InputError
+    from bubblebox_core.session import open_session
 
     if args.fps is not None and args.fps <= 0:
         raise InputError(f"--fps {args.fps}: give a positive frame rate in Hz")

@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
+from bubblebox_cal.bundle import world
 from bubblebox_cal.bundle.format import make_bundle, with_validation, write_bundle
 from bubblebox_cal.cli import main
-from bubblebox_cal.bundle import world
 from bubblebox_cal.simulation.rig_file import load_rig
 
 N_BUBBLES, N_FRAMES = 15, 12
