@@ -44,7 +44,7 @@ def test_out_of_range_is_refused_with_the_scpi_code(bbsim):
             box.set_led(width_s=6e-3)  # above the 5 ms hard limit
         assert e.value.code == -222
         assert box.query("TRIG:FREQ") == pytest.approx(120)  # unchanged
-        assert any(code == -222 for code, _ in box.errors())
+        assert box.errors() == []  # the client read its own errors from the queue (DeviceError above)
 
 
 def test_burst_counts_exactly(bbsim):
@@ -130,3 +130,15 @@ def test_cli_set_status_start_stop_console(bbsim):
     assert lines[1].startswith("ERR -222") and lines[2].startswith("BUBBLEBOX,TRIGGER-LED")
     r = _ctrl("status", "--port", "/dev/nonexistent-bubblebox", "--boot-wait", "0")
     assert r.returncode == 2 and "cannot open" in r.stderr
+
+
+def test_status_reports_errors_queued_by_others_and_exits_1(bbsim):
+    sim = bbsim()                                     # a plain pyserial user, as pyvisa would be
+    sim.ser.write(b"BOGUS\nTRIG:FREQ 999\n")
+    sim.ser.close()
+    r = _ctrl("status", "--port", sim.port, "--boot-wait", "0.2", "--json")
+    assert r.returncode == 1
+    doc = json.loads(r.stdout)
+    assert [e["code"] for e in doc["errors"]] == [-113, -222] and doc["errors"][0]["message"].endswith("BOGUS")
+    r = _ctrl("status", "--port", sim.port, "--boot-wait", "0.2")
+    assert r.returncode == 0 and "error" not in r.stdout      # read and cleared by the first status
