@@ -1,7 +1,7 @@
 """The calibration bundle document: build, seal (checksum), write atomically, read + migrate + validate.
 
 A bundle is one JSON file (`bundle.json`); wherever a bundle path is expected, a directory holding
-`bundle.json` is accepted too. Layout: docs/bundle-format.md; schema: schema/bundle-v1.schema.json.
+`bundle.json` is accepted too. Layout: docs/bundle-format.md; schema: schema/bundle-v2.schema.json.
 Dependencies: numpy, jsonschema, stdlib (this module is imported by `load_bundle` on the box).
 """
 from __future__ import annotations
@@ -16,6 +16,7 @@ import socket
 from pathlib import Path
 
 from bubblebox_cal.bundle import canonical
+from bubblebox_cal.bundle import world as _world
 from bubblebox_cal.bundle.errors import BundleCorruptError, BundleError, BundleVersionError
 from bubblebox_cal.bundle.migrations import CURRENT_VERSION, MIGRATIONS, detect_version
 from bubblebox_cal.geometry.rig import Rig
@@ -68,12 +69,13 @@ def _plain(obj):
     return json.loads(json.dumps(obj, default=default, allow_nan=False))
 
 
-def seal(doc: dict) -> dict:
-    """A copy of `doc` with its content checksum (re)computed, after checking it against the schema."""
+def seal(doc: dict, schema_name: str = f"bundle-v{CURRENT_VERSION}.schema.json") -> dict:
+    """A copy of `doc` with its content checksum (re)computed, after checking it against the schema (of the
+    current version; a migration step seals against the schema of the version it produced)."""
     body = _plain({k: v for k, v in doc.items() if k != canonical.CHECKSUM_FIELD})
     body[canonical.CHECKSUM_FIELD] = {"algorithm": "sha256", "canonicalization": canonical.CANONICALIZATION,
                                       "sha256": canonical.content_sha256(body)}
-    problems = schema_problems(body)
+    problems = schema_problems(body, schema_name)
     if problems:
         raise BundleError("bundle does not follow the schema: " + "; ".join(problems[:8]))
     return body
@@ -81,8 +83,10 @@ def seal(doc: dict) -> dict:
 
 def make_bundle(rig, *, water, method: str, acquisition: dict | None = None, inputs: list | None = None,
                 operator: str | None = None, notes: str | None = None, validation: dict | None = None,
-                bundle_id: str | None = None, rig_description: str | None = None) -> dict:
+                bundle_id: str | None = None, rig_description: str | None = None, world: dict | None = None) -> dict:
     """A sealed bundle document from a `Rig`.
+
+    world: the `world` section (`world.section(...)`); default unknown (reconstruct then needs `--up auto`).
 
     water: refractive index (float) or a dict with at least `refractive_index` (the water the housings were
     calibrated in). inputs: [{"kind": "session"|"calibmar-camera"|..., "path": ..., "sha256": ...}].
@@ -107,6 +111,7 @@ def make_bundle(rig, *, water, method: str, acquisition: dict | None = None, inp
         "bundle_id": bundle_id or f"bb-{now[:19].replace('-', '').replace(':', '')}Z-{secrets.token_hex(3)}",
         "created_utc": now,
         "rig": rig_d,
+        "world": dict(world) if world else dict(_world.UNKNOWN),
         "water": dict(water),
         "acquisition": dict(acquisition or {}),
         "provenance": {"software": {"name": "bubblebox", "version": __version__}, "created_utc": now,
@@ -139,6 +144,18 @@ def with_validation(doc: dict, validation: dict) -> dict:
     prov = dict(new["provenance"])
     prov["history"] = list(prov.get("history", [])) + [
         {"event": "validated", "utc": validation.get("validated_utc", utc_now()), "verdict": validation["verdict"]}]
+    new["provenance"] = prov
+    return seal(new)
+
+
+def with_world(doc: dict, world: dict) -> dict:
+    """A re-sealed copy of `doc` with a new `world` section (and a provenance history entry). The verdict is
+    kept: the world frame does not change the rig the gates checked."""
+    new = {k: v for k, v in doc.items() if k != canonical.CHECKSUM_FIELD}
+    new["world"] = dict(world)
+    prov = dict(new["provenance"])
+    prov["history"] = list(prov.get("history", [])) + [
+        {"event": "world-frame-set", "utc": utc_now(), "source": world["source"]}]
     new["provenance"] = prov
     return seal(new)
 
@@ -201,7 +218,7 @@ def _parse_bundle(data: bytes, source: str) -> dict:
         bad = integrity(doc)
         if bad:
             raise BundleCorruptError(f"{source}: {bad}; the file was corrupted or edited")
-        doc = seal(migrate(doc))
+        doc = seal(migrate(doc), f"bundle-v{version + 1}.schema.json")
         version = detect_version(doc)
     # integrity first (a damaged or hand-edited file is reported as such), then the schema
     bad = canonical.checksum_problem(doc)

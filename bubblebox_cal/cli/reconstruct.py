@@ -11,8 +11,10 @@ name (give --fps when frames carry no timestamps). DIR receives bubbles.csv, bub
 (docs/reconstruction.md). A bundle not validated is refused unless --allow-unvalidated.
 
 --cameras picks the pair (any two cameras of the bundle) or one camera for monocular mode (fixed
-pixel-to-mm ratio at --mono-distance-m, default the corridor centre). flux_m3_s counts the bubbles crossing
-the plane z = --flux-plane-z-m (rig frame) upwards, per second.
+pixel-to-mm ratio at --mono-distance-m, default the corridor centre). Everything vertical (rise speeds, the
+flux plane, the size prior, the tracking gates) is in the bundle's world frame (+z up); a bundle without one is
+refused unless --up auto (the vertical from the bubbles' mean rise direction, flagged). flux_m3_s counts the
+bubbles crossing the plane z = --flux-plane-z-m (world frame) upwards, per second.
 
 examples:
   bubblebox-cal reconstruct bundle.json seq --out result
@@ -35,7 +37,7 @@ def add_arguments(p):
                    help="monocular mode: assumed camera-to-bubble distance along the optical axis (m); default "
                         "the camera's distance to the corridor centre")
     p.add_argument("--flux-plane-z-m", type=finite_float, default=0.0,
-                   help="height (rig frame, m) of the horizontal plane whose crossings give the flux (default 0, "
+                   help="height (world frame, m) of the horizontal plane whose crossings give the flux (default 0, "
                         "the corridor centre)")
     p.add_argument("--roi", default="none", metavar="auto|none|X,Y,W,H",
                    help="region of interest per camera: 'auto' (motion heat map, paper §3.1; heat-map PNGs in "
@@ -50,22 +52,25 @@ def add_arguments(p):
     p.add_argument("--workers", type=number_in(int, 1, 512), default=1,
                    help="processes for the per-frame work (default 1; frames are independent up to tracking, "
                         "so N cores give ~N times the frames per second, docs/benchmarks.md)")
+    p.add_argument("--up", choices=("auto",), default=None,
+                   help="'auto': estimate the vertical from the bubbles' mean rise direction (flagged) where the "
+                        "bundle has no world frame; default: the bundle's world frame (refused without one)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args) -> int:
-    from bubblebox_cal.bundle.errors import BundleError
+    from bubblebox_cal.bundle.errors import BundleNotValidatedError
     from bubblebox_cal.bundle.loader import load_bundle
+    from bubblebox_cal.reconstruction import vertical
     from bubblebox_cal.reconstruction.outputs import merged_summary, write_outputs
-    from bubblebox_cal.reconstruction.pipeline import reconstruct
+    from bubblebox_cal.reconstruction.pipeline import ReconstructionOptions, reconstruct_bundle
     from bubblebox_core.cli import emit
     from bubblebox_core.errors import InputError
     from bubblebox_core.session import open_session
 
     if args.fps is not None and args.fps <= 0:
         raise InputError(f"--fps {args.fps}: give a positive frame rate in Hz")
-    from bubblebox_cal.bundle.errors import BundleNotValidatedError
     from bubblebox_cal.bundle.format import read_bundle
 
     try:
@@ -80,8 +85,6 @@ def run(args) -> int:
         raise InputError(f"{f}: bundle {doc['bundle_id']} is NOT_VALIDATED ({v['reason']}); validate it with "
                          "`bubblebox-cal validate BUNDLE --session SESSION --target SPEC`, or pass "
                          "--allow-unvalidated to reconstruct anyway (results flagged)") from None
-    except BundleError as e:  # unreadable, corrupt, schema: no option makes such a bundle usable
-        raise InputError(str(e)) from None
     unvalidated = rig.verdict == "NOT_VALIDATED"
     if unvalidated:
         print(f"WARNING: bundle {rig.info.bundle_id} is NOT VALIDATED; results are flagged as unvalidated",
@@ -105,6 +108,11 @@ def run(args) -> int:
     deblur = {"off": False, "auto": "auto", "on": True}[args.deblur]
     if args.workers < 1:
         raise InputError(f"--workers {args.workers}: give a number of processes >= 1")
+    options = ReconstructionOptions(cams=cams, fps=args.fps, mono_distance_m=args.mono_distance_m,
+                                    flux_plane_z_m=args.flux_plane_z_m, roi=roi, deblur=deblur,
+                                    shape_method=args.shape, workers=args.workers)
+    if args.up is None:
+        vertical.world_frame(rig)   # refuses a bundle without a world frame before any work
     session = open_session(args.sequence)
     n = len(session.synchronized_frames(list(cams)))
     bar = None
@@ -112,10 +120,8 @@ def run(args) -> int:
         from tqdm import tqdm
         bar = tqdm(total=n, desc="reconstructing", unit="frame")
     try:
-        result = reconstruct(rig, session, fps=args.fps, cams=cams, mono_distance_m=args.mono_distance_m,
-                             flux_plane_z_m=args.flux_plane_z_m, roi=roi, deblur=deblur,
-                             shape_method=args.shape, workers=args.workers,
-                             progress=(lambda i: bar.update(1)) if bar else None)
+        result = reconstruct_bundle(rig, session, options, up=args.up or "bundle",
+                                    progress=(lambda i: bar.update(1)) if bar else None)
     finally:
         if bar:
             bar.close()

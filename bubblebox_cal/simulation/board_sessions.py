@@ -60,6 +60,9 @@ class BoardSessionOptions:
     through that video codec (FourCC, e.g. "mp4v"); the images are then written after all frames are
     rendered (a video is compressed as a whole). defocus: `render.Defocus` (depth of field) for every frame.
     overwrite: replace a session in `out`; progress: a progress bar; durable: fsync every file.
+    reference: "plumb" or "level": one more, last frame with the board hung plumb (rows horizontal, top up) or
+    laid level (face up) at the corridor centre, seen by every camera: the reference view a world frame is set
+    from (its frame index is the summary's `reference_frame`).
     """
     seed: int = 0
     medium: str = "water"
@@ -75,6 +78,7 @@ class BoardSessionOptions:
     overwrite: bool = False
     progress: bool = True
     durable: bool = True
+    reference: str | None = None
 
 
 def simulate_session(out: str | Path, vrig: VirtualRig, board: Board, n_poses: int,
@@ -93,6 +97,9 @@ def simulate_session(out: str | Path, vrig: VirtualRig, board: Board, n_poses: i
     names = rig.names
     plans = pose_generators.plan_session(rig, board, n_poses, kind=op.kind, medium=medium,
                                          corridor=vrig.corridor, rng=rng)
+    if op.reference is not None:
+        plans.append(pose_generators.FramePlan(pose_generators.reference_board_pose(rig, board, op.reference),
+                                               list(names), mode=f"reference:{op.reference}"))
     lighting = Lighting.water(op.realistic) if medium == "water" else Lighting.air(op.realistic)
     if medium == "water":
         lighting = Lighting(background=lighting.background, vignetting=lighting.vignetting)
@@ -173,6 +180,8 @@ def simulate_session(out: str | Path, vrig: VirtualRig, board: Board, n_poses: i
             np.ones(sum(len(c) for c in coverage_px[n]), bool)) for n in names}
         summary["stereo_frames"] = sum(
             1 for p in plans if len(p.cameras) > 1 and p.mode == "stereo")
+        if op.reference is not None:
+            summary["reference_frame"] = len(plans) - 1
         summary["seconds"] = round(time.monotonic() - t0, 2)
         w.write_truth("summary.json", summary)
     return summary
@@ -188,8 +197,12 @@ def _rig_truth(rig, vrig: VirtualRig, medium: str, housing: str) -> dict:
     first = rig.names[0]
     for c in d["cameras"]:
         c[f"{first}_from_camera"] = (rig.camera_from_rig(first) @ rig.rig_from_camera[c["name"]]).tolist()
+        c["world_from_camera"] = rig.rig_from_camera[c["name"]].tolist()
+    # the virtual tank's rig frame is the world (+z up, origin at the corridor centre): a calibrated rig in
+    # camera 0's frame has the true world_from_rig = world_from_camera of camera 0
     d.update(medium=medium, housing=housing, water_index=vrig.water_index if medium == "water" else 1.0,
-             rig_frame="corridor centre, +z up (docs/rig-format.md)", description=vrig.to_dict())
+             rig_frame="corridor centre, +z up (docs/rig-format.md)", description=vrig.to_dict(),
+             world_from_rig=np.eye(4).tolist())
     return d
 
 

@@ -132,7 +132,7 @@ def test_every_load_validates_the_schema(tmp_path):
 
 def test_unknown_versions_are_refused(tmp_path):
     doc, f = _bundle(tmp_path)
-    newer = dict(doc, version=2)
+    newer = dict(doc, version=3)
     newer["checksum"] = dict(doc["checksum"], sha256=content_sha256(newer))
     f.write_text(json.dumps(newer))
     with pytest.raises(BundleVersionError, match="newer than this software"):
@@ -173,7 +173,8 @@ def test_v0_bundles_are_migrated_on_read(tmp_path):
     f = tmp_path / "old.json"
     f.write_text(json.dumps(_v0_document(rig)))
     doc, _ = read_bundle(f)
-    assert doc["version"] == 1 and doc["water"]["refractive_index"] == 1.337
+    assert doc["version"] == 2 and doc["water"]["refractive_index"] == 1.337
+    assert doc["world"]["source"] == "unknown" and doc["world"]["world_from_rig"] is None
     assert doc["validation"]["verdict"] == "NOT_VALIDATED"  # v0 kept no thresholds: re-validate
     loaded = load_bundle(f, allow_unvalidated=True)
     pts = np.array([[0.01, 0.02, 0.3], [-0.03, 0.01, 0.28]])
