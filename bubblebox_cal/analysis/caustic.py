@@ -341,7 +341,15 @@ def fit_perspective(camera: Camera, z_range: tuple[float, float], model: str = "
 
 
 def _fit_once(px, X, model, W, H, prior_px):
-    K, R0, t0 = _dlt(X, px)
+    sv = np.linalg.svd(X - X.mean(axis=0), compute_uv=False) if len(X) >= 6 else np.zeros(3)
+    K, R0, t0 = _dlt(X, px) if sv[-1] > 1e-6 * sv[0] else (np.zeros((3, 3)), None, None)
+    if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
+        # the DLT needs points off one plane: too few usable depths (the near end inside the housing, a camera
+        # whose samples fold away) leave a plane of points that determines no pinhole
+        depths = np.unique(np.round(X[:, 2], 6)).size
+        raise InputError(f"perspective fit: the {len(X)} usable sample points lie at {depths} distinct depth(s) and "
+                         "determine no pinhole camera; widen the range (--range NEAR:FAR inside the water) or use "
+                         "more depths (--depths)")
     free = [_FULL.index(k) for k in _FREE[model]]
     p12 = np.zeros(12)
     p12[:4] = K[0, 0], K[1, 1], K[0, 2], K[1, 2]

@@ -1,7 +1,7 @@
 """`bubblebox-cal bundle import|export|show`: build a bundle from camera files, export it, show it."""
 from __future__ import annotations
 
-from bubblebox_core.arg_types import number_in
+from bubblebox_core.arg_types import nonneg_int, number_in
 
 HELP = "calibration bundles: import from calibmar/bubblebox camera files, export to mrcal/OpenCV/calibmar, show"
 DESCRIPTION = """\
@@ -32,7 +32,7 @@ def add_arguments(p):
     i.add_argument("--up", metavar="X,Y,Z", help="world frame: the up direction (against gravity) in the rig frame; "
                    "the origin is the point nearest the cameras' in-water optical axes")
     i.add_argument("--world-from-rig", metavar="FILE", help="world frame: JSON with a 4x4 world_from_rig (rigid)")
-    i.add_argument("--world-board", type=int, metavar="VIEW", help="world frame: the frame index of a reference "
+    i.add_argument("--world-board", type=nonneg_int, metavar="VIEW", help="world frame: the frame index of a reference "
                    "board view in --session (board hung plumb or laid level at the world origin)")
     i.add_argument("--world-board-mount", choices=("plumb", "level"), default="plumb",
                    help="how the reference board was mounted (default plumb: vertical, rows horizontal, top up)")

@@ -1,6 +1,8 @@
 """`bubblebox-cal health BUNDLE SEQUENCE`: is the bundle still right? Checked on bubble footage alone."""
 from __future__ import annotations
 
+from bubblebox_core.arg_types import positive_float
+
 HELP = "field health check of a bundle from bubble footage (epipolar consistency, matching, vertical, scale)"
 DESCRIPTION = """SEQUENCE is a session folder or LEFT_DIR RIGHT_DIR (give --fps when frames carry no timestamps),
 as for `reconstruct`. The bubbles' matched centres are checked through the bundle's refractive model: distance
@@ -13,7 +15,7 @@ Exit 0 PASS, 1 WARN or FAIL, 2 bad input. Thresholds: docs/reconstruction.md ("F
 def add_arguments(p):
     p.add_argument("bundle", help="calibration bundle (.json or a folder holding bundle.json)")
     p.add_argument("sequence", nargs="+", help="session folder, or LEFT_DIR RIGHT_DIR")
-    p.add_argument("--fps", type=float, default=None, help="frame rate (Hz) where frames carry no timestamps")
+    p.add_argument("--fps", type=positive_float, default=None, help="frame rate (Hz) where frames carry no timestamps")
     p.add_argument("--cameras", default=None, metavar="A,B", help="the pair to check (default the first two)")
 
 

@@ -1,6 +1,7 @@
 """`bubblebox-cal stereo SESSION --target SPEC --cameras CAM0,CAM1 --out DIR`."""
 from __future__ import annotations
 
+from bubblebox_core.arg_types import nonneg_int
 from bubblebox_core.cli import emit
 from bubblebox_core.errors import InputError
 
@@ -17,7 +18,7 @@ def add_arguments(p):
     p.add_argument("--target", required=True, help="board spec")
     p.add_argument("--cameras", required=True, help="comma-separated camera files, in session camera order")
     p.add_argument("--refine-housings", action="store_true", help="estimate the housings jointly")
-    p.add_argument("--world-board", type=int, metavar="VIEW", help="frame index of a reference board view in the "
+    p.add_argument("--world-board", type=nonneg_int, metavar="VIEW", help="frame index of a reference board view in the "
                    "session (board hung plumb or laid level at the world origin): result.json gains the world "
                    "frame (world_from_rig, +z up), which `bundle import --rig result.json` carries into the bundle")
     p.add_argument("--world-board-mount", choices=("plumb", "level"), default="plumb",

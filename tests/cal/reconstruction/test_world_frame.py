@@ -74,7 +74,7 @@ def test_reference_board_world_frame_to_deployed_bundle_to_bubbles(tank, tmp_pat
     assert w["up_sigma_deg"] is not None and w["up_sigma_deg"] < 0.05
     assert doc["validation"]["verdict"] == "PASS"
     box = tmp_path / "box"
-    assert main(["deploy", str(b), "--to", str(box)]) == 0
+    assert main(["deploy", str(b), "--to", str(box), "--init"]) == 0  # a new box store
     out = tmp_path / "rec"
     assert main(["reconstruct", str(box / "active"), str(tank["seq"]), "--out", str(out), "--no-progress",
                  "--no-plots"]) in (0, 1)
