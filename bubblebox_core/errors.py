@@ -36,5 +36,28 @@ class HardwareError(BubbleboxError):
     exit_code = EXIT_USAGE
 
 
-__all__ = ["BubbleboxError", "InputError", "CheckFailed", "HardwareError",
+class MissingDependency(InputError):
+    """An optional package this request needs is not installed; the message gives the install command. Exit 2."""
+
+
+MRCAL_INSTALL = "pip install --no-deps mrcal==2.5.2.post1 numpysane gnuplotlib"
+
+
+def require_mrcal(purpose: str):
+    """Import and return mrcal, or raise MissingDependency naming `purpose` and the install command.
+
+    mrcal is optional: its package metadata pulls a GUI toolkit that does not build, so `pip install bubblebox`
+    leaves it out (see the README, "Installing").
+    """
+    import importlib
+
+    try:
+        return importlib.import_module("mrcal")
+    except ImportError:
+        raise MissingDependency(f"{purpose} needs mrcal, which is not installed; install it with: "
+                                f"{MRCAL_INSTALL}") from None
+
+
+__all__ = ["BubbleboxError", "InputError", "CheckFailed", "HardwareError", "MissingDependency", "MRCAL_INSTALL",
+           "require_mrcal",
            "EXIT_OK", "EXIT_CHECK_FAILED", "EXIT_USAGE", "EXIT_INTERNAL"]

@@ -86,7 +86,13 @@ def make_bundle(rig, *, water, method: str, acquisition: dict | None = None, inp
     validation: a validation section (see validation.py); default NOT_VALIDATED.
     """
     from bubblebox_cal import __version__
+    from bubblebox_cal.geometry.lenses.models import MODEL_NAMES
 
+    for name, cam in rig.cameras.items():
+        if cam.lens.name not in MODEL_NAMES:
+            raise BundleError(f"camera {name}: lens model {cam.lens.name.split('_order=')[0]} is mrcal-only and "
+                              "cannot go into a bundle (the box evaluates COLMAP models without mrcal: "
+                              f"{', '.join(MODEL_NAMES)}); calibrate it with --model FULL_OPENCV or OPENCV")
     now = utc_now()
     if isinstance(water, (int, float)):
         water = {"refractive_index": float(water)}

@@ -23,7 +23,7 @@ import numpy as np
 from bubblebox_cal.geometry.lenses.models import LensModel
 from bubblebox_cal.geometry.poses import matrix_from_rt, rt_from_matrix
 from bubblebox_cal.calibration.targets import Board
-from bubblebox_core.errors import InputError
+from bubblebox_core.errors import InputError, MissingDependency, require_mrcal
 
 BACKENDS = ("opencv", "mrcal")
 OPENCV_MODELS = ("PINHOLE", "OPENCV", "FULL_OPENCV", "OPENCV_FISHEYE")
@@ -175,7 +175,7 @@ def calibrate_intrinsics(observations: dict, board: Board, image_size, *, backen
             res.uncertainty = projection_uncertainty_map(res.mrcal_model, uncertainty_distance_m)
         except Exception as e:  # noqa: BLE001 - uncertainty is a diagnostic; say why it is missing
             res.notes.append(f"projection uncertainty not computed: {type(e).__name__}: {e}")
-    elif uncertainty_distance_m:
+    elif uncertainty_distance_m and not any("projection uncertainty map" in n for n in res.notes):
         res.notes.append(f"projection uncertainty needs a mrcal model; {res.model} has none in mrcal")
     res.advice = advice(res, board)
     return res
@@ -246,7 +246,10 @@ def _calibrate_opencv(obs, board, image_size, model, outlier_sigma, reject_outli
     res = IntrinsicsResult("opencv", model, lens, None, tuple(image_size), frames, poses, ids, px, resid,
                            inlier, outliers, rms_coord, float(rms), opencv_flags=flags)
     if model != "OPENCV_FISHEYE":
-        res.mrcal_model = _mrcal_model_from_solution(res, board)
+        try:
+            res.mrcal_model = _mrcal_model_from_solution(res, board)
+        except MissingDependency as e:
+            res.notes.append(f"no .cameramodel and no projection uncertainty map: {e}")
     else:
         res.notes.append("mrcal has no OpenCV fisheye (Kannala-Brandt) model: no .cameramodel written")
     return res
@@ -273,7 +276,7 @@ def _mrcal_board_shift(board: Board) -> np.ndarray:
 
 
 def _mrcal_inputs(obs, board, image_size, lensmodel, intrinsics, poses, frames):
-    import mrcal
+    mrcal = require_mrcal("the mrcal intrinsics backend, .cameramodel output and projection uncertainty")
 
     W, H = board.inner_x, board.inner_y
     ob = np.zeros((len(frames), H, W, 3))
@@ -302,7 +305,7 @@ def _Rt_from_T(T):
 
 
 def _T_from_rt(rt):
-    import mrcal
+    mrcal = require_mrcal("the mrcal intrinsics backend, .cameramodel output and projection uncertainty")
 
     Rt = mrcal.Rt_from_rt(np.asarray(rt, float))
     T = np.eye(4)
@@ -313,7 +316,7 @@ def _T_from_rt(rt):
 
 def _mrcal_model_from_solution(res: IntrinsicsResult, board: Board):
     """A mrcal.cameramodel holding an OpenCV-backend solution and its optimization inputs (for uncertainty)."""
-    import mrcal
+    mrcal = require_mrcal("the mrcal intrinsics backend, .cameramodel output and projection uncertainty")
 
     lm = _TO_MRCAL[res.model]
     p = res.lens.params
@@ -336,7 +339,7 @@ def _splined_name(name: str, lens_seed: LensModel) -> str:
 
 
 def _calibrate_mrcal(obs, board, image_size, model, reject_outliers) -> IntrinsicsResult:
-    import mrcal
+    mrcal = require_mrcal("intrinsics --backend mrcal (the default; --backend opencv works without it)")
 
     # seed: OpenCV pinhole+k1k2 fit (closed-form Zhang init inside), then mrcal core, then the full model
     seed = _calibrate_opencv(obs, board, image_size, "OPENCV", 5.0, False)
@@ -409,7 +412,7 @@ def _calibrate_mrcal(obs, board, image_size, model, reject_outliers) -> Intrinsi
 # ------------------------------------------------------------------------------------------ diagnostics
 def projection_uncertainty_map(mmodel, distance_m: float, nx: int = 16, ny: int = 12) -> dict:
     """mrcal's worst-direction projection stdev (px) over an nx x ny pixel grid, points at `distance_m`."""
-    import mrcal
+    mrcal = require_mrcal("the mrcal intrinsics backend, .cameramodel output and projection uncertainty")
 
     lm, intr = mmodel.intrinsics()
     w, h = mmodel.imagersize()

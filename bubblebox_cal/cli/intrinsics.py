@@ -30,7 +30,7 @@ def add_arguments(p):
 def run(args) -> int:
     from pathlib import Path
 
-    from bubblebox_core.errors import InputError
+    from bubblebox_core.errors import InputError, require_mrcal
     from bubblebox_core.cli import emit
 
     from bubblebox_cal.calibration.board_detection import DetectionError, detect_session
@@ -41,6 +41,8 @@ def run(args) -> int:
     sess = args.session if len(args.session) > 1 else args.session[0]
     try:
         normalize_model(args.backend, args.model)
+        if args.backend == "mrcal":
+            require_mrcal("intrinsics --backend mrcal (the default; --backend opencv works without it)")
         det = detect_session(sess, args.target, out=args.detections or out / "detections.json",
                              workers=args.workers, progress=not args.no_progress, cameras=args.camera)
     except (DetectionError, TargetSpecError, CalibrationError) as e:

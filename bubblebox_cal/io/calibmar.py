@@ -111,13 +111,14 @@ def read_calibmar(path: str | os.PathLike) -> Camera:
     return read_calibmar_with_pose(path)[0]
 
 
-def read_calibmar_with_pose(path: str | os.PathLike):
+def read_calibmar_with_pose(path: str | os.PathLike, text: str | None = None):
     """-> (Camera, camera1_from_camera 4x4 or None). The pose is present in calibmar stereo reports."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as e:
-        raise CameraFileError(f"{path}: cannot read ({e.strerror})") from None
+    if text is None:
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as e:
+            raise CameraFileError(f"{path}: cannot read ({e.strerror})") from None
     d = _load_yaml_text(text, str(path))
     cam = camera_from_calibmar_dict(d, str(path))
     pose = None

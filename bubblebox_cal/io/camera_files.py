@@ -1,10 +1,15 @@
 """Camera files in and out: `load_camera` / `save_camera`, one registry of readers chosen by name and content.
 
-| reader | files |
-|---|---|
-| `mrcal` | mrcal `*.cameramodel` (single-viewpoint, no housing) |
-| `bubblebox` | our `*.camera.json`: a format/version header, then `Camera.to_dict()` |
-| `calibmar` | calibmar / COLMAP `calibration.yaml` (flat and dome ports) |
+| reader | files | pose (`ref_from_camera`) |
+|---|---|---|
+| `mrcal` | mrcal `*.cameramodel` (single-viewpoint, no housing) | `rt_cam_ref`, inverted |
+| `opencv` | cv2.FileStorage YAML/XML/JSON (any file with an `opencv-matrix`): `camera_matrix`/`K`, distortion | `R`, `T` (x_cam = R x_ref + T), inverted |
+| `ros` | ROS `camera_info` YAML (camera_calibration_parsers): `camera_matrix`, `distortion_model`, `distortion_coefficients` | none |
+| `bubblebox` | our `*.camera.json`: a format/version header, then `Camera.to_dict()` | none |
+| `calibmar` | calibmar / COLMAP `calibration.yaml` (flat and dome ports) | `cam_to_world_*` (ref = the first camera) |
+
+Each reader returns `(Camera, ref_from_camera 4x4 or None)`; `load_camera` keeps the camera,
+`load_camera_with_pose` both.
 
 A new format: docs/architecture.md, "Extending".
 """
@@ -18,6 +23,8 @@ from bubblebox_core.jsonio import check_header, parse_json_text
 from bubblebox_cal.geometry.camera import Camera
 from bubblebox_cal.io.calibmar import CameraFileError, _load_yaml_text, camera_from_calibmar_dict, write_calibmar
 
+import numpy as np
+
 CAMERA_FILE_FORMAT = "bubblebox-camera"
 CAMERA_FILE_VERSION = 1
 
@@ -27,20 +34,87 @@ def camera_file_dict(camera: Camera) -> dict:
     return {"format": CAMERA_FILE_FORMAT, "version": CAMERA_FILE_VERSION, **camera.to_dict()}
 
 
-def _read_mrcal(path: Path, text: str | None) -> Camera:
+def _inverse(T):
+    from bubblebox_cal.geometry.poses import invert
+
+    return None if T is None else invert(T)
+
+
+def _read_mrcal(path: Path, text: str | None):
     from bubblebox_cal.io.mrcal import MrcalIOError, read_cameramodel  # mrcal is optional and heavy
 
     try:
-        return Camera(read_cameramodel(path)[0])
+        lens, camera_from_ref = read_cameramodel(path)
     except MrcalIOError as e:
         raise CameraFileError(str(e)) from None
+    return Camera(lens), _inverse(camera_from_ref)
 
 
-def _read_bubblebox(path: Path, text: str) -> Camera:
+def _read_opencv(path: Path, text: str):
+    from bubblebox_cal.io.opencv import OpenCVIOError, read_opencv_camera_with_pose
+
+    try:
+        lens, camera_from_ref = read_opencv_camera_with_pose(path)
+    except OpenCVIOError as e:
+        raise CameraFileError(str(e)) from None
+    return Camera(lens), _inverse(camera_from_ref)
+
+
+_ROS_DISTORTION = {"plumb_bob": (False, (4, 5)), "rational_polynomial": (False, (8,)),
+                   "equidistant": (True, (4,)), "fisheye": (True, (4,))}
+
+
+def _ros_matrix(d: dict, key: str, source: str, shape: tuple) -> np.ndarray:
+    m = d.get(key)
+    if not isinstance(m, dict) or "data" not in m:
+        raise CameraFileError(f"{source}: field {key!r} must be a mapping with rows, cols and data (ROS "
+                              "camera_info YAML)")
+    try:
+        a = np.asarray(m["data"], float).reshape(-1)
+    except (TypeError, ValueError):
+        raise CameraFileError(f"{source}: field {key}.data must be a list of numbers") from None
+    if shape is not None and a.size != int(np.prod(shape)):
+        raise CameraFileError(f"{source}: field {key}.data has {a.size} numbers, expected {int(np.prod(shape))}")
+    if not np.all(np.isfinite(a)):
+        raise CameraFileError(f"{source}: field {key}.data has non-finite values")
+    return a if shape is None else a.reshape(shape)
+
+
+def _read_ros(path: Path, text: str):
+    """ROS camera_info YAML (camera_calibration_parsers); K and D describe the raw image."""
+    from bubblebox_cal.geometry.lenses.models import LensModel, LensModelError
+
+    source = str(path)
+    d = _load_yaml_text(text, source)
+    if not isinstance(d, dict):
+        raise CameraFileError(f"{source}: expected a ROS camera_info mapping")
+    size = []
+    for k in ("image_width", "image_height"):
+        v = d.get(k)
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            raise CameraFileError(f"{source}: field {k!r} must be a positive integer (pixels), got {v!r}")
+        size.append(v)
+    K = _ros_matrix(d, "camera_matrix", source, (3, 3))
+    model = d.get("distortion_model", "plumb_bob")
+    if model not in _ROS_DISTORTION:
+        raise CameraFileError(f"{source}: field 'distortion_model' is {model!r}; supported: "
+                              f"{', '.join(_ROS_DISTORTION)}")
+    fisheye, counts = _ROS_DISTORTION[model]
+    D = _ros_matrix(d, "distortion_coefficients", source, None)
+    if D.size not in counts:
+        raise CameraFileError(f"{source}: distortion_model {model} takes {' or '.join(map(str, counts))} "
+                              f"distortion_coefficients, got {D.size}")
+    try:
+        return Camera(LensModel.from_opencv(K, D, size[0], size[1], fisheye=fisheye)), None
+    except LensModelError as e:
+        raise CameraFileError(f"{source}: camera_matrix / distortion_coefficients: {e}") from None
+
+
+def _read_bubblebox(path: Path, text: str):
     d = check_header(parse_json_text(text, str(path), error=CameraFileError), str(path), CAMERA_FILE_FORMAT,
                      CAMERA_FILE_VERSION, error=CameraFileError)
     try:
-        return Camera.from_dict(d, source=str(path))
+        return Camera.from_dict(d, source=str(path)), None
     except CameraFileError:
         raise
     except (ValueError, TypeError, KeyError, AttributeError) as e:
@@ -48,13 +122,22 @@ def _read_bubblebox(path: Path, text: str) -> Camera:
         raise CameraFileError(msg if msg.startswith(str(path)) else f"{path}: {msg}") from None
 
 
-def _read_calibmar(path: Path, text: str) -> Camera:
-    return camera_from_calibmar_dict(_load_yaml_text(text, str(path)), str(path))
+def _read_calibmar(path: Path, text: str):
+    from bubblebox_cal.io.calibmar import read_calibmar_with_pose
+
+    return read_calibmar_with_pose(path, text)
 
 
-# name -> (claims(path, text or None), read(path, text)); tried in order, `text` is None for binary-named files
+def _claims_ros(path: Path, text: str | None) -> bool:
+    return text is not None and "camera_matrix:" in text and "distortion_model:" in text and "!!opencv" not in text
+
+
+# name -> (claims(path, text or None), read(path, text) -> (Camera, ref_from_camera or None)); tried in order,
+# `text` is None for binary-named files
 CAMERA_READERS: dict[str, tuple[Callable, Callable]] = {
     "mrcal": (lambda path, text: path.suffix == ".cameramodel", _read_mrcal),
+    "opencv": (lambda path, text: text is not None and "opencv-matrix" in text, _read_opencv),
+    "ros": (_claims_ros, _read_ros),
     "bubblebox": (lambda path, text: text is not None and text.lstrip().startswith("{"), _read_bubblebox),
     "calibmar": (lambda path, text: text is not None, _read_calibmar),
 }
@@ -66,6 +149,11 @@ def load_camera(path) -> Camera:
 
     Errors (`CameraFileError`, an InputError) name the file and the field.
     """
+    return load_camera_with_pose(path)[0]
+
+
+def load_camera_with_pose(path) -> tuple[Camera, np.ndarray | None]:
+    """(Camera, ref_from_camera 4x4 or None) from a camera file of any registered format (see the table)."""
     path = Path(path)
     text = None
     if path.suffix not in _BY_NAME_ONLY:
@@ -91,4 +179,4 @@ def save_camera(camera: Camera, path):
 
 
 __all__ = ["CAMERA_FILE_FORMAT", "CAMERA_FILE_VERSION", "CAMERA_READERS", "camera_file_dict", "load_camera",
-           "save_camera"]
+           "load_camera_with_pose", "save_camera"]

@@ -41,12 +41,15 @@ def _format_flag(path: Path):
     return cv2.FILE_STORAGE_FORMAT_YAML
 
 
-def _write(path, items: list[tuple[str, object]]) -> Path:
+def _write(path, items: list[tuple[str, object]], comments=()) -> Path:
     from bubblebox_core.atomic import atomic_write_text
 
     cv2 = _cv2()
     path = Path(path)
     fs = cv2.FileStorage(path.name, cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_MEMORY | _format_flag(path))
+    if _format_flag(path) != cv2.FILE_STORAGE_FORMAT_JSON:  # JSON has no comments
+        for line in comments:
+            fs.writeComment(str(line))
     for key, value in items:
         if isinstance(value, np.ndarray):
             fs.write(key, np.ascontiguousarray(value, dtype=np.float64))
@@ -134,12 +137,20 @@ def _lens_items(lens: LensModel, suffix: str = "") -> list:
     return [(f"model{suffix}", lens.name), (f"fisheye_model{suffix}", int(lens.is_fisheye))]
 
 
-def write_opencv_camera(path, lens: LensModel) -> Path:
-    """Write one camera as OpenCV FileStorage (YAML unless the suffix is .xml/.json), atomically."""
+def write_opencv_camera(path, lens: LensModel, camera_from_ref=None, comments=()) -> Path:
+    """Write one camera as OpenCV FileStorage (YAML unless the suffix is .xml/.json), atomically.
+
+    With `camera_from_ref` (4x4, metres) the file also holds its pose as `R` (3x3) and `T` (3x1) with
+    x_camera = R x_ref + T (solvePnP's convention), and `rvec` (Rodrigues) for convenience.
+    """
     items = [("image_width", lens.width), ("image_height", lens.height)] + _lens_items(lens)
     items += [("camera_matrix", lens.camera_matrix()),
               ("distortion_coefficients", lens.opencv_distortion().reshape(-1, 1))]
-    return _write(path, items)
+    if camera_from_ref is not None:
+        T = np.asarray(camera_from_ref, float)
+        items += [("R", T[:3, :3]), ("T", T[:3, 3].reshape(3, 1)),
+                  ("rvec", _cv2().Rodrigues(np.ascontiguousarray(T[:3, :3]))[0].reshape(3, 1))]
+    return _write(path, items, comments)
 
 
 def _lens_from(r: _Reader, K, D, size, model, fisheye_flag, field: str) -> LensModel:
@@ -177,7 +188,28 @@ def _lens_from(r: _Reader, K, D, size, model, fisheye_flag, field: str) -> LensM
 
 def read_opencv_camera(path) -> LensModel:
     """Read one camera from an OpenCV FileStorage file -> LensModel (the named model if `model` is set)."""
+    return read_opencv_camera_with_pose(path)[0]
+
+
+def read_opencv_camera_with_pose(path) -> tuple[LensModel, np.ndarray | None]:
+    """-> (LensModel, camera_from_ref 4x4 from `R`/`T` if the file has them, else None)."""
     r = _Reader(path)
+    pose = None
+    if r.node("R")[1] is not None or r.node("T")[1] is not None:
+        pose = _pose(r, r.mat("R", shape=(3, 3)), r.mat("T", shape=(3, 1)).reshape(3))
+    return _read_lens(r), pose
+
+
+def _pose(r: _Reader, R, t) -> np.ndarray:
+    if abs(np.linalg.det(R) - 1) > 1e-6 or np.abs(R.T @ R - np.eye(3)).max() > 1e-6:
+        raise OpenCVIOError(f"{r.path}: field 'R' is not a rotation matrix (R^T R != I or det != 1)")
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+def _read_lens(r: _Reader) -> LensModel:
     K = r.mat("camera_matrix", "K", "cameraMatrix", "M", shape=(3, 3))
     D = r.mat("distortion_coefficients", "D", "dist_coeffs", "distCoeffs", "distortion")
     model = r.string("model")
@@ -201,12 +233,46 @@ def essential_fundamental(lens1: LensModel, lens2: LensModel, camera2_from_camer
     return E, F
 
 
-def write_opencv_stereo(path, lens1: LensModel, lens2: LensModel, camera2_from_camera1) -> Path:
-    """Write a stereo pair (K1, D1, K2, D2, R, T, E, F as cv2.stereoCalibrate returns them), atomically."""
+def stereo_rectification(lens1: LensModel, lens2: LensModel, camera2_from_camera1):
+    """cv2.stereoRectify's (R1, R2, P1, P2, Q) for the pair (alpha 0), or (None, why) where rectification means
+    nothing: different image sizes, fisheye lenses, a baseline along the viewing direction, or no common
+    rectified view (the cameras look apart)."""
+    cv2 = _cv2()
+    T = np.asarray(camera2_from_camera1, float)
+    if (lens1.width, lens1.height) != (lens2.width, lens2.height):
+        return None, "the cameras' image sizes differ"
+    if lens1.is_fisheye or lens2.is_fisheye:
+        return None, "fisheye lenses (use cv2.fisheye.stereoRectify)"
+    t = T[:3, 3]
+    if np.linalg.norm(t) == 0:
+        return None, "zero baseline"
+    # the rectified image planes contain the baseline; both cameras must face the same side of it
+    z1, z2 = np.array([0.0, 0.0, 1.0]), T[:3, :3].T @ np.array([0.0, 0.0, 1.0])  # optical axes in camera 1
+    if float(z1 @ z2) <= 0:
+        return None, "the optical axes are more than 90° apart"
+    size = (lens1.width, lens1.height)
+    R1, R2, P1, P2, Q, roi1, roi2 = cv2.stereoRectify(
+        lens1.camera_matrix(), lens1.opencv_distortion(), lens2.camera_matrix(), lens2.opencv_distortion(), size,
+        np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(t.reshape(3, 1)), alpha=0)
+    if not all(np.all(np.isfinite(m)) for m in (R1, R2, P1, P2, Q)) or roi1[2] * roi1[3] == 0 or roi2[2] * roi2[3] == 0:
+        return None, "the rectified views do not overlap"
+    return (R1, R2, P1, P2, Q), None
+
+
+def write_opencv_stereo(path, lens1: LensModel, lens2: LensModel, camera2_from_camera1, comments=(),
+                        rectify: bool = True) -> Path:
+    """Write a stereo pair (K1, D1, K2, D2, R, T, E, F as cv2.stereoCalibrate returns them, and R1, R2, P1, P2,
+    Q as cv2.stereoRectify returns them (alpha 0) where rectification means something), atomically."""
     T = np.asarray(camera2_from_camera1, float)
     if T.shape != (4, 4):
         raise OpenCVIOError(f"camera2_from_camera1 must be a 4x4 matrix, got shape {T.shape}")
     E, F = essential_fundamental(lens1, lens2, T)
+    comments = list(comments)
+    rect = None
+    if rectify:
+        rect, why = stereo_rectification(lens1, lens2, T)
+        if rect is None:
+            comments.append(f"no R1, R2, P1, P2, Q: stereo rectification means nothing here ({why})")
     items = [("image_width", lens1.width), ("image_height", lens1.height)]
     if (lens2.width, lens2.height) != (lens1.width, lens1.height):
         items += [("image_width2", lens2.width), ("image_height2", lens2.height)]
@@ -214,7 +280,9 @@ def write_opencv_stereo(path, lens1: LensModel, lens2: LensModel, camera2_from_c
     items += [("K1", lens1.camera_matrix()), ("D1", lens1.opencv_distortion().reshape(-1, 1)),
               ("K2", lens2.camera_matrix()), ("D2", lens2.opencv_distortion().reshape(-1, 1)),
               ("R", T[:3, :3]), ("T", T[:3, 3].reshape(3, 1)), ("E", E), ("F", F)]
-    return _write(path, items)
+    if rect is not None:
+        items += list(zip(("R1", "R2", "P1", "P2", "Q"), rect))
+    return _write(path, items, comments)
 
 
 def read_opencv_stereo(path) -> tuple[LensModel, LensModel, np.ndarray]:
@@ -224,15 +292,19 @@ def read_opencv_stereo(path) -> tuple[LensModel, LensModel, np.ndarray]:
     D1 = r.mat("D1", "dist_coeffs1", "distCoeffs1")
     K2 = r.mat("K2", "M2", "cameraMatrix2", shape=(3, 3))
     D2 = r.mat("D2", "dist_coeffs2", "distCoeffs2")
-    R = r.mat("R", shape=(3, 3))
-    t = r.mat("T", shape=(3, 1)).reshape(3)
-    if abs(np.linalg.det(R) - 1) > 1e-6 or np.abs(R.T @ R - np.eye(3)).max() > 1e-6:
-        raise OpenCVIOError(f"{r.path}: field 'R' is not a rotation matrix (R^T R != I or det != 1)")
+    T = _pose(r, r.mat("R", shape=(3, 3)), r.mat("T", shape=(3, 1)).reshape(3))
     size1 = r.image_size()
     size2 = r.image_size("2") or size1
     lens1 = _lens_from(r, K1, D1, size1, r.string("model1"), r.number("fisheye_model1"), "model1")
     lens2 = _lens_from(r, K2, D2, size2, r.string("model2"), r.number("fisheye_model2"), "model2")
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = t
     return lens1, lens2, T
+
+
+def is_opencv_stereo(path) -> bool:
+    """True if `path` is an OpenCV FileStorage file with a stereo pair (K1, K2, R, T)."""
+    try:
+        r = _Reader(path)
+    except OpenCVIOError:
+        return False
+    return all(r.node(*names)[1] is not None for names in (("K1", "M1", "cameraMatrix1"),
+                                                          ("K2", "M2", "cameraMatrix2"), ("R",), ("T",)))

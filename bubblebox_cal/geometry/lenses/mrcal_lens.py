@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 
 from bubblebox_cal.geometry.lenses.models import FrozenLens, LensModelError, _image_size
+from bubblebox_core.errors import require_mrcal
 
-def _mrcal():
-    import mrcal
 
-    return mrcal
+def _mrcal(purpose: str = "a mrcal lens model (splined, CAHVOR, ...) or a .cameramodel file"):
+    return require_mrcal(purpose)
 
 
 # ------------------------------------------------------------------------------------------ MrcalLens
