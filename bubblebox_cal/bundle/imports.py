@@ -1,8 +1,10 @@
-"""Build a bundle from camera files (calibmar `calibration.yaml` or bubblebox `*.camera.json`) and a RIG.json.
+"""Build a bundle from camera files (any `load_camera` format: calibmar, bubblebox, mrcal, OpenCV, ROS) and poses.
 
-RIG.json: `{"rig_from_camera": {"cam0": 4x4, "cam1": 4x4}}` (or a list of 4x4 in camera order); the
-`result.json` of `bubblebox-cal stereo` has this field. Without RIG.json, calibmar stereo reports' camera poses
-(`cam_to_world_*`, the pose in the first camera's frame) are used, with the rig frame = the first camera.
+Poses, in this order: `--rig` RIG.json (`{"rig_from_camera": {"cam0": 4x4, "cam1": 4x4}}` or a list of 4x4 in
+camera order; the `result.json` of `bubblebox-cal stereo` has this field) or an OpenCV stereo file (R, T with
+x2 = R x1 + T, as cv2.stereoCalibrate and `bundle export --format opencv` write it); else the camera files' own
+poses (calibmar `cam_to_world_*`, mrcal `rt_cam_ref`, OpenCV `R`/`T`), re-expressed in the first camera's frame,
+which becomes the rig frame.
 An imported bundle is NOT_VALIDATED until `bubblebox-cal validate` passes it against a session.
 """
 from __future__ import annotations
@@ -58,11 +60,35 @@ def read_rig_json(path, names: list[str]) -> dict:
     return out
 
 
+def _is_opencv_stereo(path) -> bool:
+    p = Path(path)
+    if p.suffix.lower() not in (".yaml", ".yml", ".xml"):
+        return False
+    from bubblebox_cal.io.opencv import is_opencv_stereo
+
+    return is_opencv_stereo(p)
+
+
+def read_opencv_stereo_rig(path, names: list[str]) -> dict:
+    """{name: rig_from_camera} from an OpenCV stereo file (x2 = R x1 + T); rig frame = the first camera's."""
+    from bubblebox_cal.geometry.poses import invert
+    from bubblebox_cal.io.opencv import OpenCVIOError, read_opencv_stereo
+
+    if len(names) != 2:
+        raise BundleError(f"{path}: an OpenCV stereo file holds the pose of two cameras; {len(names)} --camera "
+                          "files were given")
+    try:
+        _, _, camera2_from_camera1 = read_opencv_stereo(path)
+    except OpenCVIOError as e:
+        raise BundleError(str(e)) from None
+    return {names[0]: np.eye(4), names[1]: invert(camera2_from_camera1)}
+
+
 def import_bundle(cameras: list[tuple[str | None, str]], rig_json=None, *, water_index: float | None = None,
                   operator: str | None = None, notes: str | None = None, session=None) -> dict:
     """cameras: [(name or None, camera file)] in rig order -> a sealed, NOT_VALIDATED bundle document."""
-    from bubblebox_cal.io.calibmar import CameraFileError, read_calibmar_with_pose
-    from bubblebox_cal.io.camera_files import load_camera
+    from bubblebox_cal.io.calibmar import CameraFileError
+    from bubblebox_cal.io.camera_files import load_camera_with_pose
     from bubblebox_cal.geometry.rig import Rig
     from bubblebox_cal.bundle.format import make_bundle
 
@@ -75,25 +101,30 @@ def import_bundle(cameras: list[tuple[str | None, str]], rig_json=None, *, water
     for name, (_, f) in zip(names, cameras):
         f = Path(f)
         try:
-            if f.suffix.lower() in (".yaml", ".yml"):
-                cams[name], poses[name] = read_calibmar_with_pose(f)
-            else:
-                cams[name], poses[name] = load_camera(f), None
+            cams[name], poses[name] = load_camera_with_pose(f)
         except (CameraFileError, ValueError, OSError) as e:
             raise BundleError(str(e)) from None
         inputs.append({"kind": "camera-file", "path": str(f), "sha256": _sha(f)})
     if rig_json is not None:
-        T = read_rig_json(rig_json, names)
+        if _is_opencv_stereo(rig_json):
+            T = read_opencv_stereo_rig(rig_json, names)
+            source = f"R, T of the OpenCV stereo file {rig_json}; rig frame = {names[0]}'s camera frame"
+        else:
+            T = read_rig_json(rig_json, names)
+            source = f"rig_from_camera from {rig_json}"
         inputs.append({"kind": "rig-json", "path": str(rig_json), "sha256": _sha(Path(rig_json))})
-        source = f"rig_from_camera from {rig_json}"
     elif len(names) == 1:
         T, source = {names[0]: np.eye(4)}, "single camera: rig frame = camera frame"
     else:
         if any(poses[n] is None for n in names[1:]):
-            raise BundleError("no --rig given and the camera files carry no poses: give --rig RIG.json with "
-                              "rig_from_camera for every camera")
-        T = {n: (np.eye(4) if i == 0 else poses[n]) for i, n in enumerate(names)}
-        source = f"calibmar stereo poses; rig frame = {names[0]}'s camera frame"
+            raise BundleError("no --rig given and the camera files carry no poses: give --rig RIG.json (or an "
+                              "OpenCV stereo YAML with R, T) with a pose for every camera, or camera files with "
+                              "poses (calibmar stereo reports, mrcal .cameramodel rt_cam_ref, OpenCV R/T)")
+        ref = poses[names[0]] if poses[names[0]] is not None else np.eye(4)
+        ref_inv = np.linalg.inv(ref)
+        T = {n: ref_inv @ (np.eye(4) if poses[n] is None else poses[n]) for n in names}
+        T[names[0]] = np.eye(4)
+        source = f"the camera files' poses; rig frame = {names[0]}'s camera frame"
     idx = sorted({round(c.housing.outer_index, 9) for c in cams.values() if c.housing is not None})
     if water_index is None:
         if len(idx) > 1:

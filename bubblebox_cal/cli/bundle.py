@@ -1,6 +1,8 @@
 """`bubblebox-cal bundle import|export|show`: build a bundle from camera files, export it, show it."""
 from __future__ import annotations
 
+import argparse
+
 HELP = "calibration bundles: import from calibmar/bubblebox camera files, export to mrcal/OpenCV/calibmar, show"
 DESCRIPTION = """\
   bubblebox-cal bundle import --camera cam0.yaml --camera cam1.yaml --rig RIG.json --out BUNDLE
@@ -10,6 +12,15 @@ DESCRIPTION = """\
 RIG.json: {"rig_from_camera": {"cam0": 4x4, "cam1": 4x4}} (or a list); the result.json of
 `bubblebox-cal stereo` is one. Imported bundles are NOT_VALIDATED until `bubblebox-cal validate` passes them.
 BUNDLE is a .json file, or a directory that holds bundle.json."""
+
+
+EXPORT_DESCRIPTION = """\
+Each camera is written exactly where the format holds it (calibmar: no housing, a one-layer flat port or a
+dome; OpenCV, mrcal: no housing). Otherwise the best perspective approximation over --range (the fit of
+`bubblebox-cal caustic-check`) is written, with its error figures in the file header and in this output; it is
+refused when it fails --threshold-px unless --approximate is given. Every file carries the bundle id, content
+SHA-256, verdict and software version. calibmar: calibration.yaml (one camera) or NAME/calibration_stereo.yaml;
+OpenCV: NAME.yaml and stereo.yaml (stereo_A_B.yaml per pair for more than two cameras); mrcal: NAME.cameramodel."""
 
 
 def add_arguments(p):
@@ -26,10 +37,22 @@ def add_arguments(p):
     i.add_argument("--session", help="the calibration session: its trigger/exposure settings and fingerprint "
                    "go into the bundle")
     i.add_argument("--force", action="store_true", help="overwrite an existing bundle")
-    e = sub.add_parser("export", help="write mrcal .cameramodel, OpenCV FileStorage YAML or calibmar yaml")
+    e = sub.add_parser("export", help="write mrcal .cameramodel, OpenCV FileStorage YAML or calibmar yaml",
+                       description=EXPORT_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     e.add_argument("bundle")
     e.add_argument("--format", required=True, choices=("mrcal", "opencv", "calibmar"))
     e.add_argument("--out", required=True, help="output directory")
+    e.add_argument("--range", default="0.110:0.306", metavar="NEAR:FAR",
+                   help="working range of a perspective approximation: camera-frame depths, m (default the "
+                        "Bubble Box corridor, 0.110:0.306)")
+    e.add_argument("--threshold-px", type=float, default=None,
+                   help="caustic-check threshold an approximation must pass, px (default 0.2)")
+    e.add_argument("--approximate", action="store_true",
+                   help="export perspective approximations even where they fail the threshold")
+    e.add_argument("--model", default="OPENCV", choices=["PINHOLE", "RADIAL", "OPENCV", "FULL_OPENCV"],
+                   help="lens model of a perspective approximation (default OPENCV)")
+    e.add_argument("--target", metavar="SPEC",
+                   help="calibration board (target spec) for calibmar's '# target:' line")
     s = sub.add_parser("show", help="check a bundle (schema, checksum) and print what it holds")
     s.add_argument("bundle")
     for q in (i, e, s):
@@ -66,11 +89,27 @@ def run(args) -> int:
             return 0
         doc, f = read_bundle(args.bundle)
         if args.bundle_command == "export":
-            from bubblebox_cal.bundle.exports import export_bundle
+            import sys
 
-            files = export_bundle(rig_of(doc, str(f)), args.format, args.out)
-            emit(args, {"bundle": str(f), "format": args.format, "files": [str(x) for x in files]},
-                 "\n".join(f"wrote {x}" for x in files))
+            from bubblebox_cal.bundle.exports import export_bundle
+            from bubblebox_cal.cli.caustic_check import parse_range
+
+            target = None
+            if args.target:
+                from bubblebox_cal.calibration.targets import load_target
+                from bubblebox_cal.io.calibmar import target_line
+
+                target = target_line(load_target(args.target))
+            r = export_bundle(doc, args.format, args.out, z_range=parse_range(args.range),
+                              threshold_px=args.threshold_px, approximate=args.approximate, model=args.model,
+                              target=target, source=str(f))
+            for w in r.warnings:
+                print(f"bubblebox-cal bundle export: warning: {w}", file=sys.stderr)
+            p = r.provenance
+            lines = [f"{f}: bundle {p['bundle_id']} (sha256 {p['sha256'][:12]}, verdict {p['verdict']})"]
+            lines += ["  " + c.describe() for c in r.cameras]
+            lines += [f"wrote {x}" for x in r.files]
+            emit(args, {"bundle": str(f), **r.to_dict()}, "\n".join(lines))
             return 0
         v = doc["validation"]
         lines = [f"{f}: bundle {doc['bundle_id']} (format v{doc['version']}, sha256 {doc['checksum']['sha256']})",

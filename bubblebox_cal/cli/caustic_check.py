@@ -43,6 +43,14 @@ def add_arguments(p):
     p.add_argument("--roi", metavar="U0:V0:U1:V1", default=None,
                    help="check only this pixel box (e.g. the bubble region of interest); default the whole image")
     p.add_argument("--plot", metavar="PNG", help="write the error heat maps and the caustic to this PNG")
+    p.add_argument("--export-perspective", metavar="FILE",
+                   help="write the fitted perspective camera (its pose: the virtual centre in the camera frame) "
+                        "to FILE: .cameramodel mrcal, .yaml/.yml/.xml OpenCV, .json bubblebox; refused when the "
+                        "verdict is refractive-required unless --approximate")
+    p.add_argument("--export-format", choices=("bubblebox", "calibmar", "opencv", "mrcal"),
+                   help="format of --export-perspective (default: by suffix)")
+    p.add_argument("--approximate", action="store_true",
+                   help="with --export-perspective: write it even if it fails the threshold")
 
 
 def parse_range(text: str) -> tuple[float, float]:
@@ -185,6 +193,27 @@ def run_check(camera, z_range, *, threshold_px=None, model="OPENCV", grid=31, de
         raise InputError(f"--roi: {e}" if str(e).startswith("region of interest") else str(e)) from None
 
 
+def export_perspective(args, label, camera, r) -> dict:
+    """Write the check's perspective fit to --export-perspective; InputError (nothing written) when it fails the
+    threshold without --approximate."""
+    from bubblebox_core import __version__
+
+    from bubblebox_cal.bundle.exports import CameraExport, approximation_figures
+    from bubblebox_cal.geometry.camera import Camera
+    from bubblebox_cal.io.camera_files import write_camera_file, write_format_for
+
+    fmt = write_format_for(args.export_perspective, args.export_format)
+    fig = approximation_figures(camera, r)
+    text = CameraExport(label, Camera(r.fit.lens), r.fit.virtual_from_camera, False, fig).describe()
+    if r.verdict != "perspective-ok" and not args.approximate:
+        raise InputError(f"--export-perspective {args.export_perspective}: not written, the perspective model fails "
+                         f"the threshold ({text}); pass --approximate to write it anyway")
+    header = [f"perspective approximation written by bubblebox {__version__} caustic-check", text,
+              "pose: camera_from_ref = virtual_from_camera (ref = the physical camera's frame)"]
+    notes = write_camera_file(args.export_perspective, Camera(r.fit.lens), fmt, r.fit.virtual_from_camera, header)
+    return {"file": str(args.export_perspective), "format": fmt, "notes": notes, **fig}
+
+
 def run(args) -> int:
     z_range = parse_range(args.range)
     deploy = parse_water(args.deploy_water)
@@ -207,5 +236,9 @@ def run(args) -> int:
     text = report_text(label, camera, r, deploy)
     if args.plot:
         text += f"\nheat map: {args.plot}"
+    if args.export_perspective:
+        doc["export"] = export_perspective(args, label, camera, r)
+        text += f"\nperspective model: {args.export_perspective} ({doc['export']['format']})" + "".join(
+            f"\nnote: {n}" for n in doc["export"]["notes"])
     emit(args, doc, text)
     return 0

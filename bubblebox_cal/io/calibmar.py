@@ -133,20 +133,23 @@ def read_calibmar_with_pose(path: str | os.PathLike, text: str | None = None):
 
 
 def calibmar_dict(camera: Camera, source: str = "calibration.yaml") -> dict:
-    """Camera -> calibmar mapping. A housing calibmar cannot hold (a flat stack of more than one layer) is
-    refused with a CameraFileError."""
+    """Camera -> calibmar mapping (an in-air camera: `non_svp_model: NONE`, `non_svp_parameters: []`, as
+    calibmar writes it). A housing calibmar cannot hold (a flat stack of more than one layer) is refused with a
+    CameraFileError."""
     lens = camera.lens
     if lens.name not in MODEL_NAMES:
         raise CameraFileError(f"{source}: calibmar/COLMAP has no lens model {lens.name!r} (it knows "
                               f"{', '.join(MODEL_NAMES)}); save it as a bubblebox camera file or a mrcal .cameramodel")
     d = {"model": lens.name, "parameters": [float(v) for v in lens.params]}
     h = camera.housing
-    if isinstance(h, FlatPort):
+    if h is None:
+        d["non_svp_model"], d["non_svp_parameters"] = "NONE", []
+    elif isinstance(h, FlatPort):
         if len(h.layers) > 1:
             raise CameraFileError(
                 f"{source}: calibmar's FLATPORT holds a single glass layer (Nx, Ny, Nz, int_dist, int_thick, na, "
                 f"ng, nw); this port has {len(h.layers)} layers {list(h.layers)}. Save it as a bubblebox camera "
-                "file (*.camera.json) instead.")
+                "file (*.camera.json) instead, or export its perspective approximation.")
         t, ng = h.layers[0] if h.layers else (0.0, h.outer_index)
         d["non_svp_model"] = "FLATPORT"
         d["non_svp_parameters"] = [*map(float, h.normal), h.distance, t, h.inner_index, ng, h.outer_index]
@@ -154,37 +157,72 @@ def calibmar_dict(camera: Camera, source: str = "calibration.yaml") -> dict:
         d["non_svp_model"] = "DOMEPORT"
         d["non_svp_parameters"] = [*map(float, h.centre), h.inner_radius, h.thickness, h.inner_index,
                                    h.glass_index, h.outer_index]
-    elif h is not None:
+    else:
         raise CameraFileError(f"{source}: housing kind {getattr(h, 'kind', type(h).__name__)!r} has no calibmar form")
     d["width"], d["height"] = lens.width, lens.height
     return d
 
 
-def calibmar_text(camera: Camera, source: str = "calibration.yaml", camera1_from_camera=None) -> str:
-    """The calibmar YAML text, one flow list per vector (as calibmar writes it), full float64 precision."""
+def calibmar_holds(camera: Camera) -> bool:
+    """True if calibmar's format holds `camera` exactly (a COLMAP lens; no housing, one flat layer, or a dome)."""
+    h = camera.housing
+    return camera.lens.name in MODEL_NAMES and (
+        h is None or isinstance(h, DomePort) or (isinstance(h, FlatPort) and len(h.layers) <= 1))
+
+
+def target_line(target) -> str | None:
+    """calibmar's `# target:` text for a board: `chessboard, COLUMNS, ROWS, SQUARE_M` (inner corners), the
+    form calibmar's Import reads; None when the board is not a chessboard calibmar knows."""
+    if target is None:
+        return None
+    kind = getattr(target, "kind", None)
+    if kind != "chessboard":
+        return None
+    return f"chessboard, {int(target.inner_x)}, {int(target.inner_y)}, {float(target.square_size):f}"
+
+
+def calibmar_text(camera: Camera, source: str = "calibration.yaml", camera1_from_camera=None, *,
+                  header=(), overall_rms: float | None = None, target: str | None = None) -> str:
+    """The calibmar YAML text in calibmar 1.1's order (report.cpp GenerateCalibrationYaml): model, parameters,
+    non_svp_model, non_svp_parameters, width, height, `# overall_rms`, `# target`, then the stereo pose.
+
+    Numbers carry full float64 precision (calibmar prints 6 significant digits). `header`: comment lines
+    written first (provenance); `target`: the text after `# target: ` (see `target_line`).
+    """
     d = calibmar_dict(camera, source)
+    out = [f"# {line}" for line in header]
+    out.append(f"model: {d['model']}")
+    out.append("# " + ", ".join(camera.lens.param_names))
+    out.append(f"parameters: {_flow(d['parameters'])}")
+    out.append(f"non_svp_model: {d['non_svp_model']}")
+    if d["non_svp_model"] == "FLATPORT":
+        out.append("# Nx, Ny, Nz, int_dist, int_thick, na, ng, nw")
+    elif d["non_svp_model"] == "DOMEPORT":
+        out.append("# Cx, Cy, Cz, int_radius, int_thick, na, ng, nw")
+    out.append(f"non_svp_parameters: {_flow(d['non_svp_parameters'])}")
+    out.append(f"width: {d['width']}")
+    out.append(f"height: {d['height']}")
+    out.append(f"# overall_rms: {overall_rms!r}" if overall_rms is not None else
+               "# overall_rms: unknown (not recorded by bubblebox for this camera)")
+    out.append(f"# target: {target}" if target else "# target: unknown")
     if camera1_from_camera is not None:
         T = np.asarray(camera1_from_camera, float)
-        d["cam_to_world_rotation_rowmajor"] = T[:3, :3].reshape(-1).tolist()
-        d["cam_to_world_translation"] = T[:3, 3].tolist()
-    out = []
-    comments = {"parameters": "# " + ", ".join(camera.lens.param_names),
-                "non_svp_parameters": "# Nx, Ny, Nz, int_dist, int_thick, na, ng, nw"
-                if d.get("non_svp_model") == "FLATPORT" else "# Cx, Cy, Cz, int_radius, int_thick, na, ng, nw"}
-    for k, v in d.items():
-        if k in comments:
-            out.append(comments[k])
-        if isinstance(v, list):
-            out.append(f"{k}: [{', '.join(repr(float(x)) for x in v)}]")
-        else:
-            out.append(f"{k}: {v}")
+        out += ["", "# stereo pose (camera to world, camera 3D point X_C can be transformed to 3D world point X_W by "
+                "X_W = cam_to_world_rotation * X_C + cam_to_world_translation)",
+                f"cam_to_world_rotation_rowmajor: {_flow(T[:3, :3].reshape(-1))}",
+                f"cam_to_world_translation: {_flow(T[:3, 3])}",
+                f"# (distance to origin: {float(np.linalg.norm(T[:3, 3]))!r})"]
     return "\n".join(out) + "\n"
 
 
-def write_calibmar(camera: Camera, path: str | os.PathLike, camera1_from_camera=None) -> Path:
-    """Write a calibmar `calibration.yaml` atomically."""
+def _flow(values) -> str:
+    return "[" + ", ".join(repr(float(x)) for x in values) + "]"
+
+
+def write_calibmar(camera: Camera, path: str | os.PathLike, camera1_from_camera=None, **text_options) -> Path:
+    """Write a calibmar `calibration.yaml` atomically (`text_options`: see `calibmar_text`)."""
     from bubblebox_core.atomic import atomic_write_text
 
     path = Path(path)
-    text = calibmar_text(camera, str(path), camera1_from_camera)
+    text = calibmar_text(camera, str(path), camera1_from_camera, **text_options)
     return atomic_write_text(path, text)

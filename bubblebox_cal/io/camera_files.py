@@ -170,6 +170,71 @@ def load_camera_with_pose(path) -> tuple[Camera, np.ndarray | None]:
     raise CameraFileError(f"{path}: not a camera file bubblebox reads ({', '.join(CAMERA_READERS)})")
 
 
+WRITE_FORMATS = ("bubblebox", "calibmar", "opencv", "mrcal")
+_WRITE_SUFFIX = {".cameramodel": "mrcal", ".yml": "opencv", ".yaml": "opencv", ".xml": "opencv",
+                 ".json": "bubblebox"}
+
+
+def write_format_for(path, given: str | None = None) -> str:
+    """The output format for `path`: `given`, else by suffix (.cameramodel mrcal; .yaml/.yml/.xml OpenCV
+    FileStorage; .json bubblebox). CameraFileError when neither tells."""
+    fmt = given or _WRITE_SUFFIX.get(Path(path).suffix.lower())
+    if fmt not in WRITE_FORMATS:
+        raise CameraFileError(f"{path}: cannot tell the output format from the suffix; choose one of "
+                              f"{', '.join(WRITE_FORMATS)}")
+    return fmt
+
+
+def write_camera_file(path, camera: Camera, fmt: str, camera_from_ref=None, header=(), **mrcal_extras) -> list[str]:
+    """Write `camera` as `fmt` (one of WRITE_FORMATS), atomically; `camera_from_ref` (4x4, m) where the format
+    holds a pose (mrcal rt_cam_ref, OpenCV R/T), `header` comment lines where it holds comments. Returns notes
+    on what the format could not hold."""
+    from bubblebox_cal.geometry.lenses.models import LensModel
+
+    notes = []
+    has_pose = camera_from_ref is not None and not np.allclose(camera_from_ref, np.eye(4), atol=0)
+    if fmt in ("mrcal", "opencv") and camera.housing is not None:
+        raise CameraFileError(f"{path}: {fmt} cannot hold a {camera.housing.kind} port housing; write a "
+                              "calibmar .yaml or *.camera.json, or its perspective approximation "
+                              "(caustic-check --export-perspective)")
+    if fmt == "mrcal":
+        from bubblebox_cal.io.mrcal import MrcalIOError, write_cameramodel
+
+        try:
+            write_cameramodel(path, camera.lens, camera_from_ref, note="\n".join(header) or None, **mrcal_extras)
+        except MrcalIOError as e:
+            raise CameraFileError(f"{path}: {e}") from None
+        return notes
+    if fmt == "opencv":
+        from bubblebox_cal.io.opencv import OpenCVIOError, write_opencv_camera
+
+        if not isinstance(camera.lens, LensModel):
+            raise CameraFileError(f"{path}: OpenCV has no lens model {camera.lens.name} (mrcal-only); keep it "
+                                  "as a .cameramodel")
+        try:
+            write_opencv_camera(path, camera.lens, camera_from_ref if has_pose else None, comments=header)
+        except OpenCVIOError as e:
+            raise CameraFileError(str(e)) from None
+    elif fmt == "calibmar":
+        write_calibmar(camera, path, header=header)
+        if has_pose:
+            notes.append("calibmar's single-camera file holds no pose: the pose was dropped")
+    elif fmt == "bubblebox":
+        atomic_write_json(path, camera_file_dict(camera))
+        if has_pose:
+            notes.append("a bubblebox camera file holds no pose: the pose was dropped")
+        if header:
+            notes.append("a bubblebox camera file (JSON) holds no comments: the header was not written")
+    else:
+        raise CameraFileError(f"{path}: output format {fmt!r} unknown; use one of {', '.join(WRITE_FORMATS)}")
+    if fmt != "mrcal" and mrcal_extras.get("optimization_inputs") is not None:
+        notes.append("mrcal's optimization_inputs were dropped (mrcal-show-projection-uncertainty needs them): "
+                     "convert to a .cameramodel to keep them")
+    if fmt != "mrcal" and mrcal_extras.get("valid_intrinsics_region") is not None:
+        notes.append(f"mrcal's valid_intrinsics_region was dropped ({fmt} has no such field)")
+    return notes
+
+
 def save_camera(camera: Camera, path):
     """Write `camera` atomically: calibmar YAML for *.yaml / *.yml, else our JSON (`*.camera.json`)."""
     path = Path(path)
@@ -179,4 +244,4 @@ def save_camera(camera: Camera, path):
 
 
 __all__ = ["CAMERA_FILE_FORMAT", "CAMERA_FILE_VERSION", "CAMERA_READERS", "camera_file_dict", "load_camera",
-           "load_camera_with_pose", "save_camera"]
+           "load_camera_with_pose", "save_camera", "WRITE_FORMATS", "write_camera_file", "write_format_for"]

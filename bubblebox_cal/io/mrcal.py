@@ -102,29 +102,51 @@ def read_cameramodel(path) -> tuple:
     path = Path(path)
     if not path.is_file():
         raise MrcalIOError(f"{path}: no such .cameramodel file")
-    mrcal = _mrcal()
+    mrcal = _mrcal("reading a mrcal .cameramodel")
     try:
         model = mrcal.cameramodel(os.fspath(path))
-    except Exception as e:  # mrcal raises several types with a parse message
+    except Exception as e:  # noqa: BLE001 - mrcal raises several types with a parse message
         raise MrcalIOError(f"{path}: not a readable mrcal .cameramodel file ({type(e).__name__}: {e})") from None
     return from_cameramodel(model, source=str(path))
 
 
-def write_cameramodel(path, lens, camera_from_ref=None, note: str | None = None) -> Path:
-    """Write `lens` (and its pose) as a mrcal `.cameramodel` file, atomically.
+def cameramodel_extras(path) -> dict:
+    """What a `.cameramodel` holds besides lens and pose: `valid_intrinsics_region` ((M,2) px or None),
+    `optimization_inputs` (mrcal's encoded solve, or None: needed by mrcal-show-projection-uncertainty) and
+    `icam_intrinsics` (this camera's index in that solve)."""
+    mrcal = _mrcal()
+    try:
+        m = mrcal.cameramodel(os.fspath(path))
+    except Exception as e:  # noqa: BLE001 - mrcal raises several types with a parse message
+        raise MrcalIOError(f"{path}: not a readable mrcal .cameramodel file ({type(e).__name__}: {e})") from None
+    vir = m.valid_intrinsics_region()
+    return {"valid_intrinsics_region": None if vir is None else np.asarray(vir, float),
+            "optimization_inputs": getattr(m, "_optimization_inputs_string", None),
+            "icam_intrinsics": m.icam_intrinsics()}
+
+
+def write_cameramodel(path, lens, camera_from_ref=None, note: str | None = None, **extras) -> Path:
+    """Write `lens` (and its pose) as a mrcal `.cameramodel` file, atomically (`extras`: see
+    `format_cameramodel`).
 
     Numbers are written with full float64 precision (mrcal's own writer rounds to 10 digits); the text is
     parsed back by mrcal before it replaces `path`.
     """
     from bubblebox_core.atomic import atomic_write_text
 
-    text = format_cameramodel(lens, camera_from_ref, note)
+    text = format_cameramodel(lens, camera_from_ref, note, **extras)
     return atomic_write_text(path, text)
 
 
-def format_cameramodel(lens, camera_from_ref=None, note: str | None = None) -> str:
-    """The `.cameramodel` text for `lens` (mrcal's layout, lossless numbers), checked by mrcal's parser."""
-    mrcal = _mrcal()
+def format_cameramodel(lens, camera_from_ref=None, note: str | None = None, *, valid_intrinsics_region=None,
+                       optimization_inputs: str | None = None, icam_intrinsics: int | None = None) -> str:
+    """The `.cameramodel` text for `lens` (mrcal's layout, lossless numbers), checked by mrcal's parser.
+
+    `valid_intrinsics_region` ((M,2) px) overrides a MrcalLens's own; `optimization_inputs` /
+    `icam_intrinsics` (from `cameramodel_extras`) carry mrcal's solve over unchanged: valid only while the
+    intrinsics are the ones that solve produced.
+    """
+    mrcal = _mrcal("writing a mrcal .cameramodel")
     model = to_cameramodel(lens, camera_from_ref)  # validates the model and the pose with mrcal
     name, intr = model.intrinsics()
     if camera_from_ref is None:
@@ -141,14 +163,20 @@ def format_cameramodel(lens, camera_from_ref=None, note: str | None = None) -> s
     if mrcal.lensmodel_metadata_and_config(name)["has_core"]:
         lines.append("    # intrinsics are fx,fy,cx,cy,distortion0,distortion1,....")
     lines += [f"    'intrinsics': [ {nums(intr)} ],", ""]
-    vir = model.valid_intrinsics_region()
+    vir = model.valid_intrinsics_region() if valid_intrinsics_region is None else valid_intrinsics_region
     if vir is not None:
         lines.append("    'valid_intrinsics_region': [")
         lines += [f"    [ {nums(row)} ]," for row in np.asarray(vir)]
         lines += ["    ],", ""]
     lines += [f"    'rt_cam_ref': [ {nums(rt)} ],",
               f"    'extrinsics': [ {nums(rt)} ], # for compatibility with mrcal < 2.5", "",
-              f"    'imagersize': [ {int(lens.width)}, {int(lens.height)}, ],", "}", ""]
+              f"    'imagersize': [ {int(lens.width)}, {int(lens.height)}, ],", ""]
+    if icam_intrinsics is not None:
+        lines += [f"    'icam_intrinsics': {int(icam_intrinsics)},", ""]
+    if optimization_inputs is not None:
+        lines += ["    # mrcal's optimization inputs (all observations of the solve), carried over unchanged",
+                  f"    'optimization_inputs': {optimization_inputs},", ""]
+    lines += ["}", ""]
     text = "\n".join(lines)
     try:
         mrcal.cameramodel(io.StringIO(text))
