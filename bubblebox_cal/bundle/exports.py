@@ -160,7 +160,8 @@ def export_calibmar(plan, prov, out_dir, target: str | None = None) -> list[Path
         if len(plan) == 1:
             path, pose = out / "calibration.yaml", None
         else:
-            path, pose = out / c.name / "calibration_stereo.yaml", invert(first) @ c.rig_from_camera
+            path = out / c.name / "calibration_stereo.yaml"
+            pose = np.eye(4) if c is plan[0] else invert(first) @ c.rig_from_camera
         texts.append((path, calibmar_text(c.camera, str(path), pose, header=header_lines(prov, "calibmar", c),
                                           target=target)))
     return _write_texts(texts)

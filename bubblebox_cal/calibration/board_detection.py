@@ -618,3 +618,24 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
             bar.close()
         det.save(out)
     return det
+
+
+def corners_vnl_text(det: "Detections", cameras=None) -> str:
+    """mrcal's corners.vnl (`mrcal-calibrate-cameras --corners-cache`): `filename x y level`, every image's
+    inner corners in mrcal's order (row-major over the board, x fastest: our corner ids), `- - -` for a corner
+    not seen, one `filename - - -` row for an image without a usable board. Level 0 (full resolution, weight
+    1). File names are `CAMERA/FILE`, relative to the session folder, so that mrcal's per-camera globs
+    ('cam0/*.png' 'cam1/*.png') match them."""
+    n = det.board.inner_x * det.board.inner_y
+    lines = ["## corners of the board " + det.board.spec + f" ({det.board.inner_x} x {det.board.inner_y} inner "
+             "corners), written by bubblebox-cal detect", "# filename x y level"]
+    for cam in cameras or det.camera_names:
+        for frame, r in sorted(det.results(cam).items(), key=lambda kv: int(kv[0])):
+            name = f"{cam}/{r.get('file', f'{int(frame):06d}.png')}"
+            if r.get("status") != "found":
+                lines.append(f"{name} - - -")
+                continue
+            xy = np.full((n, 2), np.nan)
+            xy[np.asarray(r["ids"], int)] = np.asarray(r["pixels"], float).reshape(-1, 2)
+            lines += [f"{name} - - -" if np.isnan(x) else f"{name} {x!r} {y!r} 0" for x, y in xy.tolist()]
+    return "\n".join(lines) + "\n"

@@ -219,6 +219,12 @@ def run(args) -> int:
     deploy = parse_water(args.deploy_water)
     roi = parse_roi(args.roi)
     camera, label = load_camera_arg(args.camera)
+    if args.export_perspective:
+        from bubblebox_cal.io.camera_files import write_format_for
+        from bubblebox_core.errors import require_mrcal
+
+        if write_format_for(args.export_perspective, args.export_format) == "mrcal":
+            require_mrcal("--export-perspective to a .cameramodel")
     r = run_check(camera, z_range, threshold_px=args.threshold_px, model=args.model, grid=args.grid,
                   depths=args.depths, bubble_diameter=args.bubble_diameter, bubble_depth=args.bubble_depth,
                   deploy=deploy, roi=roi)

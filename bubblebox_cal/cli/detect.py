@@ -21,6 +21,9 @@ def add_arguments(p):
     p.add_argument("--min-corners", type=int, default=8, help="fewest corners for a usable view (default 8)")
     p.add_argument("--max-blur", type=float, default=3.0, help="largest edge blur, px sigma (default 3)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--corners-vnl", metavar="FILE",
+                   help="also write the detections as mrcal's corners.vnl (mrcal-calibrate-cameras --corners-cache "
+                        "FILE 'cam0/*.png' ..., run in the session folder)")
 
 
 def run(args) -> int:
@@ -39,6 +42,13 @@ def run(args) -> int:
         raise InputError(str(e)) from None
     counts = det.counts()
     lines = [f"{det.path}: {det.board.spec}"]
+    if args.corners_vnl:
+        from bubblebox_core.atomic import atomic_write_text
+
+        from bubblebox_cal.calibration.board_detection import corners_vnl_text
+
+        atomic_write_text(args.corners_vnl, corners_vnl_text(det, args.camera))
+        lines.append(f"mrcal corners: {args.corners_vnl}")
     for cam, n in counts.items():
         lines.append(f"  {cam}: " + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in n.items()))
         probs = det.problems(cam)
@@ -47,5 +57,6 @@ def run(args) -> int:
         if len(probs) > 8:
             lines.append(f"    ... {len(probs) - 8} more (--json lists all)")
     emit(args, {"detections": str(det.path), "target": det.board.spec, "counts": counts,
+                "corners_vnl": args.corners_vnl,
                 "problems": {c: det.problems(c) for c in det.camera_names}}, "\n".join(lines))
     return 0

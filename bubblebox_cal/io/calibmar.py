@@ -175,8 +175,7 @@ def target_line(target) -> str | None:
     form calibmar's Import reads; None when the board is not a chessboard calibmar knows."""
     if target is None:
         return None
-    kind = getattr(target, "kind", None)
-    if kind != "chessboard":
+    if getattr(target, "kind", None) not in ("checkerboard", "chessboard"):
         return None
     return f"chessboard, {int(target.inner_x)}, {int(target.inner_y)}, {float(target.square_size):f}"
 

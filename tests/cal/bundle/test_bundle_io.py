@@ -90,10 +90,12 @@ def test_mrcal_export_matches_mrcal_projection(tmp_path):
         m = mrcal.cameramodel(str(tmp_path / "m" / f"{n}.cameramodel"))
         Xc = mrcal.transform_point_Rt(m.extrinsics_Rt_fromref(), PTS)  # rig -> camera, by mrcal
         np.testing.assert_allclose(mrcal.project(Xc, *m.intrinsics()), rig.project(n, PTS), atol=1e-6)
-    # refractive cameras are refused, with the reason
+    # refractive cameras whose perspective approximation fails the threshold are refused, with the figures
     write_bundle(make_bundle(flat_rig(), water=1.334, method="test"), tmp_path / "f.json")
     r = cli("bundle", "export", tmp_path / "f.json", "--format", "mrcal", "--out", tmp_path / "m2", check=2)
-    assert "cannot represent refraction" in r.stderr and "flat" in r.stderr
+    assert "cannot hold the refraction of cam0, cam1" in r.stderr and "flat port" in r.stderr
+    assert "--approximate" in r.stderr and "reprojection error max" in r.stderr
+    assert not (tmp_path / "m2").exists()
 
 
 def test_opencv_export_matches_cv2_projection(tmp_path):
@@ -116,7 +118,9 @@ def test_calibmar_export_round_trips(tmp_path):
     rig = flat_rig()
     write_bundle(make_bundle(rig, water=1.334, method="test"), tmp_path / "f.json")
     cli("bundle", "export", tmp_path / "f.json", "--format", "calibmar", "--out", tmp_path / "c", check=0)
-    cam1, T01 = read_calibmar_with_pose(tmp_path / "c" / "cam1.calibration.yaml")
+    cam0, T00 = read_calibmar_with_pose(tmp_path / "c" / "cam0" / "calibration_stereo.yaml")
+    np.testing.assert_array_equal(T00, np.eye(4))  # the first stereo camera: identity cam_to_world_*
+    cam1, T01 = read_calibmar_with_pose(tmp_path / "c" / "cam1" / "calibration_stereo.yaml")
     np.testing.assert_allclose(T01, rig.rig_from_camera["cam1"], atol=1e-12)  # cam0 frame == rig frame
     Xc = (PTS - T01[:3, 3]) @ T01[:3, :3]
     np.testing.assert_allclose(cam1.project(Xc), rig.project("cam1", PTS), atol=1e-7)

@@ -161,4 +161,7 @@ def test_cli_lens_convert_mrcal_to_opencv_and_back(tmp_path, capsys):
     assert main(["lens-convert", str(tmp_path / "fish.yml"), str(tmp_path / "fish.cameramodel")]) == 2
     assert "no exact mrcal lens model" in capsys.readouterr().err
     assert main(["lens-convert", str(tmp_path / "x.txt"), str(tmp_path / "y.yaml")]) == 2
-    assert "--from" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "x.txt" in err and "No such file" in err
+    assert main(["lens-convert", str(tmp_path / "left.yaml"), str(tmp_path / "y.txt")]) == 2
+    assert "cannot tell the output format" in capsys.readouterr().err and not (tmp_path / "y.txt").exists()
