@@ -1,5 +1,6 @@
 """Bundle format: canonical checksum (RFC 8785 vectors), schema on every load, corruption, versions,
 migration from a made-up v0 layout, validation-state refusals, and the light `load_bundle` import."""
+import hashlib
 import json
 import struct
 import subprocess
@@ -242,3 +243,25 @@ def test_housing_fields_are_in_the_schema(tmp_path):
     f.write_text(json.dumps(bad))
     with pytest.raises(BundleError, match="rig.cameras.0.housing"):
         load_bundle(f, allow_unvalidated=True)
+
+
+def test_canonical_agrees_with_the_rfc8785_package(tmp_path):
+    """canonical.py stays (it runs alone on the box: standard library, Python 3.7); the `rfc8785` package is the
+    independent implementation it must match byte for byte: random IEEE-754 doubles, strings, a sealed bundle."""
+    import random
+    import struct
+
+    rfc8785 = pytest.importorskip("rfc8785")
+    rng = random.Random(7)
+    for _ in range(20000):
+        v = struct.unpack("<d", struct.pack("<Q", rng.getrandbits(64)))[0]
+        if v == v and abs(v) != float("inf"):
+            assert canonical_bytes(v) == rfc8785.dumps(v), repr(v)
+    strings = ["", "\u20ac$\u000f\nA'B\"\\\\\"/", "\U0001f600 \u00e9\u0000\u001f\u007f", "\ud7ff\ue000"]
+    doc = {"b": strings, "a": {"\u00e9": 1, "e": [1e21, 1e-7, -0.0, 5e-324, 1.7976931348623157e308, 10, True,
+                                                None, False]}, "\U0001f600": "x", "\u0080": 2}
+    assert canonical_bytes(doc) == rfc8785.dumps(doc)
+    write_bundle(make_bundle(stereo_rig("OPENCV"), water=1.334, method="test"), tmp_path / "b.json")
+    on_disk = json.loads((tmp_path / "b.json").read_text())
+    body = {k: v for k, v in on_disk.items() if k != "checksum"}
+    assert hashlib.sha256(rfc8785.dumps(body)).hexdigest() == on_disk["checksum"]["sha256"]

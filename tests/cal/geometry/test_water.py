@@ -145,3 +145,16 @@ def test_apply_to_camera_sets_the_outer_index():
     _, out, _ = deep.housing.trace_out(d)
     assert np.hypot(out[0, 0], out[0, 1]) * deep.housing.outer_index == pytest.approx(np.hypot(d[0, 0], d[0, 1]),
                                                                                         abs=1e-12)
+
+
+def test_depth_pressure_agrees_with_teos10_gsw():
+    """UNESCO 1983 (kept: water.py runs on the box, numpy only) against TEOS-10's gsw.p_from_z (standard ocean,
+    no dynamic height): within 0.0003 dbar at 100 m, 0.002 dbar at 1500 m, 0.06 dbar at 4000 m, 1.8 dbar at 11000 m, at any latitude."""
+    gsw = pytest.importorskip("gsw")
+    for lat in (0.0, 30.0, 45.0, 80.0):
+        for z, tol in ((100.0, 3e-4), (1500.0, 2e-3), (4000.0, 0.06), (11000.0, 1.8)):
+            assert pressure_from_depth(z, lat) == pytest.approx(gsw.p_from_z(-z, lat), abs=tol)
+    # what it means for the refractive index at the Bubble Box's 1500 m: < 1e-8 (Millard & Seaver: 0.4-80 ppm)
+    n_unesco = seawater_index(3.0, 35.0, pressure_from_depth(1500.0, 45.0), 550e-9)
+    n_gsw = seawater_index(3.0, 35.0, float(gsw.p_from_z(-1500.0, 45.0)), 550e-9)
+    assert abs(n_unesco - n_gsw) < 1e-8
