@@ -64,7 +64,7 @@ def run(args) -> int:
     from bubblebox_core.cli import emit
 
     from bubblebox_cal.bundle.errors import BundleError
-    from bubblebox_cal.bundle.format import read_bundle, rig_of, short_id, write_bundle
+    from bubblebox_cal.bundle.format import read_bundle, short_id, write_bundle
 
     try:
         if args.bundle_command == "import":

@@ -21,7 +21,7 @@ from typing import Callable
 from bubblebox_core.atomic import atomic_write_json
 from bubblebox_core.jsonio import check_header, parse_json_text
 from bubblebox_cal.geometry.camera import Camera
-from bubblebox_cal.io.calibmar import CameraFileError, _load_yaml_text, camera_from_calibmar_dict, write_calibmar
+from bubblebox_cal.io.calibmar import CameraFileError, _load_yaml_text, write_calibmar
 
 import numpy as np
 
