@@ -544,4 +544,35 @@ def write_outputs(res: IntrinsicsResult, out_dir, *, name: str = "camera", sourc
         written["plots"] = [str(p) for p in write_plots(res, out)]
     atomic_write_json(out / REPORT_FILE, report | {"files": written})
     written["report"] = str(out / REPORT_FILE)
+    written["html"] = str(write_html_report(res, out, name, source, written))
     return written
+
+
+def write_html_report(res: IntrinsicsResult, out, name: str, source: str, written: dict):
+    """`report.html` of an intrinsics run: RMS, outliers, coverage, uncertainty, advice, plots."""
+    import sys
+    from pathlib import Path
+
+    from bubblebox_core.html_report import file_input, write_report
+
+    figures = [{"name": "reprojection RMS (per coordinate)", "value": res.rms_px, "unit": "px"},
+               {"name": "views used", "value": len(res.frames)},
+               {"name": "outliers", "value": len(res.outliers)}]
+    if res.coverage:
+        figures.append({"name": "imager cells with corners", "value": res.coverage.get("fraction_cells_covered"),
+                        "unit": "fraction"})
+    if res.uncertainty:
+        u = res.uncertainty
+        figures += [{"name": f"projection uncertainty at {u['distance_m']:g} m, worst", "value": u["max_px"],
+                     "unit": "px"}, {"name": "projection uncertainty, image centre", "value": u["centre_px"],
+                                     "unit": "px"}]
+    verdict = "WARN" if res.advice else "OK"
+    files = [p for p in (written.get("camera"), written.get("cameramodel")) if p]
+    return write_report(Path(out) / "report.html", title=f"intrinsics of {name}", command=" ".join(sys.argv),
+                        verdict=verdict, summary=f"{res.backend} {res.model}: RMS {res.rms_px:.4g} px over "
+                        f"{len(res.frames)} views ({source})", figures=figures,
+                        images=written.get("plots", []), warnings=list(res.notes),
+                        next_steps=list(res.advice) or [
+                            "calibrate the housing in water: `bubblebox-cal housing SESSION --intrinsics "
+                            f"{files[0] if files else name + '.camera.json'}`"],
+                        inputs=[file_input(f, "written") for f in files])

@@ -13,8 +13,10 @@ from bubblebox_cal.io.camera_files import save_camera
 from bubblebox_cal.calibration.workflows import CalibrationReport
 
 
-def write_outputs(report: CalibrationReport, out_dir, *, plots: bool = True, extra: dict | None = None) -> dict:
-    """Returns the result document (also written as result.json)."""
+def write_outputs(report: CalibrationReport, out_dir, *, plots: bool = True, extra: dict | None = None,
+                  inputs=()) -> dict:
+    """Returns the result document (also written as result.json; `report.html` beside it). `inputs`:
+    [{kind, path, sha256}] shown in the report."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     doc = report.to_json()
@@ -43,7 +45,48 @@ def write_outputs(report: CalibrationReport, out_dir, *, plots: bool = True, ext
     if plots:
         doc["plots"] = _residual_plots(report, out)
     atomic_write_json(out / "result.json", doc)
+    doc["report"] = str(write_html_report(report, doc, out, inputs=inputs))
     return doc
+
+
+def write_html_report(report: CalibrationReport, doc: dict, out: Path, inputs=()) -> Path:
+    """`report.html` of a housing / stereo / solve run: RMS per camera, invalid projections, the perspective
+    comparison and the trust recommendation, the triangulation uncertainty, the plots, warnings, next steps."""
+    import sys
+
+    from bubblebox_core.html_report import write_report
+
+    r = report.result
+    figures = [{"name": "reprojection RMS (all cameras)", "value": r.rms_px, "unit": "px"},
+               {"name": "projections that failed", "value": r.n_invalid, "threshold": 0,
+                "status": "OK" if r.n_invalid == 0 else "WARN",
+                "reason": "" if r.n_invalid == 0 else "points the model cannot image: check the housing"}]
+    for k, res in r.residuals.items():
+        ok = np.all(np.isfinite(res), axis=1)
+        figures.append({"name": "reprojection RMS", "camera": k, "unit": "px",
+                        "value": float(np.sqrt(np.mean(np.sum(res[ok] ** 2, 1)))) if ok.any() else None})
+    p = report.perspective or {}
+    if p.get("rms_px") is not None:
+        figures.append({"name": "perspective-only model RMS (same data)", "value": p["rms_px"], "unit": "px"})
+    if report.trust:
+        figures.append({"name": "model to trust", "value": report.trust})
+    if report.triangulation_std_m is not None:
+        figures.append({"name": "triangulation 1-sigma at the corridor centre", "unit": "mm",
+                        "value": report.triangulation_std_m * 1e3})
+    warn = list(doc.get("warnings", []))
+    if r.rank_deficient:
+        warn.append("the problem is rank deficient: some parameters are not determined by these views")
+    verdict = "WARN" if warn else "OK"
+    nxt = {"housing": "calibrate the pair with `bubblebox-cal stereo` (or the whole rig with `solve`)",
+           "stereo": "build and validate the bundle: `bubblebox-cal bundle import` / `validate`",
+           "solve": "validate the bundle against a separate session: `bubblebox-cal validate`"}
+    steps = ["look at the warnings first: each says what to change in the views"] if warn else []
+    steps.append(nxt.get(report.kind, "validate the result against a separate session"))
+    return write_report(out / "report.html", title=f"{report.kind} calibration", command=" ".join(sys.argv),
+                        verdict=verdict, summary=f"{report.kind}: RMS {r.rms_px:.4g} px, solver {r.status}",
+                        figures=figures, images=[out / f for f in doc.get("plots", [])], warnings=warn,
+                        next_steps=steps, inputs=list(inputs),
+                        tables=[("files", ["file"], [[f] for f in doc.get("files", [])])])
 
 
 def _residual_plots(report: CalibrationReport, out: Path) -> list[str]:

@@ -31,7 +31,10 @@ def run(args) -> int:
         rep = solve_correspondences(cameras, views, estimate)
     except (CorrespondenceError, InitializationError, DegenerateInputError, ValueError) as e:
         raise InputError(str(e)) from None
-    doc = write_outputs(rep, args.out, plots=not args.no_plots)
+    from bubblebox_core.html_report import file_input
+
+    doc = write_outputs(rep, args.out, plots=not args.no_plots,
+                        inputs=[file_input(args.correspondences, "correspondences")])
     lines = [f"solve: RMS {doc['rms_px']:.4f} px over {len(views)} images -> {args.out}"]
     for n, p in doc["parameters"].items():
         lines.append(f"  {n:40s} {p['value']: .6g} ± {p['std']:.2g}")

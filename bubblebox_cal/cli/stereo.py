@@ -40,7 +40,10 @@ def run(args) -> int:
         rep = calibrate_stereo(dict(zip(names, cams)), views, refine_housings=args.refine_housings)
     except (TargetSpecError, InitializationError, DegenerateInputError, ValueError, OSError) as e:
         raise InputError(str(e)) from None
-    doc = write_outputs(rep, args.out)
+    from bubblebox_core.html_report import file_input
+
+    doc = write_outputs(rep, args.out, inputs=[file_input(args.session, "session"), file_input(args.target, "target")]
+                        + [file_input(f, "camera file") for f in files])
     lines = [f"stereo: RMS {doc['rms_px']:.3f} px over {len(views)} views -> {args.out}"]
     for k, T in rep.result.rig_from_camera.items():
         t = np.asarray(T)[:3, 3] * 1e3

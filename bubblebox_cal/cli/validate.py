@@ -22,6 +22,8 @@ def add_arguments(p):
                    help="also run K-fold cross-validation (recalibrates the rig and housings K times)")
     p.add_argument("--no-write", action="store_true", help="report only; leave the bundle unchanged")
     p.add_argument("--out", help="write the validated bundle here instead of in place")
+    p.add_argument("--report", metavar="HTML",
+                   help="write the HTML report here (default: report.html beside the bundle written)")
 
 
 def _observations_file(path):
@@ -52,8 +54,32 @@ def _print(args, v, f, written):
     emit(args, dict(v, bundle=str(f), written=str(written) if written else None), "\n".join(lines))
 
 
+def _html_report(path, v, doc, f, written, args):
+    import sys
+
+    from bubblebox_core.html_report import file_input, write_report
+
+    figures = [{"name": c.get("name"), "camera": c.get("camera", ""), "value": c.get("value"),
+                "unit": c.get("unit", ""), "threshold": c.get("thresholds"), "status": c.get("status"),
+                "reason": c.get("reason", "")} for c in v.get("checks", [])]
+    steps = {"PASS": ["deploy it: `bubblebox-cal deploy BUNDLE --to user@box:/path`"],
+             "WARN": ["read the WARN checks; deploy only if the reason is understood, or recalibrate"],
+             "FAIL": ["do not deploy: recalibrate (the failing checks say what is wrong), then validate again"]}
+    inputs = [file_input(f, "bundle")]
+    if args.session:
+        inputs.append(file_input(args.session, "session"))
+    if args.observations:
+        inputs.append(file_input(args.observations, "observations"))
+    prov = {"bundle_id": doc["bundle_id"], "bundle sha256 (before)": doc["checksum"]["sha256"],
+            "bundle written": str(written) if written else "no (--no-write)", "profile": (v.get("profile") or {}).get("name") if isinstance(v.get("profile"), dict) else None}
+    return write_report(path, title=f"validation of {doc['bundle_id']}", command=" ".join(sys.argv),
+                        verdict=v["verdict"], summary=v.get("reason", ""), figures=figures, inputs=inputs,
+                        next_steps=steps.get(v["verdict"], ["validate against a session"]), provenance=prov)
+
+
 def run(args) -> int:
     import hashlib
+    from pathlib import Path
 
     from bubblebox_core.errors import InputError
 
@@ -122,6 +148,9 @@ def run(args) -> int:
             new["provenance"]["inputs"].append(dict(session_fingerprint(args.session), kind="validation-session"))
             new = seal(new)
         written = write_bundle(new, args.out or f)
+    report = args.report or (Path(written).parent / "report.html" if written else None)
+    if report:
+        v["report"] = str(_html_report(report, v, doc, f, written, args))
     _print(args, v, f, written)
     return 0 if v["verdict"] == "PASS" else 1
 
