@@ -46,8 +46,12 @@ def plot_check(result: CausticCheck, path, title: str = "") -> Path:
         ax.set_ylim(H - 1, 0)
         if (u0, v0, u1, v1) != (0, 0, W - 1, H - 1):
             ax.add_patch(matplotlib.patches.Rectangle((u0, v0), u1 - u0, v1 - v0, fill=False, ec="red", lw=1))
+    thr = result.threshold_px
+    where = ("white contour: the threshold" if np.nanmin(result.error_map_px) < thr < np.nanmax(result.error_map_px)
+             else ("everywhere below" if np.nanmax(result.error_map_px) <= thr else "everywhere above")
+             + " the threshold")
     axes[0].set_title(f"worst over z = {result.z_range[0]:.3f}…{result.z_range[1]:.3f} m "
-                      f"(max {result.max_reprojection_error_px:.3g} px)", fontsize=9)
+                      f"(max {result.max_reprojection_error_px:.3g} px)\n{where} {thr:g} px", fontsize=9)
     axes[1].set_title(f"max {result.max_3d_error_m * 1e3:.3g} mm, RMS {result.rms_3d_error_m * 1e3:.3g} mm",
                       fontsize=9)
     c = result.caustic

@@ -52,8 +52,14 @@ def write_plots(res, out_dir) -> list[Path]:
     paths.append(_save(plt, fig, out / "residuals.png"))
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    ax.hist(r[inl].reshape(-1), bins=60, color="tab:blue", alpha=0.8, density=True, label="x and y residuals")
     s = res.rms_px
+    # the range follows the bulk (one gross outlier must not squeeze it into one bin); clipped values are counted
+    flat = r[inl].reshape(-1)
+    lim = max(4 * s, float(np.percentile(np.abs(flat), 99.5)) if flat.size else 1.0, 1e-6)
+    out_of = int(np.sum(np.abs(flat) > lim))
+    ax.hist(np.clip(flat, -lim, lim), bins=60, range=(-lim, lim), color="tab:blue", alpha=0.8, density=True,
+            label="x and y residuals" + (f" ({out_of} beyond ±{lim:.2g} px, in the end bins)" if out_of else ""))
+    ax.set_ylabel("density (1/px)")
     x = np.linspace(-4 * s, 4 * s, 200)
     ax.plot(x, np.exp(-0.5 * (x / s) ** 2) / (s * np.sqrt(2 * np.pi)), "k-", lw=1, label=f"Gaussian, sigma {s:.3f}")
     ax.set_xlabel("residual (px)")
@@ -68,6 +74,8 @@ def write_plots(res, out_dir) -> list[Path]:
     ax.plot(px[:, 0], px[:, 1], ".", ms=1, color="white", alpha=0.5)
     fig.colorbar(im, ax=ax, label="corners per cell")
     ax.set_title(f"coverage: {100 * cov['fraction_cells_covered']:.0f} % of cells have corners")
+    ax.set_xlabel("u (px)")
+    ax.set_ylabel("v (px)")
     paths.append(_save(plt, fig, out / "coverage.png"))
 
     if res.uncertainty:
@@ -79,6 +87,8 @@ def write_plots(res, out_dir) -> list[Path]:
         ax.set_ylim(h - 0.5, -0.5)
         ax.set_aspect("equal")
         fig.colorbar(im, ax=ax, label="worst-direction stdev (px)")
+        ax.set_xlabel("u (px)")
+        ax.set_ylabel("v (px)")
         ax.set_title(f"mrcal projection uncertainty at {u['distance_m']:g} m (max {u['max_px']:.2f} px)")
         paths.append(_save(plt, fig, out / "uncertainty.png"))
     return paths

@@ -104,19 +104,31 @@ def _residual_plots(report: CalibrationReport, out: Path) -> list[str]:
         cam = r.cameras[k]
         fig, axes = plt.subplots(1, 2, figsize=(11, 4.8))
         ok = np.all(np.isfinite(res), axis=1)
-        axes[1].hist(np.linalg.norm(res[ok], axis=1), bins=50, color="tab:blue")
+        e = np.linalg.norm(res[ok], axis=1)
+        # the range follows the bulk: one gross outlier must not squeeze every other corner into one bin
+        top = max(float(np.percentile(e, 99.5)) if e.size else 1.0, 1e-6)
+        n_over = int(np.sum(e > top))
+        axes[1].hist(np.minimum(e, top), bins=50, range=(0, top), color="tab:blue",
+                     label=f"{n_over} corners beyond {top:.2g} px (last bin)" if n_over else None)
+        if n_over:
+            axes[1].legend(fontsize=8)
         axes[1].set_xlabel("reprojection error (px)")
         axes[1].set_ylabel("corners")
         axes[1].set_title(f"{k}: RMS {np.sqrt(np.mean(np.sum(res[ok] ** 2, 1))):.3f} px")
         uv = (report.observed or {}).get(k)
+        # vectors drawn 5 % of the image width long at the 95th-percentile residual, so that they are visible
+        s = 0.05 * cam.width / max(float(np.percentile(np.linalg.norm(res[ok], axis=1), 95)) if ok.any() else 1.0,
+                                   1e-9)
         if uv is not None:
-            s = 50.0
-            axes[0].quiver(uv[ok, 0], uv[ok, 1], s * res[ok, 0], -s * res[ok, 1], angles="xy",
-                           scale_units="xy", scale=1, width=0.002)
+            # image axes point down (v grows downwards, ylim inverted): draw (du, dv) as they are
+            axes[0].quiver(uv[ok, 0], uv[ok, 1], s * res[ok, 0], s * res[ok, 1], angles="xy",
+                           scale_units="xy", scale=1, width=0.003, color="tab:blue")
         axes[0].set_xlim(0, cam.width)
         axes[0].set_ylim(cam.height, 0)
         axes[0].set_aspect("equal")
-        axes[0].set_title(f"{k}: residual vectors x50")
+        axes[0].set_xlabel("u (px)")
+        axes[0].set_ylabel("v (px)")
+        axes[0].set_title(f"{k}: residual vectors (projected - observed) x{s:.0f}")
         buf = io.BytesIO()
         fig.tight_layout()
         fig.savefig(buf, format="png", dpi=90)

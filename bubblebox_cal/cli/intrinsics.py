@@ -21,7 +21,9 @@ def add_arguments(p):
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--camera", action="append", help="only this camera (repeatable)")
     p.add_argument("--detections", help="detections file (default: DIR/detections.json)")
-    p.add_argument("--uncertainty-distance", type=float, default=1.0, help="metres (default 1)")
+    p.add_argument("--uncertainty-distance", type=float, default=0.208,
+                   help="distance (m) at which the projection uncertainty is mapped (default 0.208: the middle of "
+                        "the Bubble Box corridor, 0.110-0.306 m, where the camera is used)")
     p.add_argument("--workers", type=int, help="detection processes (default: all available cores)")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--no-progress", action="store_true")
