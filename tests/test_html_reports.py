@@ -29,15 +29,15 @@ def test_render_escapes_and_embeds(tmp_path):
 def _reports(tmp_path):
     """Three real reports: housing (write_outputs), intrinsics (write_outputs of intrinsics), validate (CLI)."""
     import calib_scenes as S
-    from bundle_helpers import board_poses, stereo_rig, synthetic_observations
-
     from bubblebox_cal.bundle.format import make_bundle, write_bundle
-    from bubblebox_cal.calibration.intrinsics import calibrate_intrinsics, write_outputs as write_intrinsics
+    from bubblebox_cal.calibration.intrinsics import calibrate_intrinsics
+    from bubblebox_cal.calibration.intrinsics import write_outputs as write_intrinsics
     from bubblebox_cal.calibration.outputs import write_outputs
     from bubblebox_cal.calibration.targets import parse_target
     from bubblebox_cal.calibration.workflows import calibrate_housing
     from bubblebox_cal.geometry.camera import Camera
     from bubblebox_cal.geometry.lenses.models import LensModel
+    from bundle_helpers import board_poses, stereo_rig, synthetic_observations
 
     rng = np.random.default_rng(3)
     truth = {"cam0": Camera(S.LENS, S.dome([0.0012, -0.0008, 0.0015]))}

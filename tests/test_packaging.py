@@ -8,7 +8,6 @@ import tomllib
 
 import numpy as np
 import pytest
-from ti_synth import random_poses, render_view
 
 from bubblebox_cal.bundle.format import make_bundle, write_bundle
 from bubblebox_cal.calibration.targets import parse_target
@@ -20,6 +19,7 @@ from bubblebox_cal.io.opencv import write_opencv_camera
 from bubblebox_core.errors import MRCAL_INSTALL
 from bubblebox_core.session import CameraInfo, SessionWriter
 from conftest import REPO
+from ti_synth import random_poses, render_view
 
 # a fresh interpreter in which `import mrcal` fails as it does when mrcal is not installed
 HIDE_MRCAL = ("import sys; sys.modules['mrcal'] = None; from bubblebox_cal.cli import main; "

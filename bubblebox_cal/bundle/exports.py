@@ -17,7 +17,18 @@ from pathlib import Path
 
 import numpy as np
 
+from bubblebox_cal.analysis import caustic
 from bubblebox_cal.bundle.errors import BundleError
+from bubblebox_cal.bundle.format import rig_of
+from bubblebox_cal.geometry.camera import Camera
+from bubblebox_cal.geometry.lenses.models import LensModel
+from bubblebox_cal.geometry.poses import invert
+from bubblebox_cal.io.calibmar import calibmar_holds, calibmar_text
+from bubblebox_cal.io.mrcal import MrcalIOError, format_cameramodel
+from bubblebox_cal.io.opencv import OpenCVIOError, write_opencv_camera, write_opencv_stereo
+from bubblebox_core import __version__
+from bubblebox_core.atomic import atomic_write_text
+from bubblebox_core.errors import require_mrcal
 
 FORMATS = ("calibmar", "opencv", "mrcal")
 # camera-frame depths (m) of the Bubble Box corridor: the inner face of the front wall to the back plate
@@ -61,8 +72,6 @@ class ExportResult:
 
 def provenance_of(doc: dict) -> dict:
     """What an export says about its source: bundle id, content SHA-256, verdict, the exporting software."""
-    from bubblebox_core import __version__
-
     return {"bundle_id": doc["bundle_id"], "sha256": doc["checksum"]["sha256"],
             "verdict": doc["validation"]["verdict"], "software": f"bubblebox {__version__}"}
 
@@ -78,9 +87,6 @@ def header_lines(prov: dict, fmt: str, cam: CameraExport | None = None, extra=()
 
 
 def _holds(fmt: str, camera) -> bool:
-    from bubblebox_cal.geometry.lenses.models import LensModel
-    from bubblebox_cal.io.calibmar import calibmar_holds
-
     if fmt == "calibmar":
         return calibmar_holds(camera)
     if camera.housing is not None:
@@ -94,9 +100,6 @@ def perspective_approximation(camera, z_range=DEFAULT_RANGE_M, threshold_px: flo
                               model: str = "OPENCV"):
     """(perspective Camera, virtual_from_camera 4x4, figures dict) from the caustic check of `camera` over
     camera-frame depths `z_range` (m)."""
-    from bubblebox_cal.analysis import caustic
-    from bubblebox_cal.geometry.camera import Camera
-
     if threshold_px is None:
         threshold_px = caustic.DEFAULT_THRESHOLD_PX
     r = caustic.check(camera, z_range, threshold_px=threshold_px, model=model)
@@ -120,8 +123,6 @@ def plan_export(rig, fmt: str, *, z_range=DEFAULT_RANGE_M, threshold_px: float |
                 approximate: bool = False, model: str = "OPENCV") -> list[CameraExport]:
     """What each camera becomes in `fmt`; BundleError (nothing written) for a camera that fails the threshold
     without `approximate`."""
-    from bubblebox_cal.geometry.poses import invert
-
     out, refused = [], []
     for name, cam in rig.cameras.items():
         T = rig.rig_from_camera[name]
@@ -150,9 +151,6 @@ def export_calibmar(plan, prov, out_dir, target: str | None = None) -> list[Path
     """`calibration.yaml` for one camera; for a rig `<name>/calibration_stereo.yaml` per camera, each with its
     pose in the first camera's frame (`cam_to_world_*`, identity for the first), as calibmar's stereo
     calibration writes them."""
-    from bubblebox_cal.geometry.poses import invert
-    from bubblebox_cal.io.calibmar import calibmar_text
-
     out = Path(out_dir)
     first = plan[0].rig_from_camera
     texts = []
@@ -172,9 +170,6 @@ def export_opencv(plan, prov, out_dir) -> list[Path]:
     T); `stereo.yaml` for two cameras, `stereo_<a>_<b>.yaml` for every pair of more: K1 D1 K2 D2 R T E F with
     x2 = R x1 + T (camera2_from_camera1, metres) as cv2.stereoCalibrate returns them, and R1 R2 P1 P2 Q as
     cv2.stereoRectify returns them where rectification means something."""
-    from bubblebox_cal.geometry.poses import invert
-    from bubblebox_cal.io.opencv import OpenCVIOError, write_opencv_camera, write_opencv_stereo
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files = []
@@ -197,8 +192,6 @@ def export_opencv(plan, prov, out_dir) -> list[Path]:
 
 def export_mrcal(plan, prov, out_dir) -> list[Path]:
     """One `<name>.cameramodel` per camera, extrinsics = camera_from_rig (mrcal's reference = the rig)."""
-    from bubblebox_cal.geometry.poses import invert
-    from bubblebox_cal.io.mrcal import MrcalIOError, format_cameramodel
 
     texts = []
     for c in plan:
@@ -212,8 +205,6 @@ def export_mrcal(plan, prov, out_dir) -> list[Path]:
 
 
 def _write_texts(texts) -> list[Path]:
-    from bubblebox_core.atomic import atomic_write_text
-
     return [Path(atomic_write_text(p, t)) for p, t in texts]
 
 
@@ -221,9 +212,6 @@ def export_bundle(doc: dict, fmt: str, out_dir, *, z_range=DEFAULT_RANGE_M, thre
                   approximate: bool = False, model: str = "OPENCV", target: str | None = None,
                   source: str = "bundle") -> ExportResult:
     """Export a checked bundle document to `fmt` in `out_dir` (see the module docstring)."""
-    from bubblebox_cal.bundle.format import rig_of
-    from bubblebox_core.errors import require_mrcal
-
     if fmt not in FORMATS:
         raise BundleError(f"export format {fmt!r} unknown; use one of {', '.join(FORMATS)}")
     if fmt == "mrcal":

@@ -18,12 +18,16 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
+from bubblebox_cal.geometry.camera import Camera
+from bubblebox_cal.geometry.lenses.models import LensModel, LensModelError
+from bubblebox_cal.geometry.poses import invert
+from bubblebox_cal.io.calibmar import CameraFileError, _load_yaml_text, read_calibmar_with_pose, write_calibmar
+from bubblebox_cal.io.mrcal import MrcalIOError, read_cameramodel, write_cameramodel
+from bubblebox_cal.io.opencv import OpenCVIOError, read_opencv_camera_with_pose, write_opencv_camera
 from bubblebox_core.atomic import atomic_write_json
 from bubblebox_core.jsonio import check_header, parse_json_text
-from bubblebox_cal.geometry.camera import Camera
-from bubblebox_cal.io.calibmar import CameraFileError, _load_yaml_text, write_calibmar
-
-import numpy as np
 
 CAMERA_FILE_FORMAT = "bubblebox-camera"
 CAMERA_FILE_VERSION = 1
@@ -35,14 +39,10 @@ def camera_file_dict(camera: Camera) -> dict:
 
 
 def _inverse(T):
-    from bubblebox_cal.geometry.poses import invert
-
     return None if T is None else invert(T)
 
 
 def _read_mrcal(path: Path, text: str | None):
-    from bubblebox_cal.io.mrcal import MrcalIOError, read_cameramodel  # mrcal is optional and heavy
-
     try:
         lens, camera_from_ref = read_cameramodel(path)
     except MrcalIOError as e:
@@ -51,8 +51,6 @@ def _read_mrcal(path: Path, text: str | None):
 
 
 def _read_opencv(path: Path, text: str):
-    from bubblebox_cal.io.opencv import OpenCVIOError, read_opencv_camera_with_pose
-
     try:
         lens, camera_from_ref = read_opencv_camera_with_pose(path)
     except OpenCVIOError as e:
@@ -82,8 +80,6 @@ def _ros_matrix(d: dict, key: str, source: str, shape: tuple) -> np.ndarray:
 
 def _read_ros(path: Path, text: str):
     """ROS camera_info YAML (camera_calibration_parsers); K and D describe the raw image."""
-    from bubblebox_cal.geometry.lenses.models import LensModel, LensModelError
-
     source = str(path)
     d = _load_yaml_text(text, source)
     if not isinstance(d, dict):
@@ -123,8 +119,6 @@ def _read_bubblebox(path: Path, text: str):
 
 
 def _read_calibmar(path: Path, text: str):
-    from bubblebox_cal.io.calibmar import read_calibmar_with_pose
-
     return read_calibmar_with_pose(path, text)
 
 
@@ -189,7 +183,6 @@ def write_camera_file(path, camera: Camera, fmt: str, camera_from_ref=None, head
     """Write `camera` as `fmt` (one of WRITE_FORMATS), atomically; `camera_from_ref` (4x4, m) where the format
     holds a pose (mrcal rt_cam_ref, OpenCV R/T), `header` comment lines where it holds comments. Returns notes
     on what the format could not hold."""
-    from bubblebox_cal.geometry.lenses.models import LensModel
 
     notes = []
     has_pose = camera_from_ref is not None and not np.allclose(camera_from_ref, np.eye(4), atol=0)
@@ -198,16 +191,12 @@ def write_camera_file(path, camera: Camera, fmt: str, camera_from_ref=None, head
                               "calibmar .yaml or *.camera.json, or its perspective approximation "
                               "(caustic-check --export-perspective)")
     if fmt == "mrcal":
-        from bubblebox_cal.io.mrcal import MrcalIOError, write_cameramodel
-
         try:
             write_cameramodel(path, camera.lens, camera_from_ref, note="\n".join(header) or None, **mrcal_extras)
         except MrcalIOError as e:
             raise CameraFileError(f"{path}: {e}") from None
         return notes
     if fmt == "opencv":
-        from bubblebox_cal.io.opencv import OpenCVIOError, write_opencv_camera
-
         if not isinstance(camera.lens, LensModel):
             raise CameraFileError(f"{path}: OpenCV has no lens model {camera.lens.name} (mrcal-only); keep it "
                                   "as a .cameramodel")
