@@ -21,7 +21,7 @@ ALLOWED = {
     "cal.io": {"bubblebox_core", "cal.geometry"},
     "cal.analysis": {"bubblebox_core", "cal.geometry", "cal.io"},
     "cal.calibration": {"bubblebox_core", "cal.geometry", "cal.io", "cal.analysis"},
-    "cal.bundle": {"bubblebox_core", "cal.geometry", "cal.io", "cal.calibration"},
+    "cal.bundle": {"bubblebox_core", "cal.geometry", "cal.io", "cal.analysis", "cal.calibration"},
     "cal.reconstruction": {"bubblebox_core", "cal.geometry", "cal.bundle"},
     "cal.simulation": {"bubblebox_core", "cal.geometry", "cal.io", "cal.calibration"},
     "cal.cli": {"bubblebox_core", "cal", "cal.geometry", "cal.io", "cal.analysis", "cal.calibration",
