@@ -147,7 +147,7 @@ def plan_export(rig, fmt: str, *, z_range=DEFAULT_RANGE_M, threshold_px: float |
     return out
 
 
-def export_calibmar(plan, prov, out_dir, target: str | None = None) -> list[Path]:
+def export_calibmar(plan, prov, out_dir, target: str | None = None, rms: dict | None = None) -> list[Path]:
     """`calibration.yaml` for one camera; for a rig `<name>/calibration_stereo.yaml` per camera, each with its
     pose in the first camera's frame (`cam_to_world_*`, identity for the first), as calibmar's stereo
     calibration writes them."""
@@ -160,8 +160,11 @@ def export_calibmar(plan, prov, out_dir, target: str | None = None) -> list[Path
         else:
             path = out / c.name / "calibration_stereo.yaml"
             pose = np.eye(4) if c is plan[0] else invert(first) @ c.rig_from_camera
+        r = (rms or {}).get(c.name) if c.exact else None
         texts.append((path, calibmar_text(c.camera, str(path), pose, header=header_lines(prov, "calibmar", c),
-                                          target=target)))
+                                          target=target, overall_rms=None if r is None else
+                                          f"{r!r} (px; bubblebox validation: reprojection RMS on the validation "
+                                          "session)")))
     return _write_texts(texts)
 
 
@@ -220,7 +223,9 @@ def export_bundle(doc: dict, fmt: str, out_dir, *, z_range=DEFAULT_RANGE_M, thre
     plan = plan_export(rig, fmt, z_range=z_range, threshold_px=threshold_px, approximate=approximate, model=model)
     prov = provenance_of(doc)
     if fmt == "calibmar":
-        files = export_calibmar(plan, prov, out_dir, target)
+        rms = {c.get("camera"): c.get("value") for c in doc["validation"].get("checks", [])
+               if c.get("name") == "reprojection_rms_px" and c.get("value") is not None}
+        files = export_calibmar(plan, prov, out_dir, target, rms)
     elif fmt == "opencv":
         files = export_opencv(plan, prov, out_dir)
     else:

@@ -182,12 +182,13 @@ def target_line(target) -> str | None:
 
 
 def calibmar_text(camera: Camera, source: str = "calibration.yaml", camera1_from_camera=None, *,
-                  header=(), overall_rms: float | None = None, target: str | None = None) -> str:
+                  header=(), overall_rms: float | str | None = None, target: str | None = None) -> str:
     """The calibmar YAML text in calibmar 1.1's order (report.cpp GenerateCalibrationYaml): model, parameters,
     non_svp_model, non_svp_parameters, width, height, `# overall_rms`, `# target`, then the stereo pose.
 
     Numbers carry full float64 precision (calibmar prints 6 significant digits). `header`: comment lines
-    written first (provenance); `target`: the text after `# target: ` (see `target_line`).
+    written first (provenance); `overall_rms`: px (a number, or a number with words after it); `target`: the
+    text after `# target: ` (see `target_line`).
     """
     d = calibmar_dict(camera, source)
     out = [f"# {line}" for line in header]
@@ -202,7 +203,7 @@ def calibmar_text(camera: Camera, source: str = "calibration.yaml", camera1_from
     out.append(f"non_svp_parameters: {_flow(d['non_svp_parameters'])}")
     out.append(f"width: {d['width']}")
     out.append(f"height: {d['height']}")
-    out.append(f"# overall_rms: {overall_rms!r}" if overall_rms is not None else
+    out.append(f"# overall_rms: {overall_rms}" if overall_rms is not None else
                "# overall_rms: unknown (not recorded by bubblebox for this camera)")
     out.append(f"# target: {target}" if target else "# target: unknown")
     if camera1_from_camera is not None:
