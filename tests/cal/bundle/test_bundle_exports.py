@@ -379,3 +379,30 @@ def test_corners_vnl_read_by_mrcal(tmp_path):
     flat = obs[0].reshape(-1, 3)
     np.testing.assert_array_equal(flat[ids, :2], px)
     assert np.all(flat[ids, 2] == 1.0) and np.all(np.delete(flat[:, 2], ids) < 0)
+
+
+def test_caustic_check_export_perspective(tmp_path):
+    """The dome's perspective model as OpenCV reads it (R, T = the virtual centre in the camera frame) projects
+    corridor points within the worst error the check reports; the flat port's is refused unless --approximate."""
+    r = cli("caustic-check", "default:dome", "--range", "0.110:0.306", "--export-perspective", tmp_path / "d.yaml",
+            "--json", check=0)
+    ex = json.loads(r.stdout)["export"]
+    assert ex["format"] == "opencv" and ex["verdict"] == "perspective-ok"
+    cam = default_camera("dome")
+    X = corridor_points(Rig({"cam0": cam}, {"cam0": np.eye(4)}))
+    e = np.linalg.norm(cv_project(tmp_path / "d.yaml", X) - cam.project(X), axis=1)
+    assert e.max() <= ex["max_reprojection_error_px"] + 1e-6
+    assert "caustic check perspective-ok" in (tmp_path / "d.yaml").read_text()
+    r = cli("caustic-check", "default:flatport", "--range", "0.110:0.306", "--grid", "11", "--depths", "3",
+            "--export-perspective", tmp_path / "f.yaml", check=2)
+    assert "--approximate" in r.stderr and not (tmp_path / "f.yaml").exists()
+    cli("caustic-check", "default:flatport", "--range", "0.110:0.306", "--grid", "11", "--depths", "3",
+        "--export-perspective", tmp_path / "f.yaml", "--approximate", check=0)
+    # lens-convert of a camera with a housing: calibmar exact, OpenCV refused / approximated by the same rule
+    from bubblebox_cal.io.camera_files import save_camera
+
+    save_camera(default_camera("flatport"), tmp_path / "flat.camera.json")
+    cli("lens-convert", tmp_path / "flat.camera.json", tmp_path / "flat.yaml", check=2)
+    assert not (tmp_path / "flat.yaml").exists()
+    r = cli("lens-convert", tmp_path / "flat.camera.json", tmp_path / "flat.yaml", "--approximate", "--json", check=0)
+    assert json.loads(r.stdout)["perspective_approximation"]["verdict"] == "refractive-required"
