@@ -56,7 +56,8 @@ def write_plots(res, out_dir) -> list[Path]:
     s = res.rms_px
     # the range follows the bulk (one gross outlier must not squeeze it into one bin); clipped values are counted
     flat = r[inl].reshape(-1)
-    lim = max(4 * s, float(np.percentile(np.abs(flat), 99.5)) if flat.size else 1.0, 1e-6)
+    a = np.abs(flat)
+    lim = max(min(float(a.max()), max(4 * s, 3 * float(np.percentile(a, 99)))) if a.size else 1.0, 1e-6)
     out_of = int(np.sum(np.abs(flat) > lim))
     ax.hist(np.clip(flat, -lim, lim), bins=60, range=(-lim, lim), color="tab:blue", alpha=0.8, density=True,
             label="x and y residuals" + (f" ({out_of} beyond ±{lim:.2g} px, in the end bins)" if out_of else ""))

@@ -104,7 +104,7 @@ def _residual_plots(report: CalibrationReport, out: Path) -> list[str]:
         ok = np.all(np.isfinite(res), axis=1)
         e = np.linalg.norm(res[ok], axis=1)
         # the range follows the bulk: one gross outlier must not squeeze every other corner into one bin
-        top = max(float(np.percentile(e, 99.5)) if e.size else 1.0, 1e-6)
+        top = max(min(float(e.max()), 3 * float(np.percentile(e, 99))) if e.size else 1.0, 1e-6)
         n_over = int(np.sum(e > top))
         axes[1].hist(np.minimum(e, top), bins=50, range=(0, top), color="tab:blue",
                      label=f"{n_over} corners beyond {top:.2g} px (last bin)" if n_over else None)
