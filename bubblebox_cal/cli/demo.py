@@ -179,7 +179,8 @@ def _gopro_step(ctx) -> str:
     roi = (480.0, 260.0, 800.0, 460.0)
     centre = run_check(cam, rng, roi=roi)
     png = ctx["out"] / "caustic-gopro-centre.png"
-    plot_check(centre, png, title="default:gopro, central region")
+    plot_check(centre, png, title=f"default:gopro, whole image {whole.verdict.upper()} (worst "
+                                  f"{whole.max_reprojection_error_px:.3g} px); central region")
     line = (f"whole image {whole.verdict} (worst {whole.max_reprojection_error_px:.3g} px), central "
             f"{roi[2] - roi[0]:g} x {roi[3] - roi[1]:g} px region {centre.verdict} "
             f"(worst {centre.max_reprojection_error_px:.3g} px)")
