@@ -30,7 +30,7 @@ ALLOWED = {
 # third-party packages bubblebox_core may import (stdlib is always allowed); OpenCV only inside the session's
 # image read/write functions, where it is imported when used
 CORE_THIRD_PARTY = {"numpy"}
-CORE_LOCAL_THIRD_PARTY = {"cv2"}
+CORE_LOCAL_THIRD_PARTY = {"cv2", "tqdm"}  # tqdm: only in progress_bar, on a terminal
 # files that run on the box as one program (sent verbatim by deploy): standard library only
 STDLIB_ONLY = ("bubblebox_cal/bundle/store.py", "bubblebox_cal/bundle/canonical.py")
 

@@ -105,3 +105,20 @@ def test_reports_open_in_headless_chromium(tmp_path):
             assert drv.find_element(By.ID, "figures").is_displayed()
     finally:
         drv.quit()
+
+
+def test_progress_in_a_log_is_plain_lines():
+    """No terminal (a log file, CI): periodic plain lines, no carriage returns; tqdm only on a terminal."""
+    import io
+
+    from bubblebox_core.progress import PlainProgress, progress_bar
+
+    buf = io.StringIO()
+    bar = progress_bar(5, "detect", "img", stream=buf, every_s=0.0)
+    assert isinstance(bar, PlainProgress)
+    for _ in range(5):
+        bar.update(1)
+    bar.close()
+    text = buf.getvalue()
+    assert "\r" not in text and text.splitlines()[-1].startswith("detect: 5/5 img (100 %)")
+    assert len(text.splitlines()) == 6  # one per update (every_s=0) and the closing line

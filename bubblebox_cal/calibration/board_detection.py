@@ -19,6 +19,7 @@ from bubblebox_cal.calibration.targets import Board, board_from_dict, load_targe
 from bubblebox_core.atomic import atomic_write_json
 from bubblebox_core.errors import InputError
 from bubblebox_core.jsonio import read_versioned_json
+from bubblebox_core.progress import progress_bar
 from bubblebox_core.session import Session, SessionError, open_session
 
 FORMAT = "bubblebox-detections"
@@ -575,9 +576,7 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
     n_workers = max(1, min(n_workers, len(tasks) or 1))
     bar = None
     if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(tasks), desc=f"detect {board.spec}", unit="img", leave=False)
+        bar = progress_bar(len(tasks), f"detect {board.spec}", "img", leave=False)
     last = time.monotonic()
     file_of = {(c, f): Path(p).name for c, f, p in tasks}
 
