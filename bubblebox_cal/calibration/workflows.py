@@ -229,13 +229,16 @@ def calibrate_stereo(cameras: Mapping[str, Camera], views: Sequence[View], *, re
                      housing_params: Mapping[str, Sequence[str]] | None = None,
                      lens_params: Mapping[str, Sequence[str]] | None = None,
                      compare_perspective: bool = True, n_samples: int = 200,
-                     seed: int = 0) -> CalibrationReport:
-    """`rig_from_camera` of every camera (the first is the rig frame) from synchronized views of one target."""
+                     seed: int = 0, log=None) -> CalibrationReport:
+    """`rig_from_camera` of every camera (the first is the rig frame) from synchronized views of one target.
+    `log(text)`, if given, is told each phase as it starts (progress for a person waiting)."""
+    say = log or (lambda text: None)
     names = list(cameras)
     if len(names) < 2:
         raise InputError("stereo calibration needs two or more cameras")
     _check_views(views, names)
     warnings: list[str] = []
+    say(f"initial poses from {len(views)} views")
     st = initial_poses(cameras, views, reference=names[0])
     views = _usable(st, warnings)
     _tilt_check(st.camera_from_target, views, warnings)
@@ -247,15 +250,19 @@ def calibrate_stereo(cameras: Mapping[str, Camera], views: Sequence[View], *, re
                               c.housing.default_free_params)
     est = Estimate(lens=dict(lens_params or {}), housing=hp, camera_poses=names[1:])
     adj = Adjustment(cameras, views, st.rig_from_camera, st.rig_from_target, est)
+    say(f"bundle adjustment over {len(views)} views")
     res = adj.solve()
     _check_determined(res)
     _unsync_check(res, views, st.independent_rms, warnings)
+    if compare_perspective:
+        say("perspective-only fit on the same data")
     persp = _perspective_fit(cameras, views, res.rig_from_camera, res.rig_from_target, names[1:]) if compare_perspective else None
     rep = CalibrationReport("stereo", res, persp, warnings, trust=_trust(res.rms_px, persp, sum(len(v.pixels) for v in views)),
                             observed=_observed(views))
     centre = rig_corridor_centre(res.cameras, res.rig_from_camera)
     rep.corridor_centre_rig = centre
     if n_samples > 0:
+        say(f"triangulation uncertainty at the corridor centre ({n_samples} samples)")
         rep.triangulation_std_m = triangulation_std(adj, res, centre, n_samples=n_samples, seed=seed)
     return rep
 

@@ -20,6 +20,15 @@ def add_arguments(p):
     p.add_argument("--out", required=True, help="output folder")
 
 
+def _phase_printer(prefix: str):
+    """Plain lines on stderr, `prefix: phase (elapsed s)`: progress that also reads well in a log."""
+    import sys
+    import time
+
+    t0 = time.monotonic()
+    return lambda text: print(f"{prefix}: {text} ({time.monotonic() - t0:.0f} s)", file=sys.stderr, flush=True)
+
+
 def run(args) -> int:
     import numpy as np
 
@@ -35,7 +44,8 @@ def run(args) -> int:
     names, views = views_from_session(args.session, board, progress=not args.json)
     if len(names) != len(cams):
         raise InputError(f"the session has cameras {names} but --cameras gives {len(cams)} files")
-    rep = calibrate_stereo(dict(zip(names, cams)), views, refine_housings=args.refine_housings)
+    rep = calibrate_stereo(dict(zip(names, cams)), views, refine_housings=args.refine_housings,
+                           log=None if args.json else _phase_printer("stereo"))
     from bubblebox_core.html_report import file_input
 
     doc = write_outputs(rep, args.out, inputs=[file_input(args.session, "session"), file_input(args.target, "target")]
