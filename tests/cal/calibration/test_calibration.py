@@ -293,3 +293,14 @@ def test_deepsea_dome_stereo_against_ground_truth():
     err = poses.invert(rig["cam1"]) @ r.rig_from_camera["cam1"]
     assert np.linalg.norm(err[:3, 3]) < 0.1e-3
     _check_rotation(r, err)
+
+
+def test_stereo_tells_its_phases():
+    """`calibrate_stereo(log=...)` says each phase as it starts (the stereo CLI prints them: progress in a log)."""
+    rng = np.random.default_rng(8)
+    cams = {k: Camera(S.LENS, S.flat([0, 0, 1], 0.02)) for k in ("cam0", "cam1")}
+    rig = S.rig_90()
+    views, _ = S.observe(cams, rig, S.board_poses(16, rng), rng)
+    said = []
+    calibrate_stereo(cams, views, compare_perspective=False, n_samples=5, log=said.append)
+    assert [s.split(" ")[0] for s in said] == ["initial", "bundle", "triangulation"]
