@@ -118,9 +118,11 @@ def write_report(path, **fields) -> Path:
 
 
 def file_input(path, kind: str = "file") -> dict:
-    """{kind, path, sha256} of a file (sha256 None for a folder or a missing file)."""
+    """{kind, path, sha256} of a file (sha256 None for a folder, a spec string or a missing file)."""
     import hashlib
 
+    if not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"file_input: expected one path, got {type(path).__name__}")
     p = Path(path)
     sha = hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else None
     return {"kind": kind, "path": str(p), "sha256": sha}

@@ -54,8 +54,9 @@ def run(args) -> int:
     rep = calibrate_housing(cam, views, lens_params=cam.lens.param_names if args.estimate_intrinsics else ())
     from bubblebox_core.html_report import file_input
 
-    doc = write_outputs(rep, args.out, inputs=[file_input(args.session, "session"), file_input(args.target, "target"),
-                                               file_input(args.intrinsics, "intrinsics")])
+    inputs = [file_input(s, "session") for s in args.session]
+    doc = write_outputs(rep, args.out, inputs=inputs + [file_input(args.target, "target"),
+                                                        file_input(args.intrinsics, "intrinsics")])
     h = rep.result.cameras[name].housing
     lines = [f"housing ({args.port}) of {name}: RMS {doc['rms_px']:.3f} px over {len(views)} views -> {args.out}"]
     for n, p in doc["parameters"].items():

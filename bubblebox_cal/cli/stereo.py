@@ -48,8 +48,8 @@ def run(args) -> int:
                            log=None if args.json else _phase_printer("stereo"))
     from bubblebox_core.html_report import file_input
 
-    doc = write_outputs(rep, args.out, inputs=[file_input(args.session, "session"), file_input(args.target, "target")]
-                        + [file_input(f, "camera file") for f in files])
+    inputs = [file_input(s, "session") for s in args.session] + [file_input(args.target, "target")]
+    doc = write_outputs(rep, args.out, inputs=inputs + [file_input(f, "camera file") for f in files])
     lines = [f"stereo: RMS {doc['rms_px']:.3f} px over {len(views)} views -> {args.out}"]
     for k, T in rep.result.rig_from_camera.items():
         t = np.asarray(T)[:3, 3] * 1e3
