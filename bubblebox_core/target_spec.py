@@ -64,6 +64,8 @@ def check_target(kind: str, squares_x: int, squares_y: int, square_size: float, 
         raise TargetSpecError(f"{source}: unknown board kind {kind!r}; use one of {KINDS}")
     if squares_x < 3 or squares_y < 3:
         raise TargetSpecError(f"{source}: board needs at least 3 x 3 squares, got {squares_x} x {squares_y}")
+    if squares_x > 500 or squares_y > 500:  # a mistyped number must not allocate millions of corners
+        raise TargetSpecError(f"{source}: board of {squares_x} x {squares_y} squares: at most 500 x 500")
     if not (math.isfinite(square_size) and 0 < square_size < 10):
         raise TargetSpecError(f"{source}: square size must be in metres (0 < s < 10), got {square_size}")
     if kind == "charuco":

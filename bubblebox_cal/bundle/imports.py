@@ -1,10 +1,10 @@
 """Build a bundle from camera files (any `load_camera` format: calibmar, bubblebox, mrcal, OpenCV, ROS) and poses.
 
-Poses, in this order: `--rig` RIG.json (`{"rig_from_camera": {"cam0": 4x4, "cam1": 4x4}}` or a list of 4x4 in
-camera order; the `result.json` of `bubblebox-cal stereo` has this field) or an OpenCV stereo file (R, T with
-x2 = R x1 + T, as cv2.stereoCalibrate and `bundle export --format opencv` write it); else the camera files' own
-poses (calibmar `cam_to_world_*`, mrcal `rt_cam_ref`, OpenCV `R`/`T`), re-expressed in the first camera's frame,
-which becomes the rig frame.
+Poses, in this order: `--rig` RIG.json (`{"rig_from_camera": {"cam0": 4x4, "cam1": 4x4}}`, matched to the cameras
+by name (unknown or missing names are refused), or a list of 4x4 in camera order; the `result.json` of
+`bubblebox-cal stereo` has this field) or an OpenCV stereo file (R, T with x2 = R x1 + T, as cv2.stereoCalibrate
+and `bundle export --format opencv` write it); else the camera files' own poses (calibmar `cam_to_world_*`, mrcal
+`rt_cam_ref`, OpenCV `R`/`T`), re-expressed in the first camera's frame, which becomes the rig frame.
 An imported bundle is NOT_VALIDATED until `bubblebox-cal validate` passes it against a session.
 """
 from __future__ import annotations
@@ -35,8 +35,12 @@ def read_rig_json(path, names: list[str]) -> dict:
         d = json.loads(p.read_text(encoding="utf-8"))
     except OSError as e:
         raise BundleError(f"{p}: cannot read the rig file ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise BundleError(f"{p}: not a text file (expected RIG.json with 'rig_from_camera')") from None
     except json.JSONDecodeError as e:
         raise BundleError(f"{p}: not valid JSON (line {e.lineno}: {e.msg})") from None
+    except RecursionError:
+        raise BundleError(f"{p}: JSON nested too deeply to be a rig file") from None
     if not isinstance(d, dict) or "rig_from_camera" not in d:
         raise BundleError(f"{p}: missing field 'rig_from_camera' (expected {{\"rig_from_camera\": "
                           "{\"cam0\": 4x4, \"cam1\": 4x4}} or a list of 4x4 matrices in camera order)")
@@ -47,18 +51,18 @@ def read_rig_json(path, names: list[str]) -> dict:
         T = dict(zip(names, T))
     elif isinstance(T, dict):
         missing = [n for n in names if n not in T]
-        if missing:
-            if len(T) == len(names) and all(n.startswith("cam") for n in names):
-                T = dict(zip(names, T.values()))  # unnamed --camera files: take the file's order
-            else:
-                raise BundleError(f"{p}: rig_from_camera has no pose for {missing} (it has {list(T)}); name the "
-                                  "cameras with --camera NAME=FILE")
+        unknown = [k for k in T if k not in names]
+        if missing or unknown:
+            raise BundleError(f"{p}: rig_from_camera names {list(T)} but the cameras are {names}"
+                              f"{f'; no pose for {missing}' if missing else ''}"
+                              f"{f'; unknown {unknown}' if unknown else ''}. Poses are matched by name: fix "
+                              "the names in the file, or name the cameras with --camera NAME=FILE")
     else:
         raise BundleError(f"{p}: rig_from_camera must be a mapping or a list, got {type(T).__name__}")
     out = {}
     for n in names:
         try:
-            out[n] = check_pose(np.asarray(T[n], float), f"{p}: rig_from_camera[{n}]")
+            out[n] = check_pose(T[n], f"{p}: rig_from_camera[{n}]")
         except ValueError as e:
             raise BundleError(str(e)) from None
     return out
@@ -88,9 +92,63 @@ def read_opencv_stereo_rig(path, names: list[str]) -> dict:
     return {names[0]: np.eye(4), names[1]: invert(camera2_from_camera1)}
 
 
+def read_world_file(path) -> np.ndarray:
+    """world_from_rig (4x4) from a JSON file: {"world_from_rig": 4x4} or a bare 4x4 list; checked rigid."""
+    from bubblebox_cal.bundle.world import WorldFrameError, check_world_from_rig
+
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise WorldFrameError(f"--world-from-rig {p}: cannot read it ({e.strerror})") from None
+    except json.JSONDecodeError as e:
+        raise WorldFrameError(f"--world-from-rig {p}: not valid JSON (line {e.lineno}: {e.msg})") from None
+    T = d.get("world_from_rig") if isinstance(d, dict) else d
+    if T is None:
+        raise WorldFrameError(f"--world-from-rig {p}: missing field 'world_from_rig' (a 4x4 matrix, rig -> world)")
+    return check_world_from_rig(T, f"{p}: world_from_rig")
+
+
+def world_section(rig, *, up=None, world_from_rig_file=None, rig_json=None, board_view=None) -> dict | None:
+    """The `world` section from at most one of: `up` ("X,Y,Z" in the rig frame; origin where the optical axes
+    meet), a 4x4 file, a reference board view ((session, frame, board, mount)), or a RIG.json that carries
+    one (`bubblebox-cal stereo --world-board`). None when none is given."""
+    from bubblebox_cal.bundle import world
+
+    given = [k for k, v in (("--up", up), ("--world-from-rig", world_from_rig_file),
+                            ("--world-board", board_view)) if v is not None]
+    if len(given) > 1:
+        raise world.WorldFrameError(f"{' and '.join(given)}: give one way to set the world frame")
+    if up is not None:
+        u = world.parse_up(up)
+        return world.section(world.world_from_up(u, world.optical_axes_meeting_point(rig)), "given",
+                             description=f"up = {up} (rig frame) given at import; origin where the cameras' "
+                                         "optical axes meet")
+    if world_from_rig_file is not None:
+        return world.section(read_world_file(world_from_rig_file), "given",
+                             description=f"world_from_rig from {world_from_rig_file}")
+    if board_view is not None:
+        from bubblebox_cal.bundle.world_board import world_from_session
+
+        session, frame, board, mount = board_view
+        return world_from_session(rig, session, frame, board, mount)
+    if rig_json is not None:
+        d = json.loads(Path(rig_json).read_text(encoding="utf-8"))
+        if isinstance(d, dict) and isinstance(d.get("world"), dict) and d["world"].get("world_from_rig"):
+            w = d["world"]
+            return world.section(w["world_from_rig"], w["source"], up_sigma_deg=w.get("up_sigma_deg"),
+                                 origin_sigma_m=w.get("origin_sigma_m"), description=w.get("description"),
+                                 details=w.get("details"), where=f"{rig_json}: world.world_from_rig")
+    return None
+
+
 def import_bundle(cameras: list[tuple[str | None, str]], rig_json=None, *, water_index: float | None = None,
-                  operator: str | None = None, notes: str | None = None, session=None) -> dict:
-    """cameras: [(name or None, camera file)] in rig order -> a sealed, NOT_VALIDATED bundle document."""
+                  operator: str | None = None, notes: str | None = None, session=None, up=None,
+                  world_from_rig_file=None, world_board: tuple | None = None) -> dict:
+    """cameras: [(name or None, camera file)] in rig order -> a sealed, NOT_VALIDATED bundle document.
+
+    The world frame (`world_section`): `up`, `world_from_rig_file`, `world_board` = (frame, board, mount) of
+    a reference view in `session`, or the one `rig_json` carries; unknown otherwise."""
 
     if not cameras:
         raise BundleError("give at least one --camera file")
@@ -140,6 +198,15 @@ def import_bundle(cameras: list[tuple[str | None, str]], rig_json=None, *, water
         inputs.append(session_fingerprint(session))
         acquisition = acquisition_from_session(session)
     rig = Rig(cams, T)
+    if world_board is not None and session is None:
+        from bubblebox_cal.bundle.world import WorldFrameError
+
+        raise WorldFrameError("--world-board needs --session (the calibration session holding the reference view)")
+    world = world_section(rig, up=up, world_from_rig_file=world_from_rig_file, rig_json=rig_json,
+                          board_view=None if world_board is None else (session, *world_board))
+    if world_from_rig_file is not None:
+        inputs.append({"kind": "world-from-rig", "path": str(world_from_rig_file),
+                       "sha256": _sha(Path(world_from_rig_file))})
     return make_bundle(rig, water={"refractive_index": float(water_index), "source": "import"},
                        method="import", inputs=inputs, operator=operator, notes=notes,
-                       rig_description=source, acquisition=acquisition)
+                       rig_description=source, acquisition=acquisition, world=world)

@@ -28,6 +28,7 @@ import os
 import re
 import shutil
 import socket
+import sys
 import time
 
 try:
@@ -106,8 +107,9 @@ def _active_name(target):
 def _meta(target, name):
     try:
         with open(os.path.join(target, BUNDLES, name, META_FILE), "rb") as f:
-            return json.loads(f.read().decode("utf-8"))
-    except (OSError, ValueError):
+            meta = json.loads(f.read().decode("utf-8"))
+        return meta if isinstance(meta, dict) else {}
+    except (OSError, ValueError, RecursionError):
         return {}
 
 
@@ -115,11 +117,14 @@ def _check_bundle_bytes(data, where):
     """(doc, None) or (None, problem) for the bytes of a bundle file."""
     try:
         doc = json.loads(data.decode("utf-8"))
-    except (UnicodeDecodeError, ValueError) as e:
+    except (UnicodeDecodeError, ValueError, RecursionError) as e:
         return None, "%s is not valid JSON (%s)" % (where, e)
     if not isinstance(doc, dict) or doc.get("format") != "bubblebox-calibration-bundle":
         return None, "%s is not a bubblebox calibration bundle" % where
-    problem = checksum_problem(doc)
+    try:
+        problem = checksum_problem(doc)
+    except RecursionError:
+        problem = "nested too deeply to be a bundle"
     if problem:
         return None, "%s: %s" % (where, problem)
     v = doc.get("validation")
@@ -190,16 +195,36 @@ def _prune(target, keep):
     return removed
 
 
-def _prepare(target):
+def _prepare(target, init=False):
+    """The store's absolute path. Only `init` creates it: a mistyped path or an unmounted medium must not
+    quietly receive the bundle instead of the box."""
     target = os.path.abspath(os.path.expanduser(target))
     if os.path.exists(target) and not os.path.isdir(target):
         raise StoreError("%s is not a directory; give the deploy target directory" % target)
-    os.makedirs(os.path.join(target, BUNDLES), exist_ok=True)
+    if not os.path.isdir(os.path.join(target, BUNDLES)):
+        if not init:
+            what = "is not a bundle store (no %s/ inside)" % BUNDLES if os.path.isdir(target) else "does not exist"
+            raise StoreError("%s %s; nothing was written. Check the path (is the medium mounted?), or pass "
+                             "--init to create a new store there" % (target, what))
+        os.makedirs(os.path.join(target, BUNDLES), exist_ok=True)
     return target
 
 
+def _client_present(req):
+    """Over ssh: write a line the deploying side would read; if it is gone (killed), stop before switching
+    rather than change the box with nobody told."""
+    if not req.get("orphan_check"):
+        return
+    try:
+        sys.stdout.write("BUBBLEBOX-SWITCHING\n")
+        sys.stdout.flush()
+    except (OSError, ValueError):
+        raise StoreError("the deploying computer went away before the switch; the new bundle is stored but "
+                         "not active, nothing changed")
+
+
 def deploy(req):
-    target = _prepare(req["target"])
+    target = _prepare(req["target"], bool(req.get("init")))
     bundles = os.path.join(target, BUNDLES)
     data = base64.b64decode(req["data_b64"])
     with _Lock(target):
@@ -243,6 +268,7 @@ def deploy(req):
         os.rename(incoming, os.path.join(bundles, name))
         _fsync_dir(bundles)
         _fault(req, "stored")
+        _client_present(req)
         _switch(target, name, req)
         _fault(req, "switched")
         pruned = _prune(target, int(req.get("keep", 5)))
@@ -251,6 +277,10 @@ def deploy(req):
 
 
 def rollback(req):
+    t = os.path.abspath(os.path.expanduser(req["target"]))
+    if not os.path.isdir(os.path.join(t, BUNDLES)):
+        raise StoreError("%s is not a bundle store (nothing was ever deployed there); nothing to roll back. "
+                         "Check the path (is the medium mounted?)" % t)
     target = _prepare(req["target"])
     with _Lock(target):
         active = _active_name(target)
@@ -260,6 +290,7 @@ def rollback(req):
         if not prev:
             raise StoreError("the active bundle %s was the first one deployed on %s; there is nothing to "
                              "roll back to" % (active, target))
+        _client_present(req)
         f = os.path.join(target, BUNDLES, prev, BUNDLE_FILE)
         try:
             with open(f, "rb") as fh:

@@ -431,6 +431,7 @@ class Detections:
         self.settings = settings
         self.path = path
         self.meta = meta or {}
+        self.missing: list[str] = []  # the session's files that were written but are not on disk
 
     # -- access
     @property
@@ -467,6 +468,17 @@ class Detections:
         return [(k, r["status"], r.get("reason", "")) for k, r in sorted(self._cam(camera)["images"].items())
                 if r.get("status") != "found"]
 
+    def unusable_images(self, camera: str | None = None) -> list[dict]:
+        """Images that could not be used at all (unreadable, truncated, or another size than the session's
+        camera), each {camera, frame, file, status, reason}; a not-found board is not listed here."""
+        out = []
+        for c in ([camera] if camera else self.camera_names):
+            for k, r in sorted(self._cam(c)["images"].items()):
+                if r.get("status") == "unreadable" or r.get("wrong_size"):
+                    out.append({"camera": c, "frame": int(k), "file": r.get("file"), "status": r.get("status"),
+                                "reason": r.get("reason", "")})
+        return out
+
     def _cam(self, camera: str) -> dict:
         if camera not in self.cameras:
             raise DetectionError(f"{self.path or self.session_root}: no camera {camera!r}; "
@@ -497,15 +509,64 @@ class Detections:
             raise DetectionError(f"{path}: detections file not found; run `bubblebox-cal detect` first")
         d = read_versioned_json(path, FORMAT, VERSION, error=DetectionError, what="detections file")
         try:
-            board = board_from_dict(d["board"], source=f"{path}: board")
-            cams = {name: {"width": int(c["width"]), "height": int(c["height"]),
-                           "images": {int(k): v for k, v in c["images"].items()}}
-                    for name, c in d["cameras"].items()}
-        except (KeyError, TypeError, ValueError) as e:
-            raise DetectionError(f"{path}: malformed detections file ({type(e).__name__}: {e})") from None
-        settings = DetectorSettings(**{k: v for k, v in d.get("settings", {}).items()
-                                       if k in DetectorSettings.__dataclass_fields__})
-        return cls(board, d.get("session", ""), cams, settings, path=path, meta=d.get("meta", {}))
+            board = board_from_dict(d.get("board"), source=f"{path}: board")
+        except ValueError as e:
+            raise DetectionError(str(e)) from None
+        if not isinstance(d.get("cameras"), dict):
+            raise DetectionError(f"{path}: field 'cameras' must be an object {{camera: {{width, height, images}}}}")
+        cams = {name: _camera_detections(c, f"{path}: cameras.{name}", board) for name, c in d["cameras"].items()}
+        raw = d.get("settings", {})
+        if not isinstance(raw, dict):
+            raise DetectionError(f"{path}: field 'settings' must be an object")
+        settings = {}
+        for k, default in DetectorSettings().to_dict().items():
+            v = raw.get(k, default)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or \
+                    (isinstance(default, int) and v != int(v)):
+                raise DetectionError(f"{path}: settings.{k} must be a number like {default!r}, got {v!r}")
+            settings[k] = type(default)(v)
+        meta = d.get("meta", {})
+        return cls(board, str(d.get("session", "")), cams, DetectorSettings(**settings), path=path,
+                   meta=meta if isinstance(meta, dict) else {})
+
+
+def _positive_int(v) -> bool:
+    return not isinstance(v, bool) and isinstance(v, int) and v > 0
+
+
+def _camera_detections(c, where: str, board) -> dict:
+    """One camera's entry of a detections file, checked: sizes, and for each found image its corners."""
+    if not isinstance(c, dict) or not _positive_int(c.get("width")) or not _positive_int(c.get("height")):
+        raise DetectionError(f"{where}: must have positive integer 'width' and 'height' (pixels) and 'images'")
+    images = c.get("images")
+    if not isinstance(images, dict):
+        raise DetectionError(f"{where}.images must be an object {{frame: result}}")
+    n_corners = len(board.corner_points())
+    out = {}
+    for k, r in images.items():
+        at = f"{where}.images.{k}"
+        try:
+            frame = int(k)
+        except ValueError:
+            raise DetectionError(f"{at}: the frame key must be an integer") from None
+        if not isinstance(r, dict) or r.get("status") not in STATUSES:
+            raise DetectionError(f"{at}: must be an object with 'status' one of {STATUSES}")
+        if r["status"] in ("found", "rejected") and ("ids" in r or r["status"] == "found"):
+            try:
+                ids = np.asarray(r.get("ids"), dtype=float).reshape(-1)
+                px = np.asarray(r.get("pixels"), dtype=float)
+            except (TypeError, ValueError, OverflowError):
+                raise DetectionError(f"{at}: 'ids' must be corner ids and 'pixels' [[u, v], ...]") from None
+            if px.size == 0:
+                px = px.reshape(0, 2)
+            if (px.ndim != 2 or px.shape[1] != 2 or len(px) != ids.size or not np.all(np.isfinite(px))
+                    or not np.all(np.isfinite(ids)) or np.any(ids != np.round(ids)) or
+                    (ids.size and (ids.min() < 0 or ids.max() >= n_corners)) or len(np.unique(ids)) != ids.size):
+                raise DetectionError(f"{at}: 'ids' and 'pixels' must be one finite [u, v] per distinct corner id "
+                                     f"0..{n_corners - 1}; the file is damaged: run `bubblebox-cal detect "
+                                     "--no-resume`")
+        out[frame] = r
+    return {"width": c["width"], "height": c["height"], "images": out}
 
 
 def _as_session(session) -> Session:
@@ -567,6 +628,7 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
     for c in cams:
         info = sess.camera_info(c)
         cam = det.cameras.setdefault(c, {"width": info.width, "height": info.height, "images": {}})
+        cam["width"], cam["height"] = info.width, info.height
         for rec in sess.frames(c):
             done = cam["images"].get(rec.frame)
             if done is not None and done.get("status") in FINISHED and done.get("file") == rec.path.name:
@@ -583,9 +645,13 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
     def record(c, f, res):
         nonlocal last
         res = {"file": file_of[(c, f)], **res}
+        want = (det.cameras[c]["width"], det.cameras[c]["height"])
+        if res.get("width") and (res["width"], res["height"]) != want:
+            # a stray image from another camera or a resized copy: its corners would calibrate the wrong lens
+            res = {k: v for k, v in res.items() if k not in ("ids", "pixels")}
+            res.update(status="rejected", wrong_size=True, reason=f"image is {res['width']}x{res['height']} but the session's "
+                                                 f"{c} is {want[0]}x{want[1]}; remove or replace the image")
         det.cameras[c]["images"][int(f)] = res
-        if res.get("width"):
-            det.cameras[c]["width"], det.cameras[c]["height"] = res["width"], res["height"]
         if bar is not None:
             bar.update(1)
         if time.monotonic() - last > save_interval_s:
@@ -603,6 +669,7 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
         if bar is not None:
             bar.close()
         det.save(out)
+    det.missing = list(sess.missing)
     return det
 
 

@@ -42,6 +42,9 @@ def load_correspondences(path) -> tuple[dict[str, Camera], list[View]]:
         raise CorrespondenceError(f"{path}: field 'cameras' must map camera names to camera files or objects")
     cameras = {}
     for name, c in cams_doc.items():
+        if not isinstance(c, (str, dict)):
+            raise CorrespondenceError(f"{path}: cameras.{name} must be a camera file path or a camera object, "
+                                      f"got {type(c).__name__}")
         try:
             if isinstance(c, str):
                 cameras[name] = load_camera(path.parent / c)
@@ -57,21 +60,28 @@ def load_correspondences(path) -> tuple[dict[str, Camera], list[View]]:
         raise CorrespondenceError(f"{path}: field 'images' must be a non-empty list")
     for i, im in enumerate(images):
         where = f"{path}: images[{i}]"
+        if not isinstance(im, dict):
+            raise CorrespondenceError(f"{where} must be an object {{\"camera\", \"frame\", \"pixels\", "
+                                      f"\"points\"}}, got {type(im).__name__}")
         for k in ("camera", "frame", "pixels", "points"):
             if k not in im:
                 raise CorrespondenceError(f"{where}: missing field {k!r}")
-        if im["camera"] not in cameras:
+        if not isinstance(im["camera"], str) or im["camera"] not in cameras:
             raise CorrespondenceError(f"{where}: camera {im['camera']!r} is not in 'cameras' ({list(cameras)})")
         try:
             px = np.asarray(im["pixels"], float).reshape(-1, 2)
             X = np.asarray(im["points"], float).reshape(-1, 3)
-        except ValueError:
+        except (TypeError, ValueError, OverflowError):
             raise CorrespondenceError(f"{where}: 'pixels' must be [[u, v], ...] and 'points' [[x, y, z], ...]") from None
         if len(px) != len(X):
             raise CorrespondenceError(f"{where}: {len(px)} pixels but {len(X)} points")
         if not (np.all(np.isfinite(px)) and np.all(np.isfinite(X))):
             raise CorrespondenceError(f"{where}: non-finite pixels or points")
-        views.append(View(str(im["camera"]), int(im["frame"]), X, px))
+        frame = im["frame"]
+        if isinstance(frame, bool) or not isinstance(frame, int):
+            raise CorrespondenceError(f"{where}: field 'frame' must be an integer (images of different "
+                                      f"cameras with the same frame were taken together), got {frame!r}")
+        views.append(View(im["camera"], frame, X, px))
     return cameras, views
 
 

@@ -3,14 +3,18 @@ from __future__ import annotations
 
 import argparse
 
+from bubblebox_core.arg_types import number_in
+
 HELP = "calibration bundles: import from calibmar/bubblebox camera files, export to mrcal/OpenCV/calibmar, show"
 DESCRIPTION = """\
   bubblebox-cal bundle import --camera cam0.yaml --camera cam1.yaml --rig RIG.json --out BUNDLE
   bubblebox-cal bundle export BUNDLE --format mrcal|opencv|calibmar --out DIR
   bubblebox-cal bundle show BUNDLE
 
-RIG.json: {"rig_from_camera": {"cam0": 4x4, "cam1": 4x4}} (or a list); the result.json of
-`bubblebox-cal stereo` is one. Imported bundles are NOT_VALIDATED until `bubblebox-cal validate` passes them.
+RIG.json: {"rig_from_camera": {"cam0": 4x4, "cam1": 4x4}} (or a list in --camera order); the result.json of
+`bubblebox-cal stereo` is one. Poses are matched to cameras by name (--camera NAME=FILE, default cam0, cam1,
+...): a name in RIG.json that is not a camera, or a camera without a pose, is refused.
+Imported bundles are NOT_VALIDATED until `bubblebox-cal validate` passes them.
 BUNDLE is a .json file, or a directory that holds bundle.json."""
 
 
@@ -30,12 +34,20 @@ def add_arguments(p):
                    help="calibmar calibration.yaml or *.camera.json, in rig order (repeat)")
     i.add_argument("--rig", help="RIG.json with rig_from_camera (default: calibmar stereo poses)")
     i.add_argument("--out", required=True, help="bundle to write (.json file, or a directory)")
-    i.add_argument("--water-index", type=float, help="refractive index of the calibration water "
+    i.add_argument("--water-index", type=number_in(float, 1, 2), help="refractive index of the calibration water "
                    "(default: the housings' outer index)")
     i.add_argument("--operator", help="who made it (default: the login name)")
     i.add_argument("--notes", help="free text kept in the provenance")
     i.add_argument("--session", help="the calibration session: its trigger/exposure settings and fingerprint "
                    "go into the bundle")
+    i.add_argument("--up", metavar="X,Y,Z", help="world frame: the up direction (against gravity) in the rig frame; "
+                   "the origin is the point nearest the cameras' in-water optical axes")
+    i.add_argument("--world-from-rig", metavar="FILE", help="world frame: JSON with a 4x4 world_from_rig (rigid)")
+    i.add_argument("--world-board", type=int, metavar="VIEW", help="world frame: the frame index of a reference "
+                   "board view in --session (board hung plumb or laid level at the world origin)")
+    i.add_argument("--world-board-mount", choices=("plumb", "level"), default="plumb",
+                   help="how the reference board was mounted (default plumb: vertical, rows horizontal, top up)")
+    i.add_argument("--target", help="board spec of the reference view (with --world-board)")
     i.add_argument("--force", action="store_true", help="overwrite an existing bundle")
     e = sub.add_parser("export", help="write mrcal .cameramodel, OpenCV FileStorage YAML or calibmar yaml",
                        description=EXPORT_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -60,7 +72,7 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from bubblebox_cal.bundle.format import read_bundle, short_id, write_bundle
+    from bubblebox_cal.bundle.format import read_bundle, rig_of, short_id, write_bundle
     from bubblebox_core.cli import emit
     from bubblebox_core.errors import InputError
 
@@ -76,11 +88,22 @@ def run(args) -> int:
         dest = Path(args.out) if args.out.endswith(".json") else Path(args.out) / "bundle.json"
         if dest.exists() and not args.force:
             raise InputError(f"{dest} exists; choose another --out or pass --force")
+        board = None
+        if args.world_board is not None:
+            if not args.target:
+                raise InputError("--world-board: give --target SPEC (the board of the reference view)")
+            from bubblebox_cal.calibration.targets import load_target
+
+            board = load_target(args.target)
         doc = import_bundle(cams, args.rig, water_index=args.water_index, operator=args.operator,
-                            notes=args.notes, session=args.session)
+                            notes=args.notes, session=args.session, up=args.up,
+                            world_from_rig_file=args.world_from_rig,
+                            world_board=None if board is None else (args.world_board, board,
+                                                                    args.world_board_mount))
         f = write_bundle(doc, args.out)
         emit(args, {"bundle": str(f), "bundle_id": doc["bundle_id"], "sha256": doc["checksum"]["sha256"],
-                    "verdict": doc["validation"]["verdict"], "cameras": [c["name"] for c in doc["rig"]["cameras"]]},
+                    "verdict": doc["validation"]["verdict"], "cameras": [c["name"] for c in doc["rig"]["cameras"]],
+                    "world": doc["world"]},
              f"wrote {f} ({doc['bundle_id']}, sha {short_id(doc)}), verdict NOT_VALIDATED: run "
              f"`bubblebox-cal validate {f} --session SESSION --target SPEC`")
         return 0
@@ -108,12 +131,16 @@ def run(args) -> int:
         lines += [f"wrote {x}" for x in r.files]
         emit(args, {"bundle": str(f), **r.to_dict()}, "\n".join(lines))
         return 0
+    rig_of(doc, str(f))  # what a loader would refuse (e.g. two cameras with one name), show refuses too
     v = doc["validation"]
     lines = [f"{f}: bundle {doc['bundle_id']} (format v{doc['version']}, sha256 {doc['checksum']['sha256']})",
              f"created {doc['created_utc']} by {doc['provenance'].get('operator')} with "
              f"{doc['provenance']['software']['name']} {doc['provenance']['software']['version']} "
              f"({doc['provenance']['method']})",
              f"water at calibration: n = {doc['water']['refractive_index']}",
+             f"world frame: {doc['world']['source']}" + (
+                 f", up in rig {[round(x, 4) for x in doc['world']['world_from_rig'][2][:3]]}"
+                 if doc['world']['world_from_rig'] else " (reconstruct needs --up auto)"),
              f"verdict: {v['verdict']} — {v['reason']}"]
     for c in doc["rig"]["cameras"]:
         h = c.get("housing", {}).get("kind", "none")

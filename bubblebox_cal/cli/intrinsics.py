@@ -1,6 +1,8 @@
 """`bubblebox-cal intrinsics`: perspective (in-air) calibration of each camera of a session."""
 from __future__ import annotations
 
+from bubblebox_core.arg_types import number_in, positive_float
+
 HELP = "in-air intrinsic calibration (OpenCV or mrcal backend) from a session or image folders"
 DESCRIPTION = """Detect the board (resuming an existing detections file) and calibrate each camera.
 
@@ -21,10 +23,10 @@ def add_arguments(p):
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--camera", action="append", help="only this camera (repeatable)")
     p.add_argument("--detections", help="detections file (default: DIR/detections.json)")
-    p.add_argument("--uncertainty-distance", type=float, default=0.208,
+    p.add_argument("--uncertainty-distance", type=positive_float, default=0.208,
                    help="distance (m) at which the projection uncertainty is mapped (default 0.208: the middle of "
                         "the Bubble Box corridor, 0.110-0.306 m, where the camera is used)")
-    p.add_argument("--workers", type=int, help="detection processes (default: all available cores)")
+    p.add_argument("--workers", type=number_in(int, 1, 512), help="detection processes (default: all available cores)")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--no-progress", action="store_true")
 
@@ -49,7 +51,10 @@ def run(args) -> int:
         require_mrcal("intrinsics --backend mrcal (the default; --backend opencv works without it)")
     det = detect_session(sess, args.target, out=args.detections or out / "detections.json",
                          workers=args.workers, progress=not args.no_progress, cameras=args.camera)
-    doc, lines = {"detections": str(det.path), "cameras": {}}, []
+    bad = det.unusable_images()
+    doc = {"detections": str(det.path), "cameras": {}, "unusable_images": bad, "missing_files": det.missing}
+    lines = [f"skipped {b['camera']} frame {b['frame']} ({b['file']}): {b['reason']}" for b in bad]
+    lines += [f"missing: {m}" for m in det.missing]
     for cam in (args.camera or det.camera_names):
         obs = det.observations(cam)
         counts = det.counts(cam)
@@ -63,7 +68,8 @@ def run(args) -> int:
                                    model=args.model, source=src,
                                    uncertainty_distance_m=args.uncertainty_distance)
         files = write_outputs(res, out / cam, name=cam, source=src, plots=not args.no_plots)
-        doc["cameras"][cam] = res.summary() | {"files": files, "detections": counts}
+        doc["cameras"][cam] = res.summary() | {"files": files, "detections": counts,
+                                               "unusable_images": det.unusable_images(cam)}
         lines.append(f"{cam}: {res.backend} {res.model}, {len(res.frames)} views, RMS {res.rms_px:.3f} px, "
                      f"{len(res.outliers)} outliers -> {out / cam}")
         if res.lens is not None:

@@ -3,14 +3,18 @@ from __future__ import annotations
 
 import sys
 
+from bubblebox_core.arg_types import finite_float, number_in, positive_float
+
 HELP = "reconstruct 3D bubbles, rise speeds and gas flux from a stereo sequence with a calibration bundle"
 DESCRIPTION = """SEQUENCE is a session folder or two folders LEFT_DIR RIGHT_DIR of frames matched by file
 name (give --fps when frames carry no timestamps). DIR receives bubbles.csv, bubbles.json and summary.json
 (docs/reconstruction.md). A bundle not validated is refused unless --allow-unvalidated.
 
 --cameras picks the pair (any two cameras of the bundle) or one camera for monocular mode (fixed
-pixel-to-mm ratio at --mono-distance-m, default the corridor centre). flux_m3_s counts the bubbles crossing
-the plane z = --flux-plane-z-m (rig frame) upwards, per second.
+pixel-to-mm ratio at --mono-distance-m, default the corridor centre). Everything vertical (rise speeds, the
+flux plane, the size prior, the tracking gates) is in the bundle's world frame (+z up); a bundle without one is
+refused unless --up auto (the vertical from the bubbles' mean rise direction, flagged). flux_m3_s counts the
+bubbles crossing the plane z = --flux-plane-z-m (world frame) upwards, per second.
 
 examples:
   bubblebox-cal reconstruct bundle.json seq --out result
@@ -23,17 +27,17 @@ def add_arguments(p):
     p.add_argument("bundle", help="calibration bundle (.json or a folder holding bundle.json)")
     p.add_argument("sequence", nargs="+", help="session folder, or LEFT_DIR RIGHT_DIR")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--fps", type=float, default=None, help="frame rate (Hz) where frames carry no timestamps")
+    p.add_argument("--fps", type=positive_float, default=None, help="frame rate (Hz) where frames carry no timestamps")
     p.add_argument("--allow-unvalidated", action="store_true",
                    help="accept a NOT_VALIDATED bundle (results are flagged as such)")
     p.add_argument("--cameras", default=None, metavar="A,B|A",
                    help="cameras to use: two names for stereo (any pair of the bundle, e.g. cam0,cam2 for the "
                         "small baseline), one name for monocular mode; default the bundle's first two")
-    p.add_argument("--mono-distance-m", type=float, default=None,
+    p.add_argument("--mono-distance-m", type=positive_float, default=None,
                    help="monocular mode: assumed camera-to-bubble distance along the optical axis (m); default "
                         "the camera's distance to the corridor centre")
-    p.add_argument("--flux-plane-z-m", type=float, default=0.0,
-                   help="height (rig frame, m) of the horizontal plane whose crossings give the flux (default 0, "
+    p.add_argument("--flux-plane-z-m", type=finite_float, default=0.0,
+                   help="height (world frame, m) of the horizontal plane whose crossings give the flux (default 0, "
                         "the corridor centre)")
     p.add_argument("--roi", default="none", metavar="auto|none|X,Y,W,H",
                    help="region of interest per camera: 'auto' (motion heat map, paper §3.1; heat-map PNGs in "
@@ -45,29 +49,42 @@ def add_arguments(p):
                    help="3D size: 'cone' (default: the vertical spheroid tangent to the rays of both contours, the "
                         "intersection of the two viewing cones, sub-pixel edges) or 'moments' (second moments of "
                         "the back-projected silhouettes, ~15 %% faster per sequence)")
-    p.add_argument("--workers", type=int, default=1,
+    p.add_argument("--workers", type=number_in(int, 1, 512), default=1,
                    help="processes for the per-frame work (default 1; frames are independent up to tracking, "
                         "so N cores give ~N times the frames per second, docs/benchmarks.md)")
+    p.add_argument("--up", choices=("auto",), default=None,
+                   help="'auto': estimate the vertical from the bubbles' mean rise direction (flagged) where the "
+                        "bundle has no world frame; default: the bundle's world frame (refused without one)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args) -> int:
-    from bubblebox_cal.bundle.errors import BundleError
+    from bubblebox_cal.bundle.errors import BundleNotValidatedError
     from bubblebox_cal.bundle.loader import load_bundle
+    from bubblebox_cal.reconstruction import vertical
     from bubblebox_cal.reconstruction.outputs import merged_summary, write_outputs
-    from bubblebox_cal.reconstruction.pipeline import reconstruct
+    from bubblebox_cal.reconstruction.pipeline import ReconstructionOptions, reconstruct_bundle
     from bubblebox_core.cli import emit
     from bubblebox_core.errors import InputError
     from bubblebox_core.session import open_session
 
     if args.fps is not None and args.fps <= 0:
         raise InputError(f"--fps {args.fps}: give a positive frame rate in Hz")
+    from bubblebox_cal.bundle.format import read_bundle
+
     try:
         rig = load_bundle(args.bundle, allow_unvalidated=args.allow_unvalidated)
-    except BundleError as e:
-        raise InputError(f"{e}" + ("" if args.allow_unvalidated else
-                                   " (or pass --allow-unvalidated to reconstruct anyway, flagged)")) from None
+    except BundleNotValidatedError:
+        doc, f = read_bundle(args.bundle)
+        v = doc["validation"]
+        if v["verdict"] == "FAIL":
+            raise InputError(f"{f}: bundle {doc['bundle_id']} FAILED validation ({v['reason']}); it is never used "
+                             "for reconstruction (--allow-unvalidated does not apply). Recalibrate, or validate "
+                             "it again against a better session") from None
+        raise InputError(f"{f}: bundle {doc['bundle_id']} is NOT_VALIDATED ({v['reason']}); validate it with "
+                         "`bubblebox-cal validate BUNDLE --session SESSION --target SPEC`, or pass "
+                         "--allow-unvalidated to reconstruct anyway (results flagged)") from None
     unvalidated = rig.verdict == "NOT_VALIDATED"
     if unvalidated:
         print(f"WARNING: bundle {rig.info.bundle_id} is NOT VALIDATED; results are flagged as unvalidated",
@@ -91,6 +108,11 @@ def run(args) -> int:
     deblur = {"off": False, "auto": "auto", "on": True}[args.deblur]
     if args.workers < 1:
         raise InputError(f"--workers {args.workers}: give a number of processes >= 1")
+    options = ReconstructionOptions(cams=cams, fps=args.fps, mono_distance_m=args.mono_distance_m,
+                                    flux_plane_z_m=args.flux_plane_z_m, roi=roi, deblur=deblur,
+                                    shape_method=args.shape, workers=args.workers)
+    if args.up is None:
+        vertical.world_frame(rig)   # refuses a bundle without a world frame before any work
     session = open_session(args.sequence)
     n = len(session.synchronized_frames(list(cams)))
     bar = None
@@ -98,10 +120,8 @@ def run(args) -> int:
         from tqdm import tqdm
         bar = tqdm(total=n, desc="reconstructing", unit="frame")
     try:
-        result = reconstruct(rig, session, fps=args.fps, cams=cams, mono_distance_m=args.mono_distance_m,
-                             flux_plane_z_m=args.flux_plane_z_m, roi=roi, deblur=deblur,
-                             shape_method=args.shape, workers=args.workers,
-                             progress=(lambda i: bar.update(1)) if bar else None)
+        result = reconstruct_bundle(rig, session, options, up=args.up or "bundle",
+                                    progress=(lambda i: bar.update(1)) if bar else None)
     finally:
         if bar:
             bar.close()

@@ -42,6 +42,8 @@ def _load_yaml_text(text: str, source: str):
         return yaml.safe_load("\n".join(lines))
     except yaml.YAMLError as e:
         raise CameraFileError(f"{source}: not valid YAML ({e})") from None
+    except RecursionError:
+        raise CameraFileError(f"{source}: YAML nested too deeply to be a camera file") from None
 
 
 def _numbers(d: dict, key: str, source: str, count: int | None = None) -> np.ndarray:
@@ -50,7 +52,7 @@ def _numbers(d: dict, key: str, source: str, count: int | None = None) -> np.nda
     v = d[key]
     try:
         a = np.asarray(v, dtype=float).reshape(-1)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise CameraFileError(f"{source}: field {key!r} must be a list of numbers, got {v!r}") from None
     if count is not None and a.size != count:
         raise CameraFileError(f"{source}: field {key!r} must have {count} numbers, got {a.size}")
@@ -63,7 +65,8 @@ def _int(d: dict, key: str, source: str) -> int:
     if key not in d:
         raise CameraFileError(f"{source}: missing field {key!r} (image size in pixels)")
     v = d[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or v != int(v) or v <= 0:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or (isinstance(v, float) and not np.isfinite(v)) \
+            or v != int(v) or not 0 < v <= 1_000_000:
         raise CameraFileError(f"{source}: field {key!r} must be a positive integer (pixels), got {v!r}")
     return int(v)
 
@@ -120,6 +123,8 @@ def read_calibmar_with_pose(path: str | os.PathLike, text: str | None = None):
             text = path.read_text(encoding="utf-8")
         except OSError as e:
             raise CameraFileError(f"{path}: cannot read ({e.strerror})") from None
+        except UnicodeDecodeError:
+            raise CameraFileError(f"{path}: not a text file (expected a calibmar calibration.yaml)") from None
     d = _load_yaml_text(text, str(path))
     cam = camera_from_calibmar_dict(d, str(path))
     pose = None

@@ -191,8 +191,24 @@ def read_opencv_camera(path) -> LensModel:
     return read_opencv_camera_with_pose(path)[0]
 
 
+def _opencv_errors(path, fn, *args):
+    """fn(*args), with OpenCV's own exceptions (a node of the wrong kind, a malformed matrix) reported as
+    OpenCVIOError naming the file."""
+    cv2 = _cv2()
+    try:
+        return fn(*args)
+    except (cv2.error, SystemError, UnicodeDecodeError) as e:
+        cause = e.__cause__ or e
+        lines = str(cause).strip().splitlines() or [type(cause).__name__]
+        raise OpenCVIOError(f"{path}: not a readable OpenCV camera file ({lines[-1]})") from None
+
+
 def read_opencv_camera_with_pose(path) -> tuple[LensModel, np.ndarray | None]:
     """-> (LensModel, camera_from_ref 4x4 from `R`/`T` if the file has them, else None)."""
+    return _opencv_errors(path, _read_opencv_camera_with_pose, path)
+
+
+def _read_opencv_camera_with_pose(path) -> tuple[LensModel, np.ndarray | None]:
     r = _Reader(path)
     pose = None
     if r.node("R")[1] is not None or r.node("T")[1] is not None:
@@ -287,6 +303,10 @@ def write_opencv_stereo(path, lens1: LensModel, lens2: LensModel, camera2_from_c
 
 def read_opencv_stereo(path) -> tuple[LensModel, LensModel, np.ndarray]:
     """Read a stereo pair -> (lens1, lens2, camera2_from_camera1 4x4, metres)."""
+    return _opencv_errors(path, _read_opencv_stereo, path)
+
+
+def _read_opencv_stereo(path) -> tuple[LensModel, LensModel, np.ndarray]:
     r = _Reader(path)
     K1 = r.mat("K1", "M1", "cameraMatrix1", shape=(3, 3))
     D1 = r.mat("D1", "dist_coeffs1", "distCoeffs1")

@@ -165,6 +165,8 @@ def load_rig(spec: str | Path) -> VirtualRig:
         raise RigFileError(f"{p}: not valid TOML ({e})") from None
     except UnicodeDecodeError:
         raise RigFileError(f"{p}: not a UTF-8 text file; a rig description is TOML") from None
+    except RecursionError:
+        raise RigFileError(f"{p}: nested too deeply to be a rig description") from None
     return parse_rig(data, source=str(p))
 
 
@@ -215,7 +217,8 @@ def _water_index(d: dict, source: str) -> tuple[float, dict]:
         wc = WaterConditions.from_dict(cond, source=f"{source}: [water]")
         return float(wc.refractive_index()), wc.to_dict()
     except WaterError as e:
-        raise RigFileError(str(e)) from None
+        msg = str(e)
+        raise RigFileError(msg if msg.startswith(source) else f"{source}: [water] {msg}") from None
 
 
 def _substitute_water(obj, n: float):
@@ -385,6 +388,8 @@ def _side_geometry(side: str, width: float, where: str):
 
 def parse_rig(d: dict, source: str = "rig") -> VirtualRig:
     """A rig description from its parsed TOML table (see docs/rig-format.md)."""
+    if not isinstance(d, dict):
+        raise RigFileError(f"{source}: a rig description is a TOML table, got {type(d).__name__}")
     if d.get("format", FORMAT) != FORMAT:
         raise RigFileError(f"{source}: field 'format' is {d.get('format')!r}, expected {FORMAT!r}")
     if d.get("version", VERSION) != VERSION:

@@ -5,6 +5,8 @@ import contextlib
 import os
 import sys
 
+from bubblebox_core.arg_types import nonneg_float, positive_float
+
 DEFAULT_PORT = os.environ.get("BUBBLEBOX_TRIGGER", "/dev/ttyUSB0")
 
 
@@ -12,10 +14,10 @@ def add_port(p):
     p.add_argument("--port", default=DEFAULT_PORT,
                    help=f"pyserial URL of the trigger box (default $BUBBLEBOX_TRIGGER or {DEFAULT_PORT}); "
                         "e.g. /dev/ttyUSB0, socket://boxpc:7000, rfc2217://boxpc:7000, spy:///dev/ttyUSB0")
-    p.add_argument("--timeout", type=float, default=1.0, help="reply timeout, s (1)")
-    p.add_argument("--boot-wait", type=float, default=3.0,
+    p.add_argument("--timeout", type=positive_float, default=1.0, help="reply timeout, s (1)")
+    p.add_argument("--boot-wait", type=nonneg_float, default=3.0,
                    help="how long to keep asking while the box boots after opening (Arduino reset on open), s (3)")
-    p.add_argument("--reconnect-timeout", type=float, default=5.0,
+    p.add_argument("--reconnect-timeout", type=nonneg_float, default=5.0,
                    help="how long to wait for a lost port to come back (unplugged cable, USB reset), s (5)")
 
 

@@ -133,7 +133,7 @@ def test_every_load_validates_the_schema(tmp_path):
 
 def test_unknown_versions_are_refused(tmp_path):
     doc, f = _bundle(tmp_path)
-    newer = dict(doc, version=2)
+    newer = dict(doc, version=3)
     newer["checksum"] = dict(doc["checksum"], sha256=content_sha256(newer))
     f.write_text(json.dumps(newer))
     with pytest.raises(BundleVersionError, match="newer than this software"):
@@ -174,7 +174,8 @@ def test_v0_bundles_are_migrated_on_read(tmp_path):
     f = tmp_path / "old.json"
     f.write_text(json.dumps(_v0_document(rig)))
     doc, _ = read_bundle(f)
-    assert doc["version"] == 1 and doc["water"]["refractive_index"] == 1.337
+    assert doc["version"] == 2 and doc["water"]["refractive_index"] == 1.337
+    assert doc["world"]["source"] == "unknown" and doc["world"]["world_from_rig"] is None
     assert doc["validation"]["verdict"] == "NOT_VALIDATED"  # v0 kept no thresholds: re-validate
     loaded = load_bundle(f, allow_unvalidated=True)
     pts = np.array([[0.01, 0.02, 0.3], [-0.03, 0.01, 0.28]])
@@ -226,8 +227,9 @@ def test_deploy_target_parsing_and_ssh_argv():
     assert parse_target("ssh://pi@10.0.0.7:2222/opt/cal dir") == Target("/opt/cal dir", "10.0.0.7", "pi", 2222)
     assert parse_target("/mnt/usb/cal").host is None and parse_target("./a:b").host is None
     argv = SshOptions(identity="k", options=("UserKnownHostsFile=kh",)).command(parse_target("ssh://u@h:22/x"))
-    assert argv == ["ssh", "-i", "k", "-o", "BatchMode=yes", "-o", "UserKnownHostsFile=kh", "-p", "22", "-l", "u",
-                    "--", "h", "python3 -"]  # the path never appears on the command line
+    # StrictHostKeyChecking=yes first: ssh keeps the first value, so nothing after it can relax it
+    assert argv == ["ssh", "-i", "k", "-o", "StrictHostKeyChecking=yes", "-o", "BatchMode=yes", "-o",
+                    "UserKnownHostsFile=kh", "-p", "22", "-l", "u", "--", "h", "python3 -"]  # no path on it
     with pytest.raises(DeployError, match="unverified host keys"):
         SshOptions(options=("StrictHostKeyChecking accept-new",)).command(parse_target("h:/x"))
 
