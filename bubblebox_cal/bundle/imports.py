@@ -202,7 +202,9 @@ def import_bundle(cameras: list[tuple[str | None, str]], rig_json=None, *, water
         from bubblebox_cal.bundle.world import WorldFrameError
 
         raise WorldFrameError("--world-board needs --session (the calibration session holding the reference view)")
-    world = world_section(rig, up=up, world_from_rig_file=world_from_rig_file, rig_json=rig_json,
+    rig_is_json = rig_json is not None and not _is_opencv_stereo(rig_json)
+    world = world_section(rig, up=up, world_from_rig_file=world_from_rig_file,
+                          rig_json=rig_json if rig_is_json else None,
                           board_view=None if world_board is None else (session, *world_board))
     if world_from_rig_file is not None:
         inputs.append({"kind": "world-from-rig", "path": str(world_from_rig_file),
