@@ -28,7 +28,7 @@ from bubblebox_cal.geometry.lenses.models import LensModel
 from bubblebox_cal.geometry.poses import matrix_from_rt, rt_from_matrix
 from bubblebox_cal.io.camera_files import camera_file_dict
 from bubblebox_core.atomic import atomic_write_bytes, atomic_write_json
-from bubblebox_core.errors import InputError
+from bubblebox_core.errors import InputError, MissingDependency, require_mrcal
 
 BACKENDS = ("opencv", "mrcal")
 OPENCV_MODELS = ("PINHOLE", "OPENCV", "FULL_OPENCV", "OPENCV_FISHEYE")
@@ -180,7 +180,7 @@ def calibrate_intrinsics(observations: dict, board: Board, image_size, *, backen
             res.uncertainty = projection_uncertainty_map(res.mrcal_model, uncertainty_distance_m)
         except Exception as e:  # noqa: BLE001 - uncertainty is a diagnostic; say why it is missing
             res.notes.append(f"projection uncertainty not computed: {type(e).__name__}: {e}")
-    elif uncertainty_distance_m:
+    elif uncertainty_distance_m and not any("projection uncertainty map" in n for n in res.notes):
         res.notes.append(f"projection uncertainty needs a mrcal model; {res.model} has none in mrcal")
     res.advice = advice(res, board)
     return res
@@ -252,7 +252,10 @@ def _calibrate_opencv(obs, board, image_size, model, outlier_sigma, reject_outli
     res = IntrinsicsResult("opencv", model, lens, None, tuple(image_size), frames, poses, ids, px, resid,
                            inlier, outliers, rms_coord, float(rms), opencv_flags=flags)
     if model != "OPENCV_FISHEYE":
-        res.mrcal_model = _mrcal_model_from_solution(res, board)
+        try:
+            res.mrcal_model = _mrcal_model_from_solution(res, board)
+        except MissingDependency as e:
+            res.notes.append(f"no .cameramodel and no projection uncertainty map: {e}")
     else:
         res.notes.append("mrcal has no OpenCV fisheye (Kannala-Brandt) model: no .cameramodel written")
     return res
@@ -279,7 +282,7 @@ def _mrcal_board_shift(board: Board) -> np.ndarray:
 
 
 def _mrcal_inputs(obs, board, image_size, lensmodel, intrinsics, poses, frames):
-    import mrcal
+    mrcal = require_mrcal("the mrcal intrinsics backend, .cameramodel output and projection uncertainty")
 
     W, H = board.inner_x, board.inner_y
     ob = np.zeros((len(frames), H, W, 3))
@@ -308,7 +311,7 @@ def _Rt_from_T(T):
 
 
 def _T_from_rt(rt):
-    import mrcal
+    mrcal = require_mrcal("the mrcal intrinsics backend, .cameramodel output and projection uncertainty")
 
     Rt = mrcal.Rt_from_rt(np.asarray(rt, float))
     T = np.eye(4)
@@ -319,7 +322,7 @@ def _T_from_rt(rt):
 
 def _mrcal_model_from_solution(res: IntrinsicsResult, board: Board):
     """A mrcal.cameramodel holding an OpenCV-backend solution and its optimization inputs (for uncertainty)."""
-    import mrcal
+    mrcal = require_mrcal("the mrcal intrinsics backend, .cameramodel output and projection uncertainty")
 
     lm = _TO_MRCAL[res.model]
     p = res.lens.params
@@ -342,7 +345,7 @@ def _splined_name(name: str, lens_seed: LensModel) -> str:
 
 
 def _calibrate_mrcal(obs, board, image_size, model, reject_outliers) -> IntrinsicsResult:
-    import mrcal
+    mrcal = require_mrcal("intrinsics --backend mrcal (the default; --backend opencv works without it)")
 
     # seed: OpenCV pinhole+k1k2 fit (closed-form Zhang init inside), then mrcal core, then the full model
     seed = _calibrate_opencv(obs, board, image_size, "OPENCV", 5.0, False)
@@ -415,7 +418,7 @@ def _calibrate_mrcal(obs, board, image_size, model, reject_outliers) -> Intrinsi
 # ------------------------------------------------------------------------------------------ diagnostics
 def projection_uncertainty_map(mmodel, distance_m: float, nx: int = 16, ny: int = 12) -> dict:
     """mrcal's worst-direction projection stdev (px) over an nx x ny pixel grid, points at `distance_m`."""
-    import mrcal
+    mrcal = require_mrcal("the mrcal intrinsics backend, .cameramodel output and projection uncertainty")
 
     lm, intr = mmodel.intrinsics()
     w, h = mmodel.imagersize()
@@ -540,4 +543,35 @@ def write_outputs(res: IntrinsicsResult, out_dir, *, name: str = "camera", sourc
         written["plots"] = [str(p) for p in write_plots(res, out)]
     atomic_write_json(out / REPORT_FILE, report | {"files": written})
     written["report"] = str(out / REPORT_FILE)
+    written["html"] = str(write_html_report(res, out, name, source, written))
     return written
+
+
+def write_html_report(res: IntrinsicsResult, out, name: str, source: str, written: dict):
+    """`report.html` of an intrinsics run: RMS, outliers, coverage, uncertainty, advice, plots."""
+    import sys
+    from pathlib import Path
+
+    from bubblebox_core.html_report import file_input, write_report
+
+    figures = [{"name": "reprojection RMS (per coordinate)", "value": res.rms_px, "unit": "px"},
+               {"name": "views used", "value": len(res.frames)},
+               {"name": "outliers", "value": len(res.outliers)}]
+    if res.coverage:
+        figures.append({"name": "imager cells with corners", "value": res.coverage.get("fraction_cells_covered"),
+                        "unit": "fraction"})
+    if res.uncertainty:
+        u = res.uncertainty
+        figures += [{"name": f"projection uncertainty at {u['distance_m']:g} m, worst", "value": u["max_px"],
+                     "unit": "px"}, {"name": "projection uncertainty, image centre", "value": u["centre_px"],
+                                     "unit": "px"}]
+    verdict = "WARN" if res.advice else "OK"
+    files = [p for p in (written.get("camera"), written.get("cameramodel")) if p]
+    return write_report(Path(out) / "report.html", title=f"intrinsics of {name}", command=" ".join(sys.argv),
+                        verdict=verdict, summary=f"{res.backend} {res.model}: RMS {res.rms_px:.4g} px over "
+                        f"{len(res.frames)} views ({source})", figures=figures,
+                        images=written.get("plots", []), warnings=list(res.notes),
+                        next_steps=list(res.advice) or [
+                            "calibrate the housing in water: `bubblebox-cal housing SESSION --intrinsics "
+                            f"{files[0] if files else name + '.camera.json'}`"],
+                        inputs=[file_input(f, "written") for f in files])

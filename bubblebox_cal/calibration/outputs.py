@@ -12,8 +12,10 @@ from bubblebox_cal.io.camera_files import save_camera
 from bubblebox_core.atomic import atomic_write_bytes, atomic_write_json
 
 
-def write_outputs(report: CalibrationReport, out_dir, *, plots: bool = True, extra: dict | None = None) -> dict:
-    """Returns the result document (also written as result.json)."""
+def write_outputs(report: CalibrationReport, out_dir, *, plots: bool = True, extra: dict | None = None,
+                  inputs=()) -> dict:
+    """Returns the result document (also written as result.json; `report.html` beside it). `inputs`:
+    [{kind, path, sha256}] shown in the report."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     doc = report.to_json()
@@ -42,7 +44,48 @@ def write_outputs(report: CalibrationReport, out_dir, *, plots: bool = True, ext
     if plots:
         doc["plots"] = _residual_plots(report, out)
     atomic_write_json(out / "result.json", doc)
+    doc["report"] = str(write_html_report(report, doc, out, inputs=inputs))
     return doc
+
+
+def write_html_report(report: CalibrationReport, doc: dict, out: Path, inputs=()) -> Path:
+    """`report.html` of a housing / stereo / solve run: RMS per camera, invalid projections, the perspective
+    comparison and the trust recommendation, the triangulation uncertainty, the plots, warnings, next steps."""
+    import sys
+
+    from bubblebox_core.html_report import write_report
+
+    r = report.result
+    figures = [{"name": "reprojection RMS (all cameras)", "value": r.rms_px, "unit": "px"},
+               {"name": "projections that failed", "value": r.n_invalid, "threshold": 0,
+                "status": "OK" if r.n_invalid == 0 else "WARN",
+                "reason": "" if r.n_invalid == 0 else "points the model cannot image: check the housing"}]
+    for k, res in r.residuals.items():
+        ok = np.all(np.isfinite(res), axis=1)
+        figures.append({"name": "reprojection RMS", "camera": k, "unit": "px",
+                        "value": float(np.sqrt(np.mean(np.sum(res[ok] ** 2, 1)))) if ok.any() else None})
+    p = report.perspective or {}
+    if p.get("rms_px") is not None:
+        figures.append({"name": "perspective-only model RMS (same data)", "value": p["rms_px"], "unit": "px"})
+    if report.trust:
+        figures.append({"name": "model to trust", "value": report.trust})
+    if report.triangulation_std_m is not None:
+        figures.append({"name": "triangulation 1-sigma at the corridor centre", "unit": "mm",
+                        "value": report.triangulation_std_m * 1e3})
+    warn = list(doc.get("warnings", []))
+    if r.rank_deficient:
+        warn.append("the problem is rank deficient: some parameters are not determined by these views")
+    verdict = "WARN" if warn else "OK"
+    nxt = {"housing": "calibrate the pair with `bubblebox-cal stereo` (or the whole rig with `solve`)",
+           "stereo": "build and validate the bundle: `bubblebox-cal bundle import` / `validate`",
+           "solve": "validate the bundle against a separate session: `bubblebox-cal validate`"}
+    steps = ["look at the warnings first: each says what to change in the views"] if warn else []
+    steps.append(nxt.get(report.kind, "validate the result against a separate session"))
+    return write_report(out / "report.html", title=f"{report.kind} calibration", command=" ".join(sys.argv),
+                        verdict=verdict, summary=f"{report.kind}: RMS {r.rms_px:.4g} px, solver {r.status}",
+                        figures=figures, images=[out / f for f in doc.get("plots", [])], warnings=warn,
+                        next_steps=steps, inputs=list(inputs),
+                        tables=[("files", ["file"], [[f] for f in doc.get("files", [])])])
 
 
 def _residual_plots(report: CalibrationReport, out: Path) -> list[str]:
@@ -59,19 +102,31 @@ def _residual_plots(report: CalibrationReport, out: Path) -> list[str]:
         cam = r.cameras[k]
         fig, axes = plt.subplots(1, 2, figsize=(11, 4.8))
         ok = np.all(np.isfinite(res), axis=1)
-        axes[1].hist(np.linalg.norm(res[ok], axis=1), bins=50, color="tab:blue")
+        e = np.linalg.norm(res[ok], axis=1)
+        # the range follows the bulk: one gross outlier must not squeeze every other corner into one bin
+        top = max(min(float(e.max()), 3 * float(np.percentile(e, 99))) if e.size else 1.0, 1e-6)
+        n_over = int(np.sum(e > top))
+        axes[1].hist(np.minimum(e, top), bins=50, range=(0, top), color="tab:blue",
+                     label=f"{n_over} corners beyond {top:.2g} px (last bin)" if n_over else None)
+        if n_over:
+            axes[1].legend(fontsize=8)
         axes[1].set_xlabel("reprojection error (px)")
         axes[1].set_ylabel("corners")
         axes[1].set_title(f"{k}: RMS {np.sqrt(np.mean(np.sum(res[ok] ** 2, 1))):.3f} px")
         uv = (report.observed or {}).get(k)
+        # vectors drawn 5 % of the image width long at the 95th-percentile residual, so that they are visible
+        s = 0.05 * cam.width / max(float(np.percentile(np.linalg.norm(res[ok], axis=1), 95)) if ok.any() else 1.0,
+                                   1e-9)
         if uv is not None:
-            s = 50.0
-            axes[0].quiver(uv[ok, 0], uv[ok, 1], s * res[ok, 0], -s * res[ok, 1], angles="xy",
-                           scale_units="xy", scale=1, width=0.002)
+            # image axes point down (v grows downwards, ylim inverted): draw (du, dv) as they are
+            axes[0].quiver(uv[ok, 0], uv[ok, 1], s * res[ok, 0], s * res[ok, 1], angles="xy",
+                           scale_units="xy", scale=1, width=0.003, color="tab:blue")
         axes[0].set_xlim(0, cam.width)
         axes[0].set_ylim(cam.height, 0)
         axes[0].set_aspect("equal")
-        axes[0].set_title(f"{k}: residual vectors x50")
+        axes[0].set_xlabel("u (px)")
+        axes[0].set_ylabel("v (px)")
+        axes[0].set_title(f"{k}: residual vectors (projected - observed) x{s:.0f}")
         buf = io.BytesIO()
         fig.tight_layout()
         fig.savefig(buf, format="png", dpi=90)

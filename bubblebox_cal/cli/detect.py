@@ -23,6 +23,9 @@ def add_arguments(p):
     p.add_argument("--min-corners", type=positive_int, default=8, help="fewest corners for a usable view (default 8)")
     p.add_argument("--max-blur", type=positive_float, default=3.0, help="largest edge blur, px sigma (default 3)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--corners-vnl", metavar="FILE",
+                   help="also write the detections as mrcal's corners.vnl (mrcal-calibrate-cameras --corners-cache "
+                        "FILE 'cam0/*.png' ..., run in the session folder)")
 
 
 def run(args) -> int:
@@ -35,6 +38,12 @@ def run(args) -> int:
                          settings=DetectorSettings(min_corners=args.min_corners, max_blur_px=args.max_blur))
     counts = det.counts()
     lines = [f"{det.path}: {det.board.spec}"]
+    if args.corners_vnl:
+        from bubblebox_cal.calibration.board_detection import corners_vnl_text
+        from bubblebox_core.atomic import atomic_write_text
+
+        atomic_write_text(args.corners_vnl, corners_vnl_text(det, args.camera))
+        lines.append(f"mrcal corners: {args.corners_vnl}")
     for cam, n in counts.items():
         lines.append(f"  {cam}: " + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in n.items()))
         probs = det.problems(cam)
@@ -44,6 +53,7 @@ def run(args) -> int:
             lines.append(f"    ... {len(probs) - 8} more (--json lists all)")
     lines += [f"  missing: {m}" for m in det.missing]
     emit(args, {"detections": str(det.path), "target": det.board.spec, "counts": counts,
+                "corners_vnl": args.corners_vnl,
                 "problems": {c: det.problems(c) for c in det.camera_names},
                 "unusable_images": det.unusable_images(), "missing_files": det.missing}, "\n".join(lines))
     return 0

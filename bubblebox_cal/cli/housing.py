@@ -53,7 +53,11 @@ def run(args) -> int:
     name = args.camera or names[0]
     views = [v for v in views if v.camera == name]
     rep = calibrate_housing(cam, views, lens_params=cam.lens.param_names if args.estimate_intrinsics else ())
-    doc = write_outputs(rep, args.out)
+    from bubblebox_core.html_report import file_input
+
+    inputs = [file_input(s, "session") for s in args.session]
+    doc = write_outputs(rep, args.out, inputs=inputs + [file_input(args.target, "target"),
+                                                        file_input(args.intrinsics, "intrinsics")])
     h = rep.result.cameras[name].housing
     lines = [f"housing ({args.port}) of {name}: RMS {doc['rms_px']:.3f} px over {len(views)} views -> {args.out}"]
     for n, p in doc["parameters"].items():

@@ -23,7 +23,9 @@ def add_arguments(p):
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--camera", action="append", help="only this camera (repeatable)")
     p.add_argument("--detections", help="detections file (default: DIR/detections.json)")
-    p.add_argument("--uncertainty-distance", type=positive_float, default=1.0, help="metres (default 1)")
+    p.add_argument("--uncertainty-distance", type=positive_float, default=0.208,
+                   help="distance (m) at which the projection uncertainty is mapped (default 0.208: the middle of "
+                        "the Bubble Box corridor, 0.110-0.306 m, where the camera is used)")
     p.add_argument("--workers", type=number_in(int, 1, 512), help="detection processes (default: all available cores)")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--no-progress", action="store_true")
@@ -40,10 +42,13 @@ def run(args) -> int:
         write_outputs,
     )
     from bubblebox_core.cli import emit
+    from bubblebox_core.errors import require_mrcal
 
     out = Path(args.out)
     sess = args.session if len(args.session) > 1 else args.session[0]
     normalize_model(args.backend, args.model)
+    if args.backend == "mrcal":
+        require_mrcal("intrinsics --backend mrcal (the default; --backend opencv works without it)")
     det = detect_session(sess, args.target, out=args.detections or out / "detections.json",
                          workers=args.workers, progress=not args.no_progress, cameras=args.camera)
     bad = det.unusable_images()

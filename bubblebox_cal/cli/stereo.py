@@ -26,6 +26,15 @@ def add_arguments(p):
     p.add_argument("--out", required=True, help="output folder")
 
 
+def _phase_printer(prefix: str):
+    """Plain lines on stderr, `prefix: phase (elapsed s)`: progress that also reads well in a log."""
+    import sys
+    import time
+
+    t0 = time.monotonic()
+    return lambda text: print(f"{prefix}: {text} ({time.monotonic() - t0:.0f} s)", file=sys.stderr, flush=True)
+
+
 def run(args) -> int:
     import numpy as np
 
@@ -43,13 +52,17 @@ def run(args) -> int:
     names, views = views_from_session(args.session, board, progress=not args.json)
     if len(names) != len(cams):
         raise InputError(f"the session has cameras {names} but --cameras gives {len(cams)} files")
-    rep = calibrate_stereo(dict(zip(names, cams)), views, refine_housings=args.refine_housings)
+    rep = calibrate_stereo(dict(zip(names, cams)), views, refine_housings=args.refine_housings,
+                           log=None if args.json else _phase_printer("stereo"))
     extra = None
     if args.world_board is not None:
         r = rep.result
         extra = {"world": world_from_views(Rig(dict(r.cameras), dict(r.rig_from_camera)), views, args.world_board,
                                            board, args.world_board_mount, source_name=" ".join(args.session))}
-    doc = write_outputs(rep, args.out, extra=extra)
+    from bubblebox_core.html_report import file_input
+
+    inputs = [file_input(s, "session") for s in args.session] + [file_input(args.target, "target")]
+    doc = write_outputs(rep, args.out, extra=extra, inputs=inputs + [file_input(f, "camera file") for f in files])
     lines = [f"stereo: RMS {doc['rms_px']:.3f} px over {len(views)} views -> {args.out}"]
     for k, T in rep.result.rig_from_camera.items():
         t = np.asarray(T)[:3, 3] * 1e3
