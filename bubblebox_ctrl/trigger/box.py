@@ -240,9 +240,11 @@ class TriggerBox:
         """After open or reset: find our firmware (asking until a bootloader is done), clear PON, read the queue."""
         deadline = time.monotonic() + (self.boot_wait if first else 1.0)
         seen = None
+        tries = 0
         while True:
             last = time.monotonic() >= deadline     # one more try with the full timeout after boot_wait
             self._write(b"\n*IDN?;*ESR?\n")         # the LF ends a partial line left in the firmware
+            tries += 1
             try:
                 while True:
                     r = self._readline(self.timeout if last else min(self.timeout, 0.5))
@@ -259,6 +261,10 @@ class TriggerBox:
                                           f"{seen!r} (expected {P.IDN_MANUFACTURER},{P.IDN_MODEL},...)") from None
                 raise TriggerBoxError(f"no reply from the trigger box at {self.url} within {self.timeout:g} s: "
                                       "is it powered, the right port, 115200 baud?") from None
+        if tries > 1:
+            # the earlier tries of this loop (sent while the box was still booting) may be answered too, right
+            # behind the reply just taken: read them off, or the next exchange would take one as its reply
+            self._skip_replies(max(0.2, self.timeout / 2))
         parts = idn.split(",")
         if len(parts) < 4 or parts[1] != P.IDN_MODEL:
             raise TriggerBoxError(f"{self.url} is not a Bubble Box trigger box: *IDN? answered {idn!r} "
@@ -273,6 +279,14 @@ class TriggerBox:
         if not first and int(esr) & P.ESR["PON"]:
             self.resets += 1
         self._take_queue(first)
+
+    def _skip_replies(self, quiet_s: float) -> None:
+        """Read and drop response lines until none comes for `quiet_s`."""
+        while True:
+            try:
+                self._readline(quiet_s)
+            except _NoReply:
+                return
 
     # -- recovery
     def _call(self, line: str, *, timeout: float | None = None, on_reset=None) -> str:

@@ -35,7 +35,7 @@ def _pattern_id(img):
 
 def test_software_trigger_pairs_across_the_frame_id_wrap(fake_cameras, tmp_path):
     r = _capture(tmp_path / "s", "--trigger", "software", "--rate", "12", frames=150)
-    assert r.returncode == 0, r.stderr
+    assert r.returncode == 0, r.stderr + r.stdout
     rep = json.loads(r.stdout)
     assert rep["ok"] and rep["complete_sets"] == 150 and rep["incomplete_sets"] == []
     s = open_session(tmp_path / "s")
