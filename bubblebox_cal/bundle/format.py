@@ -19,6 +19,7 @@ from bubblebox_cal.bundle import canonical
 from bubblebox_cal.bundle import world as _world
 from bubblebox_cal.bundle.errors import BundleCorruptError, BundleError, BundleVersionError
 from bubblebox_cal.bundle.migrations import CURRENT_VERSION, MIGRATIONS, detect_version
+from bubblebox_cal.geometry.lenses.models import MODEL_NAMES
 from bubblebox_cal.geometry.rig import Rig
 from bubblebox_core import __version__
 from bubblebox_core.atomic import atomic_write_bytes
@@ -92,7 +93,6 @@ def make_bundle(rig, *, water, method: str, acquisition: dict | None = None, inp
     calibrated in). inputs: [{"kind": "session"|"calibmar-camera"|..., "path": ..., "sha256": ...}].
     validation: a validation section (see validation.py); default NOT_VALIDATED.
     """
-    from bubblebox_cal.geometry.lenses.models import MODEL_NAMES
 
     for name, cam in rig.cameras.items():
         if cam.lens.name not in MODEL_NAMES:

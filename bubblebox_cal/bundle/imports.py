@@ -15,12 +15,15 @@ from pathlib import Path
 
 import numpy as np
 
+from bubblebox_cal.bundle import world
 from bubblebox_cal.bundle.errors import BundleError
 from bubblebox_cal.bundle.format import make_bundle
-from bubblebox_cal.geometry.poses import check_pose
+from bubblebox_cal.bundle.world import WorldFrameError, check_world_from_rig
+from bubblebox_cal.geometry.poses import check_pose, invert
 from bubblebox_cal.geometry.rig import Rig
 from bubblebox_cal.io.calibmar import CameraFileError
 from bubblebox_cal.io.camera_files import load_camera_with_pose
+from bubblebox_cal.io.opencv import OpenCVIOError, is_opencv_stereo, read_opencv_stereo
 
 
 def _sha(path: Path) -> str:
@@ -72,15 +75,12 @@ def _is_opencv_stereo(path) -> bool:
     p = Path(path)
     if p.suffix.lower() not in (".yaml", ".yml", ".xml"):
         return False
-    from bubblebox_cal.io.opencv import is_opencv_stereo
 
     return is_opencv_stereo(p)
 
 
 def read_opencv_stereo_rig(path, names: list[str]) -> dict:
     """{name: rig_from_camera} from an OpenCV stereo file (x2 = R x1 + T); rig frame = the first camera's."""
-    from bubblebox_cal.geometry.poses import invert
-    from bubblebox_cal.io.opencv import OpenCVIOError, read_opencv_stereo
 
     if len(names) != 2:
         raise BundleError(f"{path}: an OpenCV stereo file holds the pose of two cameras; {len(names)} --camera "
@@ -94,7 +94,6 @@ def read_opencv_stereo_rig(path, names: list[str]) -> dict:
 
 def read_world_file(path) -> np.ndarray:
     """world_from_rig (4x4) from a JSON file: {"world_from_rig": 4x4} or a bare 4x4 list; checked rigid."""
-    from bubblebox_cal.bundle.world import WorldFrameError, check_world_from_rig
 
     p = Path(path)
     try:
@@ -113,7 +112,6 @@ def world_section(rig, *, up=None, world_from_rig_file=None, rig_json=None, boar
     """The `world` section from at most one of: `up` ("X,Y,Z" in the rig frame; origin where the optical axes
     meet), a 4x4 file, a reference board view ((session, frame, board, mount)), or a RIG.json that carries
     one (`bubblebox-cal stereo --world-board`). None when none is given."""
-    from bubblebox_cal.bundle import world
 
     given = [k for k, v in (("--up", up), ("--world-from-rig", world_from_rig_file),
                             ("--world-board", board_view)) if v is not None]

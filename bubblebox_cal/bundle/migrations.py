@@ -9,6 +9,8 @@ from __future__ import annotations
 import hashlib
 import json
 
+from bubblebox_cal.bundle import canonical
+from bubblebox_cal.bundle.world import UNKNOWN
 from bubblebox_cal.geometry.poses import invert
 from bubblebox_core import __version__
 
@@ -72,7 +74,6 @@ def migrate_v0_to_v1(doc: dict) -> dict:
 # ------------------------------------------------------------------------------------------ version 1
 def v1_checksum_problem(doc: dict):
     """v1 kept the RFC 8785 content checksum of the current format."""
-    from bubblebox_cal.bundle import canonical
 
     return canonical.checksum_problem(doc)
 
@@ -80,7 +81,6 @@ def v1_checksum_problem(doc: dict):
 def migrate_v1_to_v2(doc: dict) -> dict:
     """v2 adds the `world` section (world_from_rig, source, uncertainty); a v1 bundle's world is unknown. The
     verdict is kept: v1 recorded its thresholds, and the rig did not change."""
-    from bubblebox_cal.bundle.world import UNKNOWN
 
     new = {k: v for k, v in doc.items() if k != "checksum"}
     new["version"] = 2

@@ -12,6 +12,7 @@ import numpy as np
 
 from bubblebox_cal.bundle import world as _world
 from bubblebox_cal.bundle.world import WorldFrameError
+from bubblebox_cal.calibration.session_views import views_from_session
 from bubblebox_cal.geometry.triangulation import triangulate_midpoint
 
 MIN_CORNERS = 12
@@ -75,7 +76,6 @@ def world_from_views(rig, views, frame: int, board, mount: str, *, source_name: 
 
 def world_from_session(rig, session, frame: int, board, mount: str, *, progress: bool = False) -> dict:
     """`world_from_views` on the board views detected in a session (cached detections are reused)."""
-    from bubblebox_cal.calibration.session_views import views_from_session
 
     _, views = views_from_session(session, board, progress=progress)
     return world_from_views(rig, views, frame, board, mount, source_name=str(session))

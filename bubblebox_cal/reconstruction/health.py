@@ -11,8 +11,10 @@ import dataclasses
 
 import numpy as np
 
+from bubblebox_cal.bundle.world import optical_axes_meeting_point, world_from_up
 from bubblebox_cal.reconstruction import vertical
 from bubblebox_cal.reconstruction.options import ReconstructionError, ReconstructionOptions
+from bubblebox_cal.reconstruction.pipeline import reconstruct
 
 MIN_MATCHED = 100
 # wider than the pipeline's 4 px / 3 mm gates, so that a moved camera's residuals are measured, not cut off
@@ -62,8 +64,6 @@ def check(bundle_rig, session, options: ReconstructionOptions | None = None) -> 
     The vertical is the bundle's world frame; without one, the cameras' image-up axes stand in for it
     (`vertical.upright_guess`) and the vertical is not checked.
     ReconstructionError (bad input) when fewer than MIN_MATCHED stereo observations are matched."""
-    from bubblebox_cal.bundle.world import optical_axes_meeting_point, world_from_up
-    from bubblebox_cal.reconstruction.pipeline import reconstruct
 
     opt = dataclasses.replace(options or ReconstructionOptions(), epipolar_gate_px=HEALTH_GATE_PX,
                               max_ray_gap_m=HEALTH_RAY_GAP_M, shape_method="moments")

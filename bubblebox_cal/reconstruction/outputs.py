@@ -15,7 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bubblebox_cal.reconstruction import statistics
+from bubblebox_cal.reconstruction import detection, statistics
+from bubblebox_cal.reconstruction import plots as P
+from bubblebox_core.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
 from bubblebox_core.errors import InputError
 
 BUBBLES_FORMAT = "bubblebox-bubbles"
@@ -179,7 +181,6 @@ def write_outputs(result: dict, out, *, plots: bool = True, truth=None,
     summary.json (pipeline summary + `statistics.stream_statistics`) and, with `plots`, the PNGs
     size_distribution.png, rise_speed.png, tracks_3d.png (`truth`: the simulator's ground truth drawn over
     the size and speed distributions). Atomic writes; summary.json is written last."""
-    from bubblebox_core.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -210,8 +211,6 @@ def frame_overlay(rig, images: dict, frame_result: dict, cams=("cam0", "cam1"), 
 
     A pair is recovered from the result itself: each stereo bubble's centre is projected into both views
     and taken by the detection whose ellipse holds it (nearest centre)."""
-    from bubblebox_cal.reconstruction import detection
-    from bubblebox_cal.reconstruction import plots as P
 
     a, b = cams
     dets = {c: [d for d in detection.detect(images[c]) if not d.touches_edge] for c in cams}
@@ -252,8 +251,6 @@ def write_frame_overlay(path, rig, images: dict, frame_result: dict, cams=("cam0
                         durable: bool = True) -> Path:
     """`frame_overlay` written as a PNG (atomic)."""
     import cv2
-
-    from bubblebox_core.atomic import atomic_write_bytes
 
     rgb = frame_overlay(rig, images, frame_result, cams)
     ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))

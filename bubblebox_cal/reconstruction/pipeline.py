@@ -12,9 +12,11 @@ import numpy as np
 
 from bubblebox_cal.geometry.ray_cache import CachedRig
 from bubblebox_cal.reconstruction import tracks as _tracks
+from bubblebox_cal.reconstruction import vertical
 from bubblebox_cal.reconstruction.frame import reconstruct_frame
 from bubblebox_cal.reconstruction.observation import Observation
 from bubblebox_cal.reconstruction.options import SHAPE_METHODS, ReconstructionError, ReconstructionOptions
+from bubblebox_cal.reconstruction.preprocess import Preprocessor
 from bubblebox_cal.reconstruction.summary import FrameStats, summarize
 
 __all__ = ["reconstruct", "reconstruct_bundle", "reconstruct_frame", "ReconstructionOptions", "ReconstructionError", "Observation",
@@ -79,7 +81,6 @@ def reconstruct_bundle(bundle_rig, session, options: ReconstructionOptions | Non
     reconstruction in the estimated frame). The summary says which vertical was used (`up_in_rig`,
     `up_source`, `up_sigma_deg`) and how far the bubbles' mean rise direction is from it (`up_deviation_deg`,
     flagged above `vertical.UP_DEVIATION_FLAG_DEG` + 3 standard errors)."""
-    from bubblebox_cal.reconstruction import vertical
 
     opt = options or ReconstructionOptions()
     world = vertical.world_frame(bundle_rig, up)
@@ -136,7 +137,6 @@ def _fit_preprocessor(session, idx, read, opt):
     None when neither an ROI nor deblurring is asked for."""
     if opt.roi is None and not opt.deblur:
         return None
-    from bubblebox_cal.reconstruction.preprocess import Preprocessor
 
     k = np.unique(np.linspace(0, len(idx) - 1, min(opt.preprocess_frames, len(idx))).astype(int))
     frames = [read(idx[i]) for i in k]

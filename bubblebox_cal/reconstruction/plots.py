@@ -8,6 +8,7 @@ import io
 import numpy as np
 
 from bubblebox_cal.reconstruction import statistics
+from bubblebox_core.atomic import atomic_write_bytes
 from bubblebox_core.errors import InputError
 
 FIGSIZE_IN = (8.0, 6.0)
@@ -37,7 +38,6 @@ def png_bytes(fig) -> bytes:
 
 
 def save_png(fig, path, *, durable: bool = True):
-    from bubblebox_core.atomic import atomic_write_bytes
 
     return atomic_write_bytes(path, png_bytes(fig), durable=durable)
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from bubblebox_cal.reconstruction import deblur as _deblur
 from bubblebox_cal.reconstruction import roi as _roi
+from bubblebox_core.atomic import atomic_write_bytes
 from bubblebox_core.errors import InputError
 
 
@@ -175,8 +176,6 @@ class Preprocessor:
         """out_dir/roi_heat_<cam>.png (heat map + ROI), roi_heat.png (all cameras side by side, half size) and,
         for cameras with a PSF, psf_<cam>.png (the kernel, scaled to its maximum, 8x); atomic writes."""
         import cv2
-
-        from bubblebox_core.atomic import atomic_write_bytes
 
         out_dir = Path(out_dir)
         paths, pics = [], []

@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from bubblebox_core.atomic import atomic_write_bytes
 from bubblebox_core.errors import InputError
 
 METHODS = ("flow", "background")
@@ -205,5 +206,4 @@ def save_heat_map_png(heat: np.ndarray, roi, path, *, background: np.ndarray | N
     ok, buf = cv2.imencode(".png", heat_map_image(heat, roi, background=background, label=label))
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")
-    from bubblebox_core.atomic import atomic_write_bytes
     return atomic_write_bytes(path, buf.tobytes())

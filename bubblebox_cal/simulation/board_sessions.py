@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bubblebox_cal.calibration.targets import Board
+from bubblebox_cal.calibration.targets import Board, parse_target
+from bubblebox_cal.geometry.rig import Rig
 from bubblebox_cal.simulation import pose_generators
 from bubblebox_cal.simulation.render import (
     Defocus,
@@ -209,8 +210,6 @@ def _rig_truth(rig, vrig: VirtualRig, medium: str, housing: str) -> dict:
 def load_ground_truth(session_dir: str | Path) -> dict:
     """The ground truth of a virtual session: {"rig": Rig, "rig_json": dict, "board": Board, "frames": [...]},
     frames with numpy arrays (corners_px (n, 2) NaN where no projection, visible (n,), poses 4x4)."""
-    from bubblebox_cal.calibration.targets import parse_target
-    from bubblebox_cal.geometry.rig import Rig
 
     gt = Path(session_dir) / GROUND_TRUTH
     if not gt.is_dir():

@@ -25,6 +25,8 @@ from __future__ import annotations
 import numpy as np
 
 from bubblebox_cal.geometry.camera import Camera
+from bubblebox_cal.geometry.housings.dome import DomePort
+from bubblebox_cal.geometry.housings.flat import FlatPort
 from bubblebox_cal.geometry.lenses.models import LensModel
 from bubblebox_cal.geometry.water import WaterConditions
 
@@ -92,7 +94,6 @@ def bubblebox_flatport_camera(outer_index: float = TANK_WATER_INDEX) -> Camera:
     Light path: air | 10 mm borosilicate port | 78 mm water | 6 mm acrylic wall | water (the corridor).
     `outer_index` is the water's index (both water layers: the box is flooded).
     """
-    from bubblebox_cal.geometry.housings.flat import FlatPort
 
     gap = CORRIDOR_STANDOFF_M - FLATPORT_DISTANCE_M - FLATPORT_GLASS_THICKNESS_M
     return Camera(bubblebox_lens(), FlatPort(
@@ -109,7 +110,6 @@ def bubblebox_dome_camera(outer_index: float = TANK_WATER_INDEX) -> Camera:
     The corridor wall is not in this camera's light path (the deep-sea box views the corridor through the dome
     directly); use `bubblebox_flatport_camera` for the configuration with the acrylic wall.
     """
-    from bubblebox_cal.geometry.housings.dome import DomePort
 
     return Camera(bubblebox_lens(), DomePort(
         centre=np.array(DOME_CENTRE_M), inner_radius=DOME_INNER_RADIUS_M, thickness=DOME_THICKNESS_M,
@@ -118,7 +118,6 @@ def bubblebox_dome_camera(outer_index: float = TANK_WATER_INDEX) -> Camera:
 
 def gopro_flat_camera(outer_index: float = TANK_WATER_INDEX) -> Camera:
     """GoPro Hero3-class camera (1280 x 720) in a flat polycarbonate housing: air | 2.5 mm PC | water."""
-    from bubblebox_cal.geometry.housings.flat import FlatPort
 
     lens = LensModel("OPENCV", np.array(GOPRO_LENS_PARAMS), *GOPRO_SIZE)
     return Camera(lens, FlatPort(

@@ -24,6 +24,7 @@ from bubblebox_cal.geometry import poses
 from bubblebox_cal.geometry.camera import Camera
 from bubblebox_cal.geometry.lenses import LensModel, lens_from_dict
 from bubblebox_cal.geometry.rig import Rig
+from bubblebox_cal.geometry.water import WaterConditions, WaterError
 from bubblebox_core.errors import InputError
 
 FORMAT = "bubblebox-rig"
@@ -200,7 +201,6 @@ def _vec(d: dict, key: str, where: str, n: int = 3, default=None) -> np.ndarray:
 
 
 def _water_index(d: dict, source: str) -> tuple[float, dict]:
-    from bubblebox_cal.geometry.water import WaterConditions, WaterError
 
     w = d.get("water", {})
     if not isinstance(w, dict):
