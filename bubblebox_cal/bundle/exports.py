@@ -8,7 +8,10 @@ centre), posed at that virtual centre in the rig, with its error figures in the 
 approximation fails the caustic-check threshold is refused unless `approximate=True`. Nothing is written when
 any camera is refused.
 
-Every file starts with the provenance: bundle id, content SHA-256, verdict, software version.
+Every file starts with the provenance: bundle id, content SHA-256, verdict, software version, and the bundle's
+world frame (`world_from_rig`, +z up): as matrices in OpenCV's files (`world_from_rig` in each camera's,
+`world_from_camera1` in each stereo file), as a header comment in calibmar's and mrcal's (their reference
+frames are fixed by their own conventions: the first camera, the rig).
 """
 from __future__ import annotations
 
@@ -72,8 +75,20 @@ class ExportResult:
 
 def provenance_of(doc: dict) -> dict:
     """What an export says about its source: bundle id, content SHA-256, verdict, the exporting software."""
+    world = doc.get("world") or {}
     return {"bundle_id": doc["bundle_id"], "sha256": doc["checksum"]["sha256"],
-            "verdict": doc["validation"]["verdict"], "software": f"bubblebox {__version__}"}
+            "verdict": doc["validation"]["verdict"], "software": f"bubblebox {__version__}",
+            "world_from_rig": world.get("world_from_rig"), "world_source": world.get("source", "unknown")}
+
+
+def world_line(prov: dict) -> str:
+    """The world frame as one comment line (row-major 4x4, metres), or why there is none."""
+    T = prov.get("world_from_rig")
+    if T is None:
+        return "world frame: none recorded in the bundle"
+    flat = ", ".join(repr(float(v)) for row in T for v in row)
+    return (f"world frame ({prov['world_source']}, +z up): x_world = world_from_rig x_rig, world_from_rig "
+            f"(4x4 row-major, m) = [{flat}]")
 
 
 def header_lines(prov: dict, fmt: str, cam: CameraExport | None = None, extra=()) -> list[str]:
@@ -81,6 +96,7 @@ def header_lines(prov: dict, fmt: str, cam: CameraExport | None = None, extra=()
              f"bundle content sha256 {prov['sha256']}, verdict {prov['verdict']}"]
     if prov["verdict"] == "NOT_VALIDATED":
         lines.append("WARNING: this bundle was never validated against a session (bubblebox-cal validate)")
+    lines.append(world_line(prov))
     if cam is not None:
         lines.append(cam.describe())
     return lines + list(extra)
@@ -176,18 +192,24 @@ def export_opencv(plan, prov, out_dir) -> list[Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files = []
+    W = None if prov.get("world_from_rig") is None else np.asarray(prov["world_from_rig"], float)
     try:
         for c in plan:
             files.append(Path(write_opencv_camera(out / f"{c.name}.yaml", c.camera.lens, invert(c.rig_from_camera),
                                                   comments=header_lines(prov, "opencv", c, [
-                                                      "R, T: the camera's pose, x_camera = R x_rig + T (m)"]))))
+                                                      "R, T: the camera's pose, x_camera = R x_rig + T (m)"]),
+                                                  extra=[] if W is None else [("world_from_rig", W)])))
         pairs = [(a, b) for i, a in enumerate(plan) for b in plan[i + 1:]]
         for a, b in pairs:
             name = "stereo.yaml" if len(plan) == 2 else f"stereo_{a.name}_{b.name}.yaml"
             T = invert(b.rig_from_camera) @ a.rig_from_camera  # camera2_from_camera1
             extra = [a.describe(), b.describe(), f"camera 1 = {a.name}, camera 2 = {b.name}; x2 = R x1 + T (m)"]
+            if W is not None:
+                extra.append("world_from_camera1: x_world = world_from_camera1 x_camera1 (4x4, m)")
             files.append(Path(write_opencv_stereo(out / name, a.camera.lens, b.camera.lens, T,
-                                                  comments=header_lines(prov, "opencv", None, extra))))
+                                                  comments=header_lines(prov, "opencv", None, extra),
+                                                  extra=[] if W is None else
+                                                  [("world_from_camera1", W @ a.rig_from_camera)])))
     except OpenCVIOError as e:
         raise BundleError(str(e)) from None
     return files

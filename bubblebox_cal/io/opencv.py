@@ -137,11 +137,12 @@ def _lens_items(lens: LensModel, suffix: str = "") -> list:
     return [(f"model{suffix}", lens.name), (f"fisheye_model{suffix}", int(lens.is_fisheye))]
 
 
-def write_opencv_camera(path, lens: LensModel, camera_from_ref=None, comments=()) -> Path:
+def write_opencv_camera(path, lens: LensModel, camera_from_ref=None, comments=(), extra=()) -> Path:
     """Write one camera as OpenCV FileStorage (YAML unless the suffix is .xml/.json), atomically.
 
     With `camera_from_ref` (4x4, metres) the file also holds its pose as `R` (3x3) and `T` (3x1) with
-    x_camera = R x_ref + T (solvePnP's convention), and `rvec` (Rodrigues) for convenience.
+    x_camera = R x_ref + T (solvePnP's convention), and `rvec` (Rodrigues) for convenience. `extra`: further
+    (key, value) nodes written after these.
     """
     items = [("image_width", lens.width), ("image_height", lens.height)] + _lens_items(lens)
     items += [("camera_matrix", lens.camera_matrix()),
@@ -150,7 +151,7 @@ def write_opencv_camera(path, lens: LensModel, camera_from_ref=None, comments=()
         T = np.asarray(camera_from_ref, float)
         items += [("R", T[:3, :3]), ("T", T[:3, 3].reshape(3, 1)),
                   ("rvec", _cv2().Rodrigues(np.ascontiguousarray(T[:3, :3]))[0].reshape(3, 1))]
-    return _write(path, items, comments)
+    return _write(path, items + list(extra), comments)
 
 
 def _lens_from(r: _Reader, K, D, size, model, fisheye_flag, field: str) -> LensModel:
@@ -276,7 +277,7 @@ def stereo_rectification(lens1: LensModel, lens2: LensModel, camera2_from_camera
 
 
 def write_opencv_stereo(path, lens1: LensModel, lens2: LensModel, camera2_from_camera1, comments=(),
-                        rectify: bool = True) -> Path:
+                        rectify: bool = True, extra=()) -> Path:
     """Write a stereo pair (K1, D1, K2, D2, R, T, E, F as cv2.stereoCalibrate returns them, and R1, R2, P1, P2,
     Q as cv2.stereoRectify returns them (alpha 0) where rectification means something), atomically."""
     T = np.asarray(camera2_from_camera1, float)
@@ -298,7 +299,7 @@ def write_opencv_stereo(path, lens1: LensModel, lens2: LensModel, camera2_from_c
               ("R", T[:3, :3]), ("T", T[:3, 3].reshape(3, 1)), ("E", E), ("F", F)]
     if rect is not None:
         items += list(zip(("R1", "R2", "P1", "P2", "Q"), rect))
-    return _write(path, items, comments)
+    return _write(path, items + list(extra), comments)
 
 
 def read_opencv_stereo(path) -> tuple[LensModel, LensModel, np.ndarray]:

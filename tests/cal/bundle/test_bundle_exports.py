@@ -406,3 +406,37 @@ def test_caustic_check_export_perspective(tmp_path):
     assert not (tmp_path / "flat.yaml").exists()
     r = cli("lens-convert", tmp_path / "flat.camera.json", tmp_path / "flat.yaml", "--approximate", "--json", check=0)
     assert json.loads(r.stdout)["perspective_approximation"]["verdict"] == "refractive-required"
+
+
+def test_exports_carry_the_world_frame(tmp_path):
+    """OpenCV files hold world_from_rig (cameras) and world_from_camera1 (pairs) as matrices that map the rig's
+    points to the bundle's world; calibmar and mrcal say it in their header; a bundle without one says so."""
+    from bubblebox_cal.bundle import world as W
+
+    rig = in_air_rig(2)
+    Wm = ry(7.0, [0.01, -0.2, 0.03])
+    write_bundle(make_bundle(rig, water=1.0, method="test", world=W.section(Wm, "given")), tmp_path / "w.json")
+    cli("bundle", "export", tmp_path / "w.json", "--format", "opencv", "--out", tmp_path / "o", check=0)
+    X_rig = np.array([[0.05, 0.02, 1.5], [-0.1, 0.05, 2.0]])
+    X_world = X_rig @ Wm[:3, :3].T + Wm[:3, 3]
+    for n in rig.names:
+        fs = cv2.FileStorage(str(tmp_path / "o" / f"{n}.yaml"), cv2.FILE_STORAGE_READ)
+        np.testing.assert_allclose(fs.getNode("world_from_rig").mat(), Wm, atol=1e-12)
+    fs = cv2.FileStorage(str(tmp_path / "o" / "stereo.yaml"), cv2.FILE_STORAGE_READ)
+    Wc1 = fs.getNode("world_from_camera1").mat()
+    X_cam0 = X_rig @ invert(rig.rig_from_camera["cam0"])[:3, :3].T + invert(rig.rig_from_camera["cam0"])[:3, 3]
+    np.testing.assert_allclose(X_cam0 @ Wc1[:3, :3].T + Wc1[:3, 3], X_world, atol=1e-12)
+    cli("bundle", "export", tmp_path / "w.json", "--format", "calibmar", "--out", tmp_path / "c", check=0)
+    head = [ln for ln in (tmp_path / "c" / "cam0" / "calibration_stereo.yaml").read_text().splitlines()
+            if "world frame (given, +z up)" in ln]
+    assert len(head) == 1 and head[0].lstrip().startswith("#")
+    flat = np.array([float(v) for v in head[0].split("= [")[1].rstrip("]").split(",")]).reshape(4, 4)
+    np.testing.assert_array_equal(flat, Wm)
+    pytest.importorskip("mrcal")
+    cli("bundle", "export", tmp_path / "w.json", "--format", "mrcal", "--out", tmp_path / "m", check=0)
+    assert "world frame (given, +z up)" in (tmp_path / "m" / "cam1.cameramodel").read_text()
+    write_bundle(make_bundle(rig, water=1.0, method="test"), tmp_path / "n.json")
+    cli("bundle", "export", tmp_path / "n.json", "--format", "opencv", "--out", tmp_path / "n", check=0)
+    fs = cv2.FileStorage(str(tmp_path / "n" / "cam0.yaml"), cv2.FILE_STORAGE_READ)
+    assert fs.getNode("world_from_rig").empty()
+    assert "world frame: none recorded in the bundle" in (tmp_path / "n" / "cam0.yaml").read_text()
