@@ -44,10 +44,20 @@ class PlainProgress:
         self.close()
 
 
+class NoProgress(PlainProgress):
+    """Counts and prints nothing (progress switched off)."""
+
+    def _line(self):
+        pass
+
+
 def progress_bar(total: int, desc: str = "", unit: str = "it", *, stream=None, leave: bool = True,
-                 every_s: float = 10.0):
-    """tqdm when `stream` (default stderr) is a terminal, else `PlainProgress` (periodic plain lines)."""
+                 every_s: float = 10.0, disable: bool = False):
+    """tqdm when `stream` (default stderr) is a terminal, else `PlainProgress` (periodic plain lines);
+    `NoProgress` when `disable`."""
     stream = stream if stream is not None else sys.stderr
+    if disable:
+        return NoProgress(total, desc, unit, stream=stream)
     if getattr(stream, "isatty", lambda: False)():
         from tqdm import tqdm
 

@@ -122,3 +122,14 @@ def test_progress_in_a_log_is_plain_lines():
     text = buf.getvalue()
     assert "\r" not in text and text.splitlines()[-1].startswith("detect: 5/5 img (100 %)")
     assert len(text.splitlines()) == 6  # one per update (every_s=0) and the closing line
+
+
+def test_command_progress_in_a_pipe_is_plain_lines(tmp_path):
+    """simulate-bubbles with stderr to a pipe (a log): its progress is plain lines, no carriage returns."""
+    r = subprocess.run([sys.executable, "-m", "bubblebox_cal", "simulate-bubbles", "--rig", "bubblebox-flatport",
+                        "--bubbles", "2", "--frames", "4", "--out", str(tmp_path / "seq")],
+                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, timeout=600)  # bytes: keep any \r
+    err = r.stderr.decode()
+    assert r.returncode == 0, err
+    assert "\r" not in err
+    assert [ln for ln in err.split("\n") if ln.startswith("rendering: 4/4 frame (100 %)")], err

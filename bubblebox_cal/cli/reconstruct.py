@@ -117,8 +117,8 @@ def run(args) -> int:
     n = len(session.synchronized_frames(list(cams)))
     bar = None
     if not args.no_progress and not args.json:
-        from tqdm import tqdm
-        bar = tqdm(total=n, desc="reconstructing", unit="frame")
+        from bubblebox_core.progress import progress_bar
+        bar = progress_bar(n, "reconstructing", "frame")
     try:
         result = reconstruct_bundle(rig, session, options, up=args.up or "bundle",
                                     progress=(lambda i: bar.update(1)) if bar else None)

@@ -134,8 +134,8 @@ def run(args) -> int:
         raise InputError(f"--scene {args.scene}: {e}") from None
     bar = None
     if not args.no_progress and not args.json:
-        from tqdm import tqdm
-        bar = tqdm(total=args.frames, desc="rendering", unit="frame")
+        from bubblebox_core.progress import progress_bar
+        bar = progress_bar(args.frames, "rendering", "frame")
     try:
         options = S.SequenceOptions(frames=args.frames, fps=args.fps, cameras=cams, supersample=args.supersample,
                                     noise=args.noise, seed=args.seed, blur=blur, ray_cache=not args.no_ray_cache,

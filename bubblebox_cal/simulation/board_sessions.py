@@ -88,7 +88,7 @@ def simulate_session(out: str | Path, vrig: VirtualRig, board: Board, n_poses: i
     `options` (default `BoardSessionOptions()`); keyword `fields` replace single options
     (`simulate_session(out, vrig, board, 8, seed=2, medium="air")`).
     """
-    from tqdm import tqdm
+    from bubblebox_core.progress import progress_bar
 
     op = with_options(options, BoardSessionOptions, fields)
     medium, supersample, video_codec = op.medium, op.supersample, op.video_codec
@@ -125,8 +125,8 @@ def simulate_session(out: str | Path, vrig: VirtualRig, board: Board, n_poses: i
         pending: list[tuple[str, int, np.ndarray]] = []  # video mode: images wait for the whole sequence
         pending_gt: list[dict] = []
         with w.truth_lines("frames.jsonl") as append_truth:
-            bar = tqdm(total=sum(len(p.cameras) for p in plans), desc=f"simulate {vrig.name}", unit="image",
-                       disable=not op.progress)
+            bar = progress_bar(sum(len(p.cameras) for p in plans), f"simulate {vrig.name}", "image",
+                               disable=not op.progress)
             for i, plan in enumerate(plans):
                 blur_px = plan.blur_sigma_px or op.blur_sigma_px
                 record = {"frame": i, "rig_from_board": plan.rig_from_board.tolist(), "mode": plan.mode,

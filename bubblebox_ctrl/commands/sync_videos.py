@@ -1,8 +1,6 @@
 """`bubblebox-ctrl sync-videos LEFT RIGHT --out SESSION`: align two videos on the sync flash, extract pairs."""
 from __future__ import annotations
 
-import sys
-
 from bubblebox_core.arg_types import fraction, nonneg_int, number_in, positive_int
 from bubblebox_core.cli import emit
 from bubblebox_core.errors import CheckFailed, InputError
@@ -54,13 +52,13 @@ def run(args) -> int:
         raise InputError("--every must be >= 1, --readout within 0..2 frame periods, --bands >= 1")
     from pathlib import Path
 
-    from tqdm import tqdm
+    from bubblebox_core.progress import progress_bar
 
     bars = []
 
     def progress_for(path):
         def start(total):
-            bar = tqdm(total=total, unit="frame", desc=f"scan {Path(path).name}", file=sys.stderr, disable=None)
+            bar = progress_bar(total, f"scan {Path(path).name}", "frame")
             bars.append(bar)
             return lambda: bar.update(1)
         return start
@@ -84,9 +82,7 @@ def run(args) -> int:
         emit(args, doc | {"ok": False}, text)
         raise CheckFailed(f"sync confidence {res.confidence:.2f} below --min-confidence {args.min_confidence}")
     if not args.no_extract:
-        from tqdm import tqdm
-
-        bar = tqdm(unit="pair", desc="extract", file=sys.stderr, disable=None)
+        bar = progress_bar(None, "extract", "pair")
         try:
             ext = extract_pairs(args.left, args.right, res, args.out, every=args.every, start=args.start,
                                 max_pairs=args.max_pairs, progress=lambda n: bar.update(1))
