@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from bubblebox_core.arg_types import nonneg_int, number_in
+from bubblebox_core.arg_types import nonneg_int, number_in, positive_float
 
 HELP = "calibration bundles: import from calibmar/bubblebox camera files, export to mrcal/OpenCV/calibmar, show"
 DESCRIPTION = """\
@@ -57,7 +57,7 @@ def add_arguments(p):
     e.add_argument("--range", default="0.110:0.306", metavar="NEAR:FAR",
                    help="working range of a perspective approximation: camera-frame depths, m (default the "
                         "Bubble Box corridor, 0.110:0.306)")
-    e.add_argument("--threshold-px", type=float, default=None,
+    e.add_argument("--threshold-px", type=positive_float, default=None,
                    help="caustic-check threshold an approximation must pass, px (default 0.2)")
     e.add_argument("--approximate", action="store_true",
                    help="export perspective approximations even where they fail the threshold")

@@ -1,6 +1,8 @@
 """`bubblebox-cal lens-convert`: convert one camera between mrcal, OpenCV, calibmar, ROS and bubblebox files."""
 from __future__ import annotations
 
+from bubblebox_core.arg_types import positive_float
+
 HELP = "convert one camera between mrcal .cameramodel, OpenCV FileStorage, calibmar, ROS camera_info, bubblebox"
 DESCRIPTION = """Convert one camera file to another format.
 
@@ -29,7 +31,7 @@ def add_arguments(p):
     p.add_argument("--to", dest="to_fmt", choices=("bubblebox", "calibmar", "opencv", "mrcal"), help="output format (default: by suffix)")
     p.add_argument("--range", default="0.110:0.306", metavar="NEAR:FAR",
                    help="working range of a perspective approximation, camera-frame depths in m (0.110:0.306)")
-    p.add_argument("--threshold-px", type=float, default=None, help="caustic-check threshold, px (0.2)")
+    p.add_argument("--threshold-px", type=positive_float, default=None, help="caustic-check threshold, px (0.2)")
     p.add_argument("--approximate", action="store_true",
                    help="write a perspective approximation even if it fails the threshold")
 
