@@ -118,7 +118,8 @@ def _print(args, v, f, written):
     emit(args, dict(v, bundle=str(f), written=str(written) if written else None), "\n".join(lines))
 
 
-def _html_report(path, v, doc, f, written, args):
+def write_html_report(path, v, doc, f, written, args):
+    """`report.html` of a validation: every gate with its value, thresholds and status, inputs, next steps."""
     import sys
 
     from bubblebox_core.html_report import file_input, write_report
@@ -208,7 +209,7 @@ def run(args) -> int:
         written = write_bundle(new, args.out or f)
     report = args.report or (Path(written).parent / "report.html" if written else None)
     if report:
-        v["report"] = str(_html_report(report, v, doc, f, written, args))
+        v["report"] = str(write_html_report(report, v, doc, f, written, args))
     _print(args, v, f, written)
     return 0 if v["verdict"] == "PASS" else 1
 

@@ -178,7 +178,7 @@ def write_outputs(result: dict, out, *, plots: bool = True, truth=None,
     bubbles.csv (one row per bubble), bubbles.json (rows with 3D paths, their frames and times),
     summary.json (pipeline summary + `statistics.stream_statistics`) and, with `plots`, the PNGs
     size_distribution.png, rise_speed.png, tracks_3d.png (`truth`: the simulator's ground truth drawn over
-    the size and speed distributions). Atomic writes; summary.json is written last."""
+    the size and speed distributions), report.html. Atomic writes; summary.json is written last."""
     from bubblebox_core.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
 
     out = Path(out)
@@ -198,6 +198,7 @@ def write_outputs(result: dict, out, *, plots: bool = True, truth=None,
         for name, fig in figs.items():
             written[name] = atomic_write_bytes(out / name, P.png_bytes(fig), durable=durable)
         summary["plots"] = sorted(figs)
+    written["report.html"] = write_html_report(summary, out, written)
     written["summary.json"] = atomic_write_json(out / "summary.json", to_jsonable(summary), durable=durable)
     return written
 
@@ -260,3 +261,36 @@ def write_frame_overlay(path, rig, images: dict, frame_result: dict, cams=("cam0
     if not ok:
         raise RuntimeError(f"{path}: PNG encoding failed")
     return atomic_write_bytes(path, buf.tobytes(), durable=durable)
+
+
+def write_html_report(summary: dict, out, written: dict) -> Path:
+    """`report.html` of a reconstruction: counts, volumes, rise speed, flux, the vertical, flags, the plots."""
+    import sys
+
+    from bubblebox_core.html_report import file_input, write_report
+
+    def fig(name, key, unit, scale=1.0):
+        v = summary.get(key)
+        return {"name": name, "value": None if v is None else float(v) * scale, "unit": unit}
+
+    figures = [{"name": "bubbles", "value": summary.get("count")},
+               {"name": "stereo bubbles", "value": summary.get("count_stereo")},
+               {"name": "monocular bubbles", "value": summary.get("count_monocular")},
+               fig("total volume", "total_volume_m3", "mL", 1e6), fig("mean volume", "mean_volume_m3", "uL", 1e9),
+               fig("mean rise speed", "mean_rise_speed_m_s", "m/s"), fig("gas flux", "flux_ml_min", "mL/min"),
+               fig("duration", "duration_s", "s"),
+               {"name": "vertical", "value": summary.get("up_source")},
+               fig("rise direction off the vertical", "up_deviation_deg", "deg")]
+    flags = [str(f) for f in summary.get("flags", [])]
+    b = summary.get("bundle") or {}
+    inputs = [{"kind": "bundle", "path": b.get("path", ""), "sha256": b.get("sha256")}] if b else []
+    inputs += [file_input(p, "written") for n, p in written.items() if n != "report.html"]
+    nxt = (["look at each flag: it names what to check in the sequence or the bundle"] if flags else
+           ["check the rig is still right on the same footage: `bubblebox-cal health BUNDLE SEQUENCE`"])
+    return write_report(Path(out) / "report.html", title="bubble reconstruction", command=" ".join(sys.argv),
+                        verdict="WARN" if flags else "PASS",
+                        summary=f"{summary.get('count')} bubbles, flux {summary.get('flux_ml_min') or 0:.4g} mL/min",
+                        figures=figures, images=[Path(out) / n for n in summary.get("plots", [])],
+                        warnings=flags + [f"note: {n}" for n in summary.get("notes", [])], next_steps=nxt,
+                        inputs=inputs, provenance={"bundle_id": b.get("bundle_id", ""),
+                                                   "bundle verdict": b.get("verdict", "")})

@@ -96,7 +96,7 @@ def test_write_outputs_files_and_fields(tmp_path):
             dict(ROWS[2], rig_from_bubble=R.tolist(), plume=2, note="x")]
     written = outputs.write_outputs(_result(rows), tmp_path / "o", plots=True)
     o = tmp_path / "o"
-    assert set(written) == {"bubbles.csv", "bubbles.json", "summary.json", *outputs.PLOT_FILES}
+    assert set(written) == {"bubbles.csv", "bubbles.json", "summary.json", "report.html", *outputs.PLOT_FILES}
     assert not list(o.glob(".*.tmp"))  # temp files renamed away
     with open(o / "bubbles.csv", newline="") as f:
         got = list(csv.DictReader(f))
