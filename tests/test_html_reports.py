@@ -1,6 +1,7 @@
 """The per-run HTML reports (bubblebox_core.html_report), opened in a real browser: headless Chromium through
 selenium (Debian chromium + chromium-driver, tools/apt-packages.txt; selenium in the test extra). Each report of a
-housing, an intrinsics and a validate run loads without console errors, every image decodes, the verdict shows."""
+housing, an intrinsics and a validate run, and every report of the demo (its own, intrinsics, stereo, validation,
+reconstruction, health) loads without console errors, every image decodes, the verdict shows."""
 import json
 import shutil
 import subprocess
@@ -74,14 +75,10 @@ def _reports(tmp_path):
     return out
 
 
-@pytest.mark.skipif(CHROMEDRIVER is None, reason="needs Debian chromium + chromium-driver (tools/apt-packages.txt)")
-def test_reports_open_in_headless_chromium(tmp_path):
+def _chromium():
     webdriver = pytest.importorskip("selenium.webdriver")
     from selenium.webdriver.chrome.service import Service
-    from selenium.webdriver.common.by import By
 
-    reports = _reports(tmp_path)
-    assert len(reports) == 3
     opts = webdriver.ChromeOptions()
     for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"):
         opts.add_argument(a)
@@ -89,20 +86,120 @@ def test_reports_open_in_headless_chromium(tmp_path):
     chromium = shutil.which("chromium")
     if chromium:
         opts.binary_location = chromium
-    drv = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+    return webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+
+
+def _open(drv, rep, verdicts=("OK", "WARN", "PASS")):
+    """Open one report: the verdict shows, every image decodes, no console errors; returns the images."""
+    from selenium.webdriver.common.by import By
+
+    drv.get(f"file://{rep}")
+    v = drv.find_element(By.ID, "verdict")
+    assert v.is_displayed() and v.text in verdicts, (rep, v.text)
+    imgs = drv.find_elements(By.TAG_NAME, "img")
+    for im in imgs:
+        assert drv.execute_script("return arguments[0].complete && arguments[0].naturalWidth > 0", im), rep
+    errors = [e for e in drv.get_log("browser") if e["level"] in ("SEVERE", "ERROR")]
+    assert not errors, (rep, errors)
+    return imgs
+
+
+@pytest.mark.skipif(CHROMEDRIVER is None, reason="needs Debian chromium + chromium-driver (tools/apt-packages.txt)")
+def test_reports_open_in_headless_chromium(tmp_path):
+    from selenium.webdriver.common.by import By
+
+    reports = _reports(tmp_path)
+    assert len(reports) == 3
+    drv = _chromium()
     try:
         for rep in reports:
-            drv.get(f"file://{rep}")
-            v = drv.find_element(By.ID, "verdict")
-            assert v.is_displayed() and v.text in ("OK", "WARN", "PASS"), (rep, v.text)
-            imgs = drv.find_elements(By.TAG_NAME, "img")
+            imgs = _open(drv, rep)
             if "housing" in rep or "intrinsics" in rep:
                 assert imgs, rep
-            for im in imgs:
-                assert drv.execute_script("return arguments[0].complete && arguments[0].naturalWidth > 0", im), rep
-            errors = [e for e in drv.get_log("browser") if e["level"] in ("SEVERE", "ERROR")]
-            assert not errors, (rep, errors)
             assert drv.find_element(By.ID, "figures").is_displayed()
+    finally:
+        drv.quit()
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    """One run of the demo (~90 s CPU): its --json document and output folder."""
+    out = tmp_path_factory.mktemp("demo") / "demo-output"
+    r = subprocess.run([sys.executable, "-m", "bubblebox_cal", "demo", "--out", str(out), "--json"],
+                       capture_output=True, text=True, timeout=1200)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout), out
+
+
+def test_demo_gives_one_recommendation_for_the_flat_port(demo):
+    """The caustic check decides the flat port's model; the stereo step's perspective-only fit is a figure in
+    the same recommendation, not a second verdict."""
+    doc, out = demo
+    caustic = json.loads((out / "caustic-flatport.json").read_text())
+    rec = doc["recommendation"]
+    assert caustic["verdict"] == "refractive-required" and rec["model"] == "refractive"
+    assert rec["caustic_worst_px"] == caustic["max_reprojection_error_px"] > rec["caustic_threshold_px"]
+    stereo = json.loads((out / "stereo" / "result.json").read_text())
+    assert stereo["trust"] == rec["text"]
+    assert stereo["perspective_comparison"]["rms_px"] == rec["perspective_rms_px"]
+    steps = " ".join(s["result"] for s in doc["steps"])
+    assert "trust" not in steps and "either" not in steps
+    page = (out / "report.html").read_text()
+    assert f"{caustic['max_reprojection_error_px']:.4g}" in page and "flat port: model to use" in page
+
+
+def test_recommendation_follows_the_caustic_check_not_the_rms():
+    """The same stereo RMS pair gives 'refractive' or 'either' as the caustic check's worst pixel says."""
+    from bubblebox_cal.cli.demo import flatport_recommendation
+
+    persp = {"rms_px": 0.18}
+    bad = flatport_recommendation({"verdict": "refractive-required", "max_reprojection_error_px": 6.3,
+                                   "threshold_px": 0.2}, persp, 0.17)
+    good = flatport_recommendation({"verdict": "perspective-ok", "max_reprojection_error_px": 0.05,
+                                    "threshold_px": 0.2}, persp, 0.17)
+    assert bad["model"] == "refractive" and bad["text"].startswith("refractive") and "6.3 px" in bad["text"]
+    assert good["model"] == "either" and "within the 0.2 px" in good["text"]
+    assert "0.180 px vs 0.170" in bad["text"] and bad["perspective_rms_px"] == 0.18
+
+
+@pytest.mark.skipif(CHROMEDRIVER is None, reason="needs Debian chromium + chromium-driver (tools/apt-packages.txt)")
+def test_demo_reports_open_in_headless_chromium(demo):
+    """The demo's report (verdict, caustic heat maps, links) and every report it links (intrinsics, stereo,
+    validation, reconstruction, health) and plot, in Chromium; also `reconstruct` and `health` as commands."""
+    from selenium.webdriver.common.by import By
+
+    doc, out = demo
+    hrefs = [a.split('"')[0] for a in (out / "report.html").read_text().split('href="')[1:]]
+    for part in ("intrinsics/cam0/", "intrinsics/cam1/", "stereo/", "validation/", "reconstruction/", "health/"):
+        assert f"{part}report.html" in hrefs, (part, hrefs)
+    for part in ("intrinsics/cam0/residuals.png", "stereo/residuals_cam0.png", "reconstruction/tracks_3d.png"):
+        assert part in hrefs, (part, hrefs)
+    assert all((out / h).is_file() for h in hrefs), hrefs
+    r = subprocess.run([sys.executable, "-m", "bubblebox_cal", "reconstruct", str(out / "bundle"),
+                        str(out / "bubbles"), "--out", str(out / "recon-cli"), "--no-progress"],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode in (0, 1), r.stderr   # 1: the result is flagged (single-view bubbles): verdict WARN
+    recon_verdict = ("PASS",) if r.returncode == 0 else ("WARN",)
+    r = subprocess.run([sys.executable, "-m", "bubblebox_cal", "health", str(out / "bundle"), str(out / "bubbles"),
+                        "--out", str(out / "health-cli"), "--json"], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["report"] == str(out / "health-cli" / "report.html")
+    drv = _chromium()
+    try:
+        imgs = _open(drv, out / "report.html", ("PASS",))
+        assert len(imgs) == 3 and drv.find_element(By.ID, "figures").is_displayed()
+        assert "refractive" in drv.find_element(By.ID, "summary").text
+        for link in drv.find_elements(By.CSS_SELECTOR, "#links a"):
+            assert link.is_displayed()
+        for h in [h for h in hrefs if h.endswith(".html")] + ["recon-cli/report.html", "health-cli/report.html"]:
+            imgs = _open(drv, out / h, recon_verdict if h.startswith("recon-cli") else ("OK", "WARN", "PASS"))
+            if not h.startswith(("validation", "health")):
+                assert imgs, h
+            assert drv.find_element(By.ID, "figures").is_displayed()
+        for h in [h for h in hrefs if h.endswith(".png")]:
+            drv.get(f"file://{out / h}")
+            im = drv.find_element(By.TAG_NAME, "img")
+            assert drv.execute_script("return arguments[0].complete && arguments[0].naturalWidth > 0", im), h
     finally:
         drv.quit()
 

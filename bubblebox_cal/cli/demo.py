@@ -3,7 +3,8 @@
 The demo is a list of steps (`STEPS`): each is (name, function(ctx) -> one-line summary), run in order with a
 shared context (`ctx["out"]` the output folder, `ctx["json"]`, results stored under the step's name): render
 the virtual tank sessions, caustic checks, calibrate, set the world frame, validate, write the bundle and
-deploy it, simulate bubbles through the same rig, reconstruct them with the deployed bundle.
+deploy it, simulate bubbles through the same rig, reconstruct them with the deployed bundle, check its health on
+the same footage. Every step that has a report writes it in its folder; demo-output/report.html links them.
 """
 from __future__ import annotations
 
@@ -80,9 +81,11 @@ def _session_step(medium: str, n_poses: int):
 
 
 def _intrinsics_step(ctx) -> str:
-    """Detect the board in the in-air session and calibrate each lens (OpenCV backend, OPENCV model)."""
+    """Detect the board in the in-air session and calibrate each lens (OpenCV backend, OPENCV model); each lens's
+    camera file, plots and report in intrinsics/CAMERA/."""
     from bubblebox_cal.calibration.board_detection import detect_session
     from bubblebox_cal.calibration.intrinsics import calibrate_intrinsics
+    from bubblebox_cal.calibration.intrinsics import write_outputs as write_intrinsics
     from bubblebox_cal.calibration.targets import parse_target
     from bubblebox_cal.simulation.board_sessions import load_ground_truth
     from bubblebox_core.session import open_session
@@ -98,6 +101,8 @@ def _intrinsics_step(ctx) -> str:
         res = calibrate_intrinsics(det.observations(c), board, (info.width, info.height), backend="opencv",
                                    model="OPENCV", source=f"{path} {c}", uncertainty_distance_m=None)
         ctx["lens"][c] = res.lens
+        w = write_intrinsics(res, ctx["out"] / "intrinsics" / c, name=c, source=f"{path} {c}")
+        _add_report(ctx, f"intrinsics of {c}", w["html"], w["plots"])
         f_est, f_true = res.lens.intrinsics(), truth.cameras[c].lens.intrinsics()
         df = 100 * abs(f_est[0] / f_true[0] - 1)
         dc = float(np.hypot(*(f_est[2:] - f_true[2:])))
@@ -106,7 +111,10 @@ def _intrinsics_step(ctx) -> str:
 
 
 def _stereo_step(ctx) -> str:
-    """Housings + rig from the water session, from nominal ports (design sizes, normal along the optical axis)."""
+    """Housings + rig from the water session, from nominal ports (design sizes, normal along the optical axis);
+    cameras, residual plots and report in stereo/. The model to use is the caustic check's: the stereo step's
+    perspective-only fit is reported as a figure beside it (`flatport_recommendation`)."""
+    from bubblebox_cal.calibration.outputs import write_outputs
     from bubblebox_cal.calibration.session_views import views_from_session
     from bubblebox_cal.calibration.targets import parse_target
     from bubblebox_cal.calibration.workflows import calibrate_stereo
@@ -136,18 +144,50 @@ def _stereo_step(ctx) -> str:
         ang = np.degrees(np.arccos(np.clip(h.normal @ ht.normal, -1, 1)))
         lines.append(f"{c} port distance {h.distance * 1e3:.3f} mm (truth {ht.distance * 1e3:.3f}), "
                      f"normal {ang:.3f}° off the truth")
-    if rep.trust:
-        lines.append("trust " + rep.trust.split(":")[0])
+    rec = flatport_recommendation(ctx["caustic-flatport"], rep.perspective, r.rms_px)
+    ctx["recommendation"] = rec
+    rep.trust = rec["text"]
+    if rec["perspective_rms_px"] is not None:
+        lines.append(f"perspective-only fit over these views: RMS {rec['perspective_rms_px']:.3f} px vs "
+                     f"{r.rms_px:.3f} px refractive (a figure; the caustic check decides the model)")
+    doc = write_outputs(rep, ctx["out"] / "stereo")
+    _add_report(ctx, "housings + stereo", doc["report"], [ctx["out"] / "stereo" / f for f in doc.get("plots", [])])
     if not ctx.get("json"):
         print("stereo calibration vs truth:\n  " + "\n  ".join(lines) + "\n")
     return "; ".join(lines)
 
 
+def flatport_recommendation(caustic: dict, perspective: dict | None, refractive_rms_px: float) -> dict:
+    """The one model recommendation for the flat port. The caustic check decides: it is the worst reprojection
+    error of the best perspective model over every pixel and the whole corridor depth. The stereo step's
+    perspective-only RMS averages over the pixels and depths where the board was, where a perspective model
+    absorbs most of the refraction, so a close RMS there does not make perspective safe elsewhere."""
+    p = (perspective or {}).get("rms_px")
+    refr = caustic["verdict"] == "refractive-required"
+    worst, thr = caustic["max_reprojection_error_px"], caustic["threshold_px"]
+    text = (f"{'refractive' if refr else 'either (perspective is enough)'}: the caustic check's worst perspective "
+            f"error over the corridor is {worst:.3g} px ({'above' if refr else 'within'} the {thr:g} px threshold)")
+    if p is not None:
+        text += (f"; over the calibration views a perspective-only fit has RMS {p:.3f} px vs {refractive_rms_px:.3f}"
+                 " px refractive, an average over where the board was, not the worst pixel")
+    return {"model": "refractive" if refr else "either", "text": text, "caustic_verdict": caustic["verdict"],
+            "caustic_worst_px": worst, "caustic_threshold_px": thr, "perspective_rms_px": p,
+            "refractive_rms_px": float(refractive_rms_px)}
+
+
+def _add_report(ctx, label: str, report, plots=()):
+    ctx.setdefault("reports", []).append((label, Path(report), [Path(p) for p in plots]))
+
+
 def _bundle_step(ctx) -> str:
-    """Validate the calibrated rig on the water session, write the bundle, deploy it to a local 'box' folder."""
+    """Validate the calibrated rig on the water session (validation/report.html), write the bundle, deploy it to
+    a local 'box' folder."""
+    from types import SimpleNamespace
+
     from bubblebox_cal.bundle import deploy as deploy_mod
     from bubblebox_cal.bundle.build import build_bundle
     from bubblebox_cal.calibration.targets import parse_target
+    from bubblebox_cal.cli.validate import write_html_report
     from bubblebox_cal.geometry.rig import Rig
 
     r = ctx["stereo"].result
@@ -169,6 +209,10 @@ def _bundle_step(ctx) -> str:
                              session=ctx["water-session"]["session"], world=world,
                              notes="bubblebox demo on the built-in virtual tank (bubblebox-flatport)")
     v = doc["validation"]
+    (out / "validation").mkdir(exist_ok=True)
+    _add_report(ctx, "validation of the bundle", write_html_report(
+        out / "validation" / "report.html", v, doc, path, path,
+        SimpleNamespace(session=ctx["water-session"]["session"], observations=None)))
     line = (f"bundle {path}: {v['verdict']} ({v.get('reason', '')}); world frame from the plumb board view "
             f"{ref} (up +- {world['up_sigma_deg']:.4f} deg)")
     if v["verdict"] == "PASS":
@@ -212,7 +256,8 @@ def _reconstruct_step(ctx) -> str:
     s = result["summary"]
     s["bundle"] = {"path": str(rig.info.path), "bundle_id": rig.info.bundle_id, "verdict": rig.verdict,
                    "sha256": rig.info.sha256}
-    write_outputs(result, out / "reconstruction", truth=seq / "ground_truth" / "bubbles.json")
+    w = write_outputs(result, out / "reconstruction", truth=seq / "ground_truth" / "bubbles.json")
+    _add_report(ctx, "reconstruction", w["report.html"], [p for n, p in w.items() if n.endswith(".png")])
     # the truth in the bundle's world frame: tank -> camera 0 (the calibrated rig's frame) -> bundle world
     tank_to_world = rig.world_from_rig @ invert(ctx["vrig"].rig("water").rig_from_camera["cam0"])
     rows = [r for r in result["rows"] if not r["monocular"]]
@@ -252,6 +297,25 @@ def _reconstruct_step(ctx) -> str:
     return "; ".join(lines)
 
 
+def _health_step(ctx) -> str:
+    """The field health check of the deployed bundle on the same bubble footage (health/report.html)."""
+    from bubblebox_cal.bundle.loader import load_bundle
+    from bubblebox_cal.cli.health import write_html_report
+    from bubblebox_cal.reconstruction import health
+    from bubblebox_cal.reconstruction.options import ReconstructionOptions
+    from bubblebox_core.session import open_session
+
+    out = ctx["out"]
+    if ctx.get("verdict") != "PASS":
+        return "skipped: no deployed bundle"
+    rig = load_bundle(out / "box" / "active")
+    session = open_session(ctx["bubbles"]["session"])
+    rep = health.check(rig, session, ReconstructionOptions(cams=tuple(rig.names[:2])))
+    _add_report(ctx, "field health check", write_html_report(rep, rig, session, out / "health"))
+    ctx["health"] = rep.verdict
+    return f"{rep.verdict} (" + ", ".join(f"{c['name']} {c['status']}" for c in rep.checks) + ")"
+
+
 def _gopro_step(ctx) -> str:
     """The paper's GoPro remark (§2.2.2): perspective is fine in the central bubble area, not in the corners."""
     from bubblebox_cal.analysis.caustic_plot import plot_check
@@ -285,7 +349,8 @@ STEPS += [("intrinsics from the in-air session", _intrinsics_step),
           ("housings + stereo from the water session (refractive)", _stereo_step),
           ("validate, write the bundle, deploy", _bundle_step),
           ("virtual tank: bubble sequence through the same rig", _bubbles_step),
-          ("reconstruct with the deployed bundle, against the truth", _reconstruct_step)]
+          ("reconstruct with the deployed bundle, against the truth", _reconstruct_step),
+          ("field health check of the deployed bundle on the bubble footage", _health_step)]
 
 
 def run(args) -> int:
@@ -306,7 +371,59 @@ def run(args) -> int:
     text = "\n".join(["bubblebox demo summary:"] + [f"  {s['step']}: {s['result']}" for s in summary]
                      + [f"outputs in {out}/"])
     verdict = ctx.get("verdict", "NOT_VALIDATED")
-    text += f"\nverdict: {verdict}"
-    emit(args, {"out": str(out), "steps": summary, "verdict": verdict,
-                "reconstruction": ctx.get("reconstruction")}, text)
+    rec = ctx.get("recommendation")
+    if rec:
+        text += f"\nrecommendation for the flat port: {rec['text']}"
+    report = write_html_report(ctx, summary, verdict)
+    text += f"\nreport: {report}\nverdict: {verdict}"
+    emit(args, {"out": str(out), "steps": summary, "verdict": verdict, "recommendation": rec,
+                "reconstruction": ctx.get("reconstruction"), "report": str(report)}, text)
     return 0 if verdict == "PASS" else 1
+
+
+def write_html_report(ctx, summary, verdict: str) -> Path:
+    """demo-output/report.html: the verdict, the flat-port recommendation with its figures, every step's line
+    and time, the caustic heat maps, links to every step's report and plots."""
+    import os
+    import sys
+
+    from bubblebox_core.html_report import write_report
+
+    out: Path = ctx["out"]
+    figures = []
+    rec = ctx.get("recommendation")
+    if rec:
+        figures += [{"name": "flat port: model to use", "value": rec["model"], "reason": rec["text"]},
+                    {"name": "caustic check: worst perspective error over the corridor", "camera": "flatport",
+                     "value": rec["caustic_worst_px"], "unit": "px", "threshold": rec["caustic_threshold_px"],
+                     "status": "FAIL" if rec["model"] == "refractive" else "PASS",
+                     "reason": "perspective-only model vs the refractive truth"},
+                    {"name": "stereo: perspective-only fit RMS over the views", "value": rec["perspective_rms_px"],
+                     "unit": "px", "reason": "a figure, not a verdict: an average over where the board was"},
+                    {"name": "stereo: refractive fit RMS over the views", "value": rec["refractive_rms_px"],
+                     "unit": "px"}]
+    rc = ctx.get("reconstruction")
+    if rc:
+        for key, target in (("mean_rise_speed_m_s", TARGETS["rise_speed_rel"]), ("mean_volume_m3",
+                                                                                 TARGETS["volume_rel"]),
+                            ("total_volume_m3", TARGETS["volume_rel"]), ("flux_m3_s", None)):
+            e = rc["error"].get(key)
+            figures.append({"name": f"reconstruction: {key} against the truth", "unit": "relative", "value": e,
+                            "threshold": target, "status": None if target is None or e is None else
+                            ("PASS" if abs(e) <= target else "FAIL")})
+        figures.append({"name": "reconstruction: recall", "value": rc["result"]["recall"],
+                        "threshold": f"at least {TARGETS['recall']:g}",
+                        "status": "PASS" if rc["result"]["recall"] >= TARGETS["recall"] else "FAIL"})
+    links = []
+    for label, rep, plots in ctx.get("reports", []):
+        links.append((f"{label}: report", os.path.relpath(rep, out)))
+        links += [(f"{label}: {p.name}", os.path.relpath(p, out)) for p in plots]
+    images = [(ctx[k]["plot"], f"caustic check {k.split('-', 1)[1]}") for k in
+              ("caustic-flatport", "caustic-dome", "caustic-gopro") if k in ctx]
+    nxt = (["run it on the real box: the same steps with `bubblebox-cal intrinsics`, `stereo`, `validate`, "
+            "`deploy`, `reconstruct`"] if verdict == "PASS" else
+           ["read the step reports below: the first step that missed its target says what is wrong"])
+    return write_report(out / "report.html", title="bubblebox demo", command=" ".join(sys.argv), verdict=verdict,
+                        summary=rec["text"] if rec else "", figures=figures, images=images, links=links,
+                        next_steps=nxt, tables=[("steps", ["step", "result", "seconds"],
+                                                 [[s["step"], s["result"], s["seconds"]] for s in summary])])
