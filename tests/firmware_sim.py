@@ -19,6 +19,7 @@ import os
 import re
 import signal
 import subprocess
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -103,7 +104,14 @@ class Sim:
         self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=self._log, text=True)
         line = self.proc.stdout.readline().strip()
         assert line.startswith("PTY /dev/"), f"bbsim did not print its pty: {line!r} (log {self.log_path})"
-        self.port = line.split(" ", 1)[1]
+        # clients get a private name for the pty: when this simulator dies its /dev/pts number is free for another
+        # test's simulator (parallel workers), and a client reconnecting by the bare device path would reach
+        # that other box; the name is removed before the process goes, so a reconnect finds nothing instead
+        self.device = line.split(" ", 1)[1]
+        # (a folder of its own, outside the test's tmp_path: tests read the port back in outputs)
+        self._port_dir = tempfile.mkdtemp(prefix="bbsim-")
+        self.port = os.path.join(self._port_dir, "tty")
+        os.symlink(self.device, self.port)
         self.realtime = realtime
         self.xonxoff = xonxoff
         self.ser = None
@@ -204,7 +212,15 @@ class Sim:
         assert self.banner.startswith('-500,"Power on;'), self.banner
         return self.banner
 
+    def _unlink_port(self) -> None:
+        try:
+            os.unlink(self.port)
+            os.rmdir(self._port_dir)
+        except FileNotFoundError:
+            pass
+
     def stop(self) -> Edges:
+        self._unlink_port()
         if self.ser is not None:
             self.ser.close()
             self.ser = None
@@ -221,6 +237,7 @@ class Sim:
         return Edges.read(self.edges_path, partial=True)
 
     def kill(self) -> None:
+        self._unlink_port()
         if self.proc.poll() is None:
             self.proc.kill()
             self.proc.wait()
