@@ -76,7 +76,8 @@ def _reports(tmp_path):
 
 
 def _chromium():
-    webdriver = pytest.importorskip("selenium.webdriver")
+    assert CHROMEDRIVER, "chromedriver not found: make installs Debian chromium + chromium-driver (tools/apt-packages.txt)"
+    from selenium import webdriver  # the test extra: a missing install step must fail, not skip
     from selenium.webdriver.chrome.service import Service
 
     opts = webdriver.ChromeOptions()
@@ -104,7 +105,6 @@ def _open(drv, rep, verdicts=("OK", "WARN", "PASS")):
     return imgs
 
 
-@pytest.mark.skipif(CHROMEDRIVER is None, reason="needs Debian chromium + chromium-driver (tools/apt-packages.txt)")
 def test_reports_open_in_headless_chromium(tmp_path):
     from selenium.webdriver.common.by import By
 
@@ -162,7 +162,6 @@ def test_recommendation_follows_the_caustic_check_not_the_rms():
     assert "0.180 px vs 0.170" in bad["text"] and bad["perspective_rms_px"] == 0.18
 
 
-@pytest.mark.skipif(CHROMEDRIVER is None, reason="needs Debian chromium + chromium-driver (tools/apt-packages.txt)")
 def test_demo_reports_open_in_headless_chromium(demo):
     """The demo's report (verdict, caustic heat maps, links) and every report it links (intrinsics, stereo,
     validation, reconstruction, health) and plot, in Chromium; also `reconstruct` and `health` as commands."""

@@ -432,7 +432,6 @@ def test_exports_carry_the_world_frame(tmp_path):
     assert len(head) == 1 and head[0].lstrip().startswith("#")
     flat = np.array([float(v) for v in head[0].split("= [")[1].rstrip("]").split(",")]).reshape(4, 4)
     np.testing.assert_array_equal(flat, Wm)
-    pytest.importorskip("mrcal")
     cli("bundle", "export", tmp_path / "w.json", "--format", "mrcal", "--out", tmp_path / "m", check=0)
     assert "world frame (given, +z up)" in (tmp_path / "m" / "cam1.cameramodel").read_text()
     write_bundle(make_bundle(rig, water=1.0, method="test"), tmp_path / "n.json")

@@ -259,7 +259,7 @@ def test_canonical_agrees_with_the_rfc8785_package(tmp_path):
     import random
     import struct
 
-    rfc8785 = pytest.importorskip("rfc8785")
+    import rfc8785  # the test extra
     rng = random.Random(7)
     for _ in range(20000):
         v = struct.unpack("<d", struct.pack("<Q", rng.getrandbits(64)))[0]

@@ -158,7 +158,7 @@ def test_apply_to_camera_sets_the_outer_index():
 def test_depth_pressure_agrees_with_teos10_gsw():
     """UNESCO 1983 (kept: water.py runs on the box, numpy only) against TEOS-10's gsw.p_from_z (standard ocean,
     no dynamic height): within 0.0003 dbar at 100 m, 0.002 dbar at 1500 m, 0.06 dbar at 4000 m, 1.8 dbar at 11000 m, at any latitude."""
-    gsw = pytest.importorskip("gsw")
+    import gsw  # the test extra
     for lat in (0.0, 30.0, 45.0, 80.0):
         for z, tol in ((100.0, 3e-4), (1500.0, 2e-3), (4000.0, 0.06), (11000.0, 1.8)):
             assert pressure_from_depth(z, lat) == pytest.approx(gsw.p_from_z(-z, lat), abs=tol)
