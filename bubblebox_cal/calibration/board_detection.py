@@ -32,16 +32,47 @@ class DetectionError(InputError):
     """Detections cannot be made or read; the message names the session/file and the fix."""
 
 
+DETECTORS = ("auto", "classic", "sb", "charuco")
+DETECTOR_HELP = ("board detector: auto (default: checkerboards try OpenCV's classic findChessboardCorners + "
+                 "cornerSubPix, then findChessboardCornersSB on a half-size image, then SB at full size; ChArUco "
+                 "targets use the ChArUco detector), classic, sb (findChessboardCornersSB, then its exhaustive "
+                 "search), charuco")
+
+
 @dataclasses.dataclass(frozen=True)
 class DetectorSettings:
-    """Acceptance thresholds. `max_blur_px`: largest edge blur (Gaussian sigma, px) accepted."""
+    """Acceptance thresholds. `max_blur_px`: largest edge blur (Gaussian sigma, px) accepted.
+
+    `detector`: one of DETECTORS. Checkerboard checks (docs/detections-format.md): `max_residual_sq`: largest
+    distance (squares) of a corner from the homography of its neighbours; `min_square_contrast`: smallest
+    contrast of every square against its neighbours, as a fraction of the board's black-to-white range (also
+    the alternation needed in the squares just outside the grid); `max_turn_deg`: largest in-image turn of a
+    view's board axes from the other views' consensus (180 = off).
+    """
     min_corners: int = 8
     max_blur_px: float = 3.0
     max_marker_error: float = 0.05  # ChArUco: marker corners vs the board's layout, in squares
     min_gap_px: float = 2.0  # ChArUco: smallest white gap (px) between a corner and the marker edges
+    detector: str = "auto"
+    max_residual_sq: float = 0.1
+    min_square_contrast: float = 0.25
+    max_turn_deg: float = 45.0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def check_detector(board: Board, detector: str) -> str:
+    """The detector name for `board`, or a DetectionError naming the option and the fix."""
+    if detector not in DETECTORS:
+        raise DetectionError(f"--detector {detector!r}: unknown; use one of {', '.join(DETECTORS)}")
+    if board.kind == "charuco" and detector in ("classic", "sb"):
+        raise DetectionError(f"--detector {detector}: is for checkerboards, the target {board.spec} is a ChArUco "
+                             "board; use --detector charuco (or auto)")
+    if board.kind == "checkerboard" and detector == "charuco":
+        raise DetectionError(f"--detector charuco: the target {board.spec} is a checkerboard; use --detector "
+                             "auto, classic or sb")
+    return detector
 
 
 # --------------------------------------------------------------------------------------------- one image
@@ -91,10 +122,16 @@ def image_quality(gray: np.ndarray, pixels: np.ndarray | None = None) -> dict:
     if pixels is not None and len(pixels) >= 3:
         hull = cv2.convexHull(pixels.astype(np.float32))
         area = float(cv2.contourArea(hull)) / (w * h)
-        mask = np.zeros_like(gray)
-        cv2.fillConvexPoly(mask, np.round(hull).astype(np.int32), 255)
-        if mask.sum() == 0:
-            mask = None
+        # the board's bounding box (+ 2 px for the filters' support): the filters run there only
+        x0, y0 = np.clip(np.floor(hull.reshape(-1, 2).min(axis=0)).astype(int) - 2, 0, None)
+        x1, y1 = np.ceil(hull.reshape(-1, 2).max(axis=0)).astype(int) + 3
+        x1, y1 = min(int(x1), w), min(int(y1), h)
+        if x1 - x0 >= 3 and y1 - y0 >= 3:
+            gray = gray[y0:y1, x0:x1]
+            mask = np.zeros_like(gray)
+            cv2.fillConvexPoly(mask, np.round(hull.reshape(-1, 2) - [x0, y0]).astype(np.int32), 255)
+            if mask.sum() == 0:
+                mask = None
     g = gray.astype(np.float32)
     lap = cv2.Laplacian(g, cv2.CV_32F)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8.0
@@ -141,10 +178,12 @@ class _Detector:
         gray = _to_gray8(img)
         h, w = gray.shape
         base = {"width": int(w), "height": int(h)}
+        extra = {}
         if self.board.kind == "checkerboard":
-            ids, px, reason = self._checkerboard(gray)
+            ids, px, reason, extra = self._checkerboard(gray)
         else:
             ids, px, reason = self._charuco(gray)
+            extra = {"detector": "charuco"} | ({"reason_code": "layout"} if reason and px is not None else {})
         if px is None:
             q = image_quality(gray)
             hint = reason or "no board found"
@@ -152,36 +191,116 @@ class _Detector:
                 hint += f"; low contrast ({q['contrast']:.2f}): check exposure and lighting"
             if q["blur_px"] > self.settings.max_blur_px:
                 hint += f"; image blurred (edge width {q['blur_px']:.1f} px): check focus and motion"
-            return base | {"status": "not_found", "reason": hint, "quality": q}
+            return base | extra | {"status": "not_found", "reason": hint, "quality": q}
         q = image_quality(gray, px)
-        out = base | {"ids": ids.tolist(), "pixels": px.tolist(), "quality": q}
+        out = base | extra | {"ids": ids.tolist(), "pixels": px.tolist(), "quality": q}
         s = self.settings
         if reason:
             return out | {"status": "rejected", "reason": reason}
         if len(ids) < s.min_corners:
-            return out | {"status": "rejected", "reason": f"too few corners ({len(ids)} < {s.min_corners})"}
+            return out | {"status": "rejected", "reason_code": "too_few",
+                          "reason": f"too few corners ({len(ids)} < {s.min_corners})"}
         if _collinear(self.board, ids):
-            return out | {"status": "rejected", "reason": "corners on a single board row or column"}
+            return out | {"status": "rejected", "reason_code": "collinear",
+                          "reason": "corners on a single board row or column"}
         if q["blur_px"] > s.max_blur_px:
-            return out | {"status": "rejected",
+            return out | {"status": "rejected", "reason_code": "blur",
                           "reason": f"blur: edge width {q['blur_px']:.1f} px > {s.max_blur_px:g} px"}
         return out | {"status": "found"}
 
-    def _checkerboard(self, gray):
+    # -- checkerboards: candidates from several detectors, each checked (board_checks) before it is used
+    def _candidates(self, gray, board: Board):
+        """(detector name, corners (N, 2) in OpenCV's order or None) lazily, fastest first."""
         import cv2
 
+        size = (board.inner_x, board.inner_y)
+        mode = self.settings.detector
+        if mode in ("auto", "classic"):
+            flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
+            # on the image flattened to its local black-to-white range first: glare and uneven light make the
+            # classic detector fail (slowly) on the raw image, and it is faster on the flattened one
+            ok, c = cv2.findChessboardCorners(flatten_illumination(gray), size, flags=flags)
+            yield "classic", (c.reshape(-1, 2).astype(np.float64) if ok and c is not None else None)
+            ok, c = cv2.findChessboardCorners(gray, size, flags=flags)
+            yield "classic-raw", (c.reshape(-1, 2).astype(np.float64) if ok and c is not None else None)
+        if mode == "auto":
+            h, w = gray.shape
+            if max(h, w) >= 1000:  # SB's cost grows with the image: a half-size image is 4x cheaper
+                small = cv2.resize(gray, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+                ok, c = cv2.findChessboardCornersSB(small, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+                # pixel centres: full = 2 * half + 0.5
+                yield "sb-half", (c.reshape(-1, 2).astype(np.float64) * 2 + 0.5 if ok and c is not None else None)
+        if mode in ("auto", "sb"):
+            ok, c = cv2.findChessboardCornersSB(gray, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+            yield "sb", (c.reshape(-1, 2).astype(np.float64) if ok and c is not None else None)
+        if mode == "sb":  # the exhaustive search is slow: only on request
+            ok, c = cv2.findChessboardCornersSB(gray, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE |
+                                                cv2.CALIB_CB_EXHAUSTIVE)
+            yield "sb-exhaustive", (c.reshape(-1, 2).astype(np.float64) if ok and c is not None else None)
+
+    def _checked_grid(self, gray, board: Board, *, first_only: bool = False):
+        """The first candidate that passes every check: (detector, px in id order, None, metrics), or (None,
+        the last rejected candidate's px or None, [(detector, code, reason)...], {})."""
+        from bubblebox_cal.calibration.board_checks import check_checkerboard
+
+        rejected = []
+        last = None
+        for name, corners in self._candidates(gray, board):
+            if corners is None:
+                continue
+            px = _canonical_checkerboard_order(gray, board, corners)
+            px = _refine(gray, board, np.arange(board.n_corners), px, 0.35)
+            code, reason, metrics = check_checkerboard(gray, board, px, self.settings)
+            if code == "geometry":  # a few corners the detector placed wrongly (glare): re-seed and re-check
+                fixed = _repair_corners(gray, board, px, self.settings.max_residual_sq)
+                if fixed is not None:
+                    code2, reason2, metrics2 = check_checkerboard(gray, board, fixed, self.settings)
+                    if code2 is None:
+                        return name, fixed, None, metrics2 | {"repaired_corners": int(
+                            np.sum(np.linalg.norm(fixed - px, axis=1) > 0.5))}
+            if code is None:
+                return name, px, None, metrics
+            rejected.append((name, code, reason, metrics))
+            last = px
+            if first_only:
+                break
+        return None, last, rejected, {}
+
+    def _checkerboard(self, gray):
         b = self.board
-        flags = cv2.CALIB_CB_NORMALIZE_IMAGE  # CALIB_CB_ACCURACY is 4x slower; cornerSubPix below refines
-        ok, corners = cv2.findChessboardCornersSB(gray, (b.inner_x, b.inner_y), flags=flags)
-        if not ok:  # the exhaustive search is slow; only when the fast one fails
-            ok, corners = cv2.findChessboardCornersSB(gray, (b.inner_x, b.inner_y),
-                                                      flags=flags | cv2.CALIB_CB_EXHAUSTIVE)
-        if not ok or corners is None:
-            return None, None, f"no {b.inner_x} x {b.inner_y} checkerboard found"
-        px = corners.reshape(-1, 2).astype(np.float64)
-        px = _canonical_checkerboard_order(gray, b, px)
         ids = np.arange(b.n_corners)
-        return ids, _refine(gray, b, ids, px, 0.35), None
+        name, px, rejected, metrics = self._checked_grid(gray, b)
+        if name is not None:
+            return ids, px, None, {"detector": name, "checks": metrics}
+        hint = self._spec_hint(gray)
+        if rejected:
+            d, code, reason, metrics = rejected[0]
+            extra = {"detector": d, "reason_code": code, "checks": metrics,
+                     "tried": [f"{n}: {c}" for n, c, _, _ in rejected]}
+            if hint:
+                return ids, px, f"{reason}; {hint}", extra | {"reason_code": "spec_counts_squares"}
+            return ids, px, f"{d}: {reason}", extra
+        if hint:
+            return None, None, f"no {b.inner_x} x {b.inner_y} checkerboard found; {hint}", \
+                {"reason_code": "spec_counts_squares"}
+        return None, None, f"no {b.inner_x} x {b.inner_y} checkerboard found", {}
+
+    def _spec_hint(self, gray) -> str | None:
+        """When the spec's grid is not there: is the board one corner smaller each way (the spec counts
+        squares, not inner corners)? The classic detector only, one try."""
+        b = self.board
+        if b.inner_x < 3 or b.inner_y < 3:
+            return None
+        import dataclasses as dc
+
+        smaller = dc.replace(b, squares_x=b.squares_x - 1, squares_y=b.squares_y - 1)
+        name, px, _, _ = self._checked_grid(gray, smaller, first_only=True)
+        if name is None:
+            return None
+        fixed = smaller.spec
+        return (f"a board with {smaller.inner_x} x {smaller.inner_y} inner corners is in the image: the spec "
+                f"{b.spec} gives {b.inner_x} x {b.inner_y} inner corners, which is the count of squares of that "
+                f"board; checkerboard specs count inner corners: use --target {fixed}")
 
     def _charuco(self, gray):
 
@@ -267,6 +386,46 @@ class _Detector:
                     f"(spec {self.board.marker_size * 1000:g} mm on {self.board.square_size * 1000:g} mm "
                     "squares), rows/columns swapped or a different board")
         return None
+
+
+def _repair_corners(gray, board: Board, px: np.ndarray, max_residual_sq: float, max_share: float = 0.1):
+    """Corners off the homography of their neighbours, when they are at most `max_share` of the grid: each
+    moved to its neighbours' prediction and refined there (cornerSubPix), one at a time from the worst.
+    None when there are more (the grid itself is wrong)."""
+    from bubblebox_cal.calibration.board_checks import geometry_residuals
+
+    res, pred = geometry_residuals(board, px, predictions=True)
+    bad = np.flatnonzero(res > max_residual_sq)
+    if bad.size == 0 or bad.size > max_share * len(px):
+        return None
+    out = px.copy()
+    for _ in range(2):
+        res, pred = geometry_residuals(board, out, predictions=True)
+        bad = np.flatnonzero(res > max_residual_sq)
+        if bad.size == 0:
+            break
+        out[bad] = pred[bad]
+        out = _refine(gray, board, np.arange(board.n_corners), out, 0.35)
+    return out
+
+
+def flatten_illumination(gray: np.ndarray) -> np.ndarray:
+    """uint8 image stretched to its local black-to-white range (local min and max over windows of 1/10 of the
+    image's shorter side, at quarter size, smoothed): removes glare, uneven light and vignetting for the
+    detectors; corners are refined on the original image."""
+    import cv2
+
+    h, w = gray.shape
+    f = 4 if min(h, w) >= 200 else 1
+    small = cv2.resize(gray, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA) if f > 1 else gray
+    k = max(5, min(h, w) // (10 * f))
+    ker = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
+    lo = cv2.blur(cv2.erode(small, ker), (k, k))
+    span = cv2.max(cv2.subtract(cv2.blur(cv2.dilate(small, ker), (k, k)), lo), 16)
+    if f > 1:
+        lo = cv2.resize(lo, (w, h), interpolation=cv2.INTER_LINEAR)
+        span = cv2.resize(span, (w, h), interpolation=cv2.INTER_LINEAR)
+    return cv2.divide(cv2.subtract(gray, lo), span, scale=255.0)  # uint8 arithmetic, saturating
 
 
 def _refine(gray, board: Board, ids, px, frac: float, return_local: bool = False):
@@ -521,6 +680,11 @@ class Detections:
         settings = {}
         for k, default in DetectorSettings().to_dict().items():
             v = raw.get(k, default)
+            if isinstance(default, str):
+                if v not in DETECTORS:
+                    raise DetectionError(f"{path}: settings.{k} must be one of {DETECTORS}, got {v!r}")
+                settings[k] = v
+                continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or \
                     (isinstance(default, int) and v != int(v)):
                 raise DetectionError(f"{path}: settings.{k} must be a number like {default!r}, got {v!r}")

@@ -1,0 +1,203 @@
+"""Checks of a found checkerboard grid before it is used: is it the board, the whole board and nothing else?
+
+A detector that "finds" a grid can be wrong in ways its own tests pass: a row or column on the paper's white
+border against a dark backing, the grid turned 90° (border rows standing in for the missing ones), a grid
+shifted by a square, a spec smaller than the printed board. Every check here looks at the image, not at the
+detector's confidence:
+
+- `geometry`: each corner against the homography of its neighbours (leave-one-out, the 5 x 5 corners around
+  it: robust to lens distortion), in squares;
+- `contrast`: every square between the corners, sampled in its middle, differs from its neighbours in the
+  checker's sense by at least `min_square_contrast` of the board's black-to-white range;
+- `border`: the squares just outside the grid (between the outermost corners and the paper) must alternate
+  like a checker on every side that is in the image; a side where they do not is the paper's edge: the grid
+  includes the border;
+- `beyond`: the squares two steps outside must not alternate (else the printed board has more squares than
+  the spec: its corner ids would be ambiguous);
+- `turned` (over a session, `turned_views`): a view whose board axes are turned from the consensus of the
+  other views by more than `max_turn_deg`.
+
+Pixels: OpenCV convention; `px` in corner-id order (row-major over inner corners).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+# the middle of a square: sample points at these fractions of its sides (3 x 3 of them)
+_SAMPLE_FRACS = np.array([0.3, 0.5, 0.7])
+
+
+def _bilinear_cells(p00, p01, p10, p11):
+    """Sample points (..., 9, 2) inside the quads given by their 4 corners (..., 2) each."""
+    a, b = np.meshgrid(_SAMPLE_FRACS, _SAMPLE_FRACS)
+    a, b = a.reshape(-1, 1), b.reshape(-1, 1)
+    top = p00[..., None, :] * (1 - a) + p01[..., None, :] * a
+    bot = p10[..., None, :] * (1 - a) + p11[..., None, :] * a
+    return top * (1 - b) + bot * b
+
+
+def _sample(gray, pts):
+    """Median grey level over the sample points of each cell; NaN for a cell with a point off the image."""
+    import cv2
+
+    h, w = gray.shape
+    flat = pts.reshape(-1, 2).astype(np.float32)
+    inside = (flat[:, 0] >= 0) & (flat[:, 0] <= w - 1) & (flat[:, 1] >= 0) & (flat[:, 1] <= h - 1)
+    vals = cv2.remap(gray, flat[:, 0].reshape(1, -1), flat[:, 1].reshape(1, -1), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE).reshape(-1).astype(np.float64)
+    vals[~inside] = np.nan
+    vals = vals.reshape(pts.shape[:-1])
+    out = np.median(vals, axis=-1)
+    out[np.isnan(vals).any(axis=-1)] = np.nan
+    return out
+
+
+def _extend(g, steps: int):
+    """The corner grid (ny, nx, 2) extended by `steps` rows/columns on every side by linear extrapolation of
+    the last corner spacing (a square or two beyond the inner corners: perspective changes it little)."""
+    for _ in range(steps):
+        top = 2 * g[0] - g[1]
+        bot = 2 * g[-1] - g[-2]
+        g = np.concatenate([top[None], g, bot[None]], axis=0)
+        left = 2 * g[:, 0] - g[:, 1]
+        right = 2 * g[:, -1] - g[:, -2]
+        g = np.concatenate([left[:, None], g, right[:, None]], axis=1)
+    return g
+
+
+def _cell_values(gray, g):
+    """Values of the cells between the corners of grid g (ny, nx, 2) -> (ny - 1, nx - 1)."""
+    pts = _bilinear_cells(g[:-1, :-1], g[:-1, 1:], g[1:, :-1], g[1:, 1:])
+    return _sample(gray, pts)
+
+
+def geometry_residuals(board, px: np.ndarray, predictions: bool = False):
+    """Per corner (id order): distance from the homography of its neighbours (the corners at most 2 rows and 2
+    columns away, itself left out), in squares (the local square size from that homography). With
+    `predictions`, also the predicted pixels (N, 2)."""
+    import cv2
+
+    nx, ny = board.inner_x, board.inner_y
+    obj = board.corner_points()[:, :2] / board.square_size
+    r, c = np.divmod(np.arange(nx * ny), nx)
+    out = np.zeros(nx * ny)
+    pred = np.array(px, float, copy=True)
+    for i in range(nx * ny):
+        nb = np.flatnonzero((np.abs(r - r[i]) <= 2) & (np.abs(c - c[i]) <= 2))
+        nb = nb[nb != i]
+        if nb.size < 6:
+            continue
+        H, _ = cv2.findHomography(obj[nb], px[nb], 0)
+        if H is None:
+            out[i] = np.inf
+            continue
+        q = cv2.perspectiveTransform(np.array([obj[i], obj[i] + [1, 0], obj[i] + [0, 1]]).reshape(-1, 1, 2),
+                                     H).reshape(-1, 2)
+        sq = min(np.linalg.norm(q[1] - q[0]), np.linalg.norm(q[2] - q[0]))
+        out[i] = np.linalg.norm(q[0] - px[i]) / max(sq, 1e-9)
+        pred[i] = q[0]
+    return (out, pred) if predictions else out
+
+
+_SIDES = ("top", "bottom", "left", "right")
+
+
+def _side_alternation(vals, sgn, side):
+    """Alternation of a ring of cells on one side: mean of sign * (value - mean), over the cells in the image."""
+    line = {"top": (vals[0, 1:-1], sgn[0, 1:-1]), "bottom": (vals[-1, 1:-1], sgn[-1, 1:-1]),
+            "left": (vals[1:-1, 0], sgn[1:-1, 0]), "right": (vals[1:-1, -1], sgn[1:-1, -1])}[side]
+    v, s = line
+    ok = np.isfinite(v)
+    if ok.sum() < 3:
+        return None
+    v, s = v[ok], s[ok]
+    return float(np.mean(s * (v - v.mean())))
+
+
+def check_checkerboard(gray: np.ndarray, board, px: np.ndarray, settings) -> tuple[str | None, str | None, dict]:
+    """(reason code or None, reason or None, metrics) for a full checkerboard grid `px` (id order).
+
+    Codes: "geometry", "contrast", "inverted", "border", "beyond". Metrics (for the detections file):
+    max_residual_sq, min_square_contrast (fraction of the board's range), ring alternation per side.
+    """
+    nx, ny = board.inner_x, board.inner_y
+    g = np.asarray(px, float).reshape(ny, nx, 2)
+    res = geometry_residuals(board, px)
+    metrics = {"max_residual_sq": round(float(res.max()), 4)}
+    worst = int(np.argmax(res))
+    if res[worst] > settings.max_residual_sq:
+        return ("geometry", f"corner {worst} is {res[worst]:.2f} squares off the homography of its neighbours "
+                f"(> {settings.max_residual_sq:g}): the grid is not a regular checkerboard (a row or column "
+                "on the border or on something else)", metrics)
+    e2 = _extend(g, 2)
+    vals = _cell_values(gray, e2)  # (ny + 3, nx + 3): two rings around the (ny - 1) x (nx - 1) inner cells
+    # square (row, col) of the board for cell (i, j) of e2: (i - 1, j - 1); square (0, 0) is black
+    ii, jj = np.meshgrid(np.arange(ny + 3) - 1, np.arange(nx + 3) - 1, indexing="ij")
+    sgn = np.where((ii + jj) % 2 == 0, -1.0, 1.0)  # +1 where white is expected
+    inner = vals[2:-2, 2:-2]
+    isg = sgn[2:-2, 2:-2]
+    if not np.all(np.isfinite(inner)):
+        return "geometry", "squares of the grid lie outside the image", metrics
+    white = np.median(inner[isg > 0])
+    black = np.median(inner[isg < 0])
+    span = white - black
+    if span <= 0:
+        return ("inverted", "the squares between the corners are white where the board has black ones: the grid "
+                "is shifted by one square (or the board is not the spec's)", metrics)
+    # each square against the mean of its 4 neighbours (inside the grid's ring of squares) in the checker's sense
+    v1 = vals[1:-1, 1:-1]
+    s1 = sgn[1:-1, 1:-1]
+    with np.errstate(invalid="ignore"):
+        nbm = np.nanmean(np.stack([np.pad(v1, 1, constant_values=np.nan)[a:a + v1.shape[0], b:b + v1.shape[1]]
+                                   for a, b in ((0, 1), (2, 1), (1, 0), (1, 2))]), axis=0)
+    local = (s1 * (v1 - nbm) / span)[1:-1, 1:-1]  # the inner squares, against all their neighbours
+    metrics["min_square_contrast"] = round(float(np.nanmin(local)), 4)
+    if np.nanmin(local) < settings.min_square_contrast:
+        r, c = np.unravel_index(int(np.nanargmin(local)), local.shape)
+        return ("contrast", f"square (row {r + 1}, column {c + 1}) has contrast {np.nanmin(local):.2f} of the board's "
+                f"range against its neighbours (< {settings.min_square_contrast:g}): not a checker square "
+                "(glare, a reflection, or the grid is not on the board)", metrics)
+    ring1, ring2 = {}, {}
+    for side in _SIDES:
+        a1 = _side_alternation(vals[1:-1, 1:-1], sgn[1:-1, 1:-1], side)
+        a2 = _side_alternation(vals, sgn, side)
+        ring1[side] = None if a1 is None else round(a1 / span, 3)
+        ring2[side] = None if a2 is None else round(a2 / span, 3)
+    metrics["ring_alternation"] = ring1
+    metrics["beyond_alternation"] = ring2
+    need = settings.min_square_contrast / 2  # a ring's alternation is half a square's contrast
+    flat = [s for s in _SIDES if ring1[s] is not None and ring1[s] < need]
+    if flat:
+        return ("border", f"no checker squares beyond the grid's {' and '.join(flat)} side(s) (alternation "
+                f"{', '.join(f'{ring1[s]:.2f}' for s in flat)} < {need:g}): that row/column of corners lies on the "
+                "board's border (paper margin against the backing), or the grid is turned", metrics)
+    more = [s for s in _SIDES if ring2[s] is not None and ring2[s] > 2 * need]
+    if more:
+        return ("beyond", f"the checker pattern continues beyond the grid's {' and '.join(more)} side(s): the printed "
+                f"board has more squares than the spec {board.spec}; count its inner corners", metrics)
+    return None, None, metrics
+
+
+def board_axis_angles(board, px: np.ndarray) -> np.ndarray | float:
+    """In-image angle (rad, modulo pi) of the board's x axis: from the mean of the rows' first corners to the
+    mean of their last corners."""
+    g = np.asarray(px, float).reshape(board.inner_y, board.inner_x, 2)
+    d = g[:, -1].mean(axis=0) - g[:, 0].mean(axis=0)
+    return float(np.arctan2(d[1], d[0]) % np.pi)
+
+
+def turned_views(angles: dict, max_turn_deg: float, min_views: int = 5, consensus: float = 0.8) -> dict:
+    """{frame: turn (deg)} of the views whose board x axis is turned more than `max_turn_deg` from the consensus
+    of the views (angles modulo 180°, circular mean of doubled angles); none when fewer than `min_views` views
+    or when fewer than `consensus` of them agree within `max_turn_deg / 2` (a session that turns the board
+    on purpose)."""
+    if len(angles) < min_views or max_turn_deg >= 90:
+        return {}
+    keys = list(angles)
+    a = np.array([angles[k] for k in keys])
+    z = np.exp(2j * a)
+    mean = np.angle(np.median(z.real) + 1j * np.median(z.imag)) / 2
+    dev = np.degrees(np.abs((a - mean + np.pi / 2) % np.pi - np.pi / 2))
+    if np.mean(dev <= max_turn_deg / 2) < consensus:
+        return {}
+    return {k: float(d) for k, d in zip(keys, dev) if d > max_turn_deg}
