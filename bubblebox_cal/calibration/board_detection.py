@@ -33,10 +33,6 @@ class DetectionError(InputError):
 
 
 DETECTORS = ("auto", "classic", "sb", "charuco")
-DETECTOR_HELP = ("board detector: auto (default: checkerboards try OpenCV's classic findChessboardCorners + "
-                 "cornerSubPix, then findChessboardCornersSB on a half-size image, then SB at full size; ChArUco "
-                 "targets use the ChArUco detector), classic, sb (findChessboardCornersSB, then its exhaustive "
-                 "search), charuco")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -215,14 +211,12 @@ class _Detector:
 
         size = (board.inner_x, board.inner_y)
         mode = self.settings.detector
+        flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
         if mode in ("auto", "classic"):
-            flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
             # on the image flattened to its local black-to-white range first: glare and uneven light make the
             # classic detector fail (slowly) on the raw image, and it is faster on the flattened one
             ok, c = cv2.findChessboardCorners(flatten_illumination(gray), size, flags=flags)
             yield "classic", (c.reshape(-1, 2).astype(np.float64) if ok and c is not None else None)
-            ok, c = cv2.findChessboardCorners(gray, size, flags=flags)
-            yield "classic-raw", (c.reshape(-1, 2).astype(np.float64) if ok and c is not None else None)
         if mode == "auto":
             h, w = gray.shape
             if max(h, w) >= 1000:  # SB's cost grows with the image: a half-size image is 4x cheaper
@@ -230,6 +224,9 @@ class _Detector:
                 ok, c = cv2.findChessboardCornersSB(small, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
                 # pixel centres: full = 2 * half + 0.5
                 yield "sb-half", (c.reshape(-1, 2).astype(np.float64) * 2 + 0.5 if ok and c is not None else None)
+        if mode in ("auto", "classic"):  # the raw image last: a failing classic search there can take seconds
+            ok, c = cv2.findChessboardCorners(gray, size, flags=flags)
+            yield "classic-raw", (c.reshape(-1, 2).astype(np.float64) if ok and c is not None else None)
         if mode in ("auto", "sb"):
             ok, c = cv2.findChessboardCornersSB(gray, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
             yield "sb", (c.reshape(-1, 2).astype(np.float64) if ok and c is not None else None)
@@ -280,10 +277,11 @@ class _Detector:
             if hint:
                 return ids, px, f"{reason}; {hint}", extra | {"reason_code": "spec_counts_squares"}
             return ids, px, f"{d}: {reason}", extra
+        mode = {"detector": self.settings.detector}
         if hint:
             return None, None, f"no {b.inner_x} x {b.inner_y} checkerboard found; {hint}", \
-                {"reason_code": "spec_counts_squares"}
-        return None, None, f"no {b.inner_x} x {b.inner_y} checkerboard found", {}
+                mode | {"reason_code": "spec_counts_squares"}
+        return None, None, f"no {b.inner_x} x {b.inner_y} checkerboard found", mode
 
     def _spec_hint(self, gray) -> str | None:
         """When the spec's grid is not there: is the board one corner smaller each way (the spec counts
@@ -561,10 +559,15 @@ def _run_pool(tasks, n_workers, board, settings, record):
         with ProcessPoolExecutor(n_workers, mp_context=mp.get_context(method), initializer=_init_worker,
                                  initargs=(board.to_dict(), settings.to_dict())) as ex:
             futures = [ex.submit(_work_batch, tasks[i:i + 4]) for i in range(0, len(tasks), 4)]
-            for fut in as_completed(futures):
-                for c, f, res in fut.result():
-                    record(c, f, res)
-                    done.add((c, f))
+            try:
+                for fut in as_completed(futures):
+                    for c, f, res in fut.result():
+                        record(c, f, res)
+                        done.add((c, f))
+            except DetectionError:  # a refusal (wrong spec): do not wait for the remaining images
+                for fut in futures:
+                    fut.cancel()
+                raise
     except (BrokenProcessPool, OSError) as e:
         print(f"detection: worker processes failed ({type(e).__name__}: {e}); continuing in this process",
               file=sys.stderr)
@@ -748,15 +751,25 @@ def default_detections_path(session: Session) -> Path:
 
 def detect_session(session, board, *, out: str | os.PathLike | None = None, workers: int | None = None,
                    resume: bool = True, progress: bool = True, cameras: list[str] | None = None,
-                   settings: DetectorSettings | None = None, save_interval_s: float = 2.0) -> Detections:
+                   settings: DetectorSettings | None = None, save_interval_s: float = 2.0,
+                   detector: str | None = None, report=None) -> Detections:
     """Detect `board` in every image of `session` (a Session, a session folder, one or two image folders).
 
     Writes the detections file `out` (default SESSION/detections.json) atomically every `save_interval_s`
     and at the end. With `resume`, images already finished in an existing file (same board, same settings)
-    are not redone; unreadable images are retried. `workers`: processes (default: the available cores).
+    are not redone; unreadable images are retried (and checkerboard results of the earlier, unchecked
+    detector, which carry no `detector` field). `workers`: processes (default: the available cores).
+    `detector`: one of DETECTORS (overrides `settings.detector`). `report`: a callable given one line per
+    image that is not used (rejected, not found, unreadable) with its reason, at the end (e.g. print to stderr).
+
+    A checkerboard spec that counts squares instead of inner corners is refused (DetectionError) as soon as
+    the first images show the smaller board and none shows the spec's.
     """
     board = load_target(board)
     settings = settings or DetectorSettings()
+    if detector:
+        settings = dataclasses.replace(settings, detector=detector)
+    check_detector(board, settings.detector)
     sess = _as_session(session)
     cams = list(cameras) if cameras else sess.cameras
     for c in cams:
@@ -795,7 +808,8 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
         cam["width"], cam["height"] = info.width, info.height
         for rec in sess.frames(c):
             done = cam["images"].get(rec.frame)
-            if done is not None and done.get("status") in FINISHED and done.get("file") == rec.path.name:
+            if done is not None and done.get("status") in FINISHED and done.get("file") == rec.path.name and \
+                    (board.kind != "checkerboard" or "detector" in done or done.get("wrong_size")):
                 continue
             tasks.append((c, rec.frame, str(rec.path)))
     n_workers = workers or len(os.sched_getaffinity(0))
@@ -805,6 +819,7 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
         bar = progress_bar(len(tasks), f"detect {board.spec}", "img", leave=False)
     last = time.monotonic()
     file_of = {(c, f): Path(p).name for c, f, p in tasks}
+    tally = {"found": 0, "spec": 0, "hint": ""}
 
     def record(c, f, res):
         nonlocal last
@@ -818,6 +833,16 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
         det.cameras[c]["images"][int(f)] = res
         if bar is not None:
             bar.update(1)
+        tally["found"] += res.get("status") == "found"
+        if res.get("reason_code") == "spec_counts_squares":
+            tally["spec"] += 1
+            tally["hint"] = res.get("reason", "")
+        if tally["spec"] >= 3 and tally["found"] == 0:
+            det.save(out)
+            hint = tally["hint"].split("; ", 1)[-1]
+            raise DetectionError(f"{sess.root}: --target {board.spec}: the first {tally['spec']} images show a "
+                                 f"{board.inner_x - 1} x {board.inner_y - 1} inner-corner board and none a "
+                                 f"{board.inner_x} x {board.inner_y} one: {hint}")
         if time.monotonic() - last > save_interval_s:
             det.save(out)
             last = time.monotonic()
@@ -833,8 +858,56 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
         if bar is not None:
             bar.close()
         det.save(out)
+    if board.kind == "checkerboard":
+        _orientation_pass(det, settings)
+        det.save(out)
     det.missing = list(sess.missing)
+    if report is not None:
+        for line in problem_lines(det, cams):
+            report(line)
     return det
+
+
+def _orientation_pass(det: "Detections", settings: DetectorSettings) -> None:
+    """Reject the views whose board axes are turned from the consensus of the camera's other views
+    (board_checks.turned_views; a 90° turn is the signature of a grid made of border rows), and give back
+    views an earlier pass rejected when the consensus no longer says so."""
+    from bubblebox_cal.calibration.board_checks import board_axis_angles, turned_views
+
+    b = det.board
+    if b.inner_x == b.inner_y:
+        return  # a square grid turned 90° is the same grid
+    for c in det.camera_names:
+        imgs = det.cameras[c]["images"]
+        cand = {k: r for k, r in imgs.items() if r.get("status") == "found" or r.get("reason_code") == "turned"}
+        angles = {k: board_axis_angles(b, np.asarray(r["pixels"], float)) for k, r in cand.items()
+                  if len(r.get("pixels", ())) == b.n_corners}
+        turned = turned_views(angles, settings.max_turn_deg)
+        for k, r in cand.items():
+            if k in turned:
+                r.update(status="rejected", reason_code="turned",
+                         reason=f"the board's axes are turned {turned[k]:.0f}° from the other {len(angles) - 1} views' "
+                                f"(> {settings.max_turn_deg:g}°): a grid built from the border rows of a board held "
+                                "like the others; if the board really was turned, detect it with a separate "
+                                "session")
+            elif r.get("reason_code") == "turned":
+                r.update(status="found")
+                r.pop("reason_code", None)
+                r.pop("reason", None)
+
+
+def problem_lines(det: "Detections", cameras=None, skip_unusable: bool = False) -> list[str]:
+    """One line per image that is not used: `CAMERA frame N (FILE): STATUS: REASON`; `skip_unusable` leaves
+    out the images `Detections.unusable_images` lists (unreadable, wrong size)."""
+    out = []
+    for c in cameras or det.camera_names:
+        for k, status, reason in det.problems(c):
+            r = det.cameras[c]["images"][k]
+            if skip_unusable and (status == "unreadable" or r.get("wrong_size")):
+                continue
+            f = r.get("file", "")
+            out.append(f"{c} frame {k} ({f}): {status.replace('_', ' ')}: {reason}")
+    return out
 
 
 def corners_vnl_text(det: "Detections", cameras=None) -> str:

@@ -1,6 +1,7 @@
 """`bubblebox-cal detect`: find the board in every image of a session (parallel, resumable)."""
 from __future__ import annotations
 
+from bubblebox_cal.cli.options import add_detector_argument
 from bubblebox_core.arg_types import number_in, positive_float, positive_int
 
 HELP = "detect a checkerboard/ChArUco board in every image of a session, one folder or two folders"
@@ -23,6 +24,7 @@ def add_arguments(p):
     p.add_argument("--min-corners", type=positive_int, default=8, help="fewest corners for a usable view (default 8)")
     p.add_argument("--max-blur", type=positive_float, default=3.0, help="largest edge blur, px sigma (default 3)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_detector_argument(p)
     p.add_argument("--corners-vnl", metavar="FILE",
                    help="also write the detections as mrcal's corners.vnl (mrcal-calibrate-cameras --corners-cache "
                         "FILE 'cam0/*.png' ..., run in the session folder)")
@@ -35,7 +37,8 @@ def run(args) -> int:
     det = detect_session(args.session if len(args.session) > 1 else args.session[0], args.target,
                          out=args.out, workers=args.workers, resume=not args.no_resume,
                          progress=not args.no_progress, cameras=args.camera,
-                         settings=DetectorSettings(min_corners=args.min_corners, max_blur_px=args.max_blur))
+                         settings=DetectorSettings(min_corners=args.min_corners, max_blur_px=args.max_blur,
+                                                  detector=args.detector))
     counts = det.counts()
     lines = [f"{det.path}: {det.board.spec}"]
     if args.corners_vnl:
@@ -46,11 +49,8 @@ def run(args) -> int:
         lines.append(f"mrcal corners: {args.corners_vnl}")
     for cam, n in counts.items():
         lines.append(f"  {cam}: " + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in n.items()))
-        probs = det.problems(cam)
-        for f, status, reason in probs[:8]:
+        for f, status, reason in det.problems(cam):  # every image not used, with its reason
             lines.append(f"    frame {f}: {status.replace('_', ' ')}: {reason}")
-        if len(probs) > 8:
-            lines.append(f"    ... {len(probs) - 8} more (--json lists all)")
     lines += [f"  missing: {m}" for m in det.missing]
     emit(args, {"detections": str(det.path), "target": det.board.spec, "counts": counts,
                 "corners_vnl": args.corners_vnl,

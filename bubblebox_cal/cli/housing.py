@@ -1,6 +1,7 @@
 """`bubblebox-cal housing SESSION --target SPEC --intrinsics CAM --port flat|dome --out DIR`."""
 from __future__ import annotations
 
+from bubblebox_cal.cli.options import add_detector_argument
 from bubblebox_core.arg_types import nonneg_float, number_in, positive_float
 from bubblebox_core.cli import emit
 
@@ -25,6 +26,7 @@ def add_arguments(p):
     p.add_argument("--dome-radius", type=positive_float, default=0.05, help="dome: inner radius, m (0.05)")
     p.add_argument("--estimate-intrinsics", action="store_true", help="estimate the lens jointly")
     p.add_argument("--out", required=True, help="output folder")
+    add_detector_argument(p)
 
 
 def run(args) -> int:
@@ -35,6 +37,7 @@ def run(args) -> int:
     from bubblebox_cal.calibration.session_views import views_from_session
     from bubblebox_cal.calibration.targets import load_target
     from bubblebox_cal.calibration.workflows import calibrate_housing
+    from bubblebox_cal.cli.options import print_problem
     from bubblebox_cal.geometry.camera import Camera
 
     board = load_target(args.target)
@@ -49,7 +52,8 @@ def run(args) -> int:
 
             h = DomePort([0, 0, 0], args.dome_radius, args.glass_thickness, args.glass_index, args.water_index)
         cam = Camera(cam.lens, h)
-    names, views = views_from_session(args.session, board, progress=not args.json)
+    names, views = views_from_session(args.session, board, progress=not args.json, detector=args.detector,
+                                      report=print_problem)
     name = args.camera or names[0]
     views = [v for v in views if v.camera == name]
     rep = calibrate_housing(cam, views, lens_params=cam.lens.param_names if args.estimate_intrinsics else ())

@@ -1,6 +1,7 @@
 """`bubblebox-cal intrinsics`: perspective (in-air) calibration of each camera of a session."""
 from __future__ import annotations
 
+from bubblebox_cal.cli.options import add_detector_argument
 from bubblebox_core.arg_types import number_in, positive_float
 
 HELP = "in-air intrinsic calibration (OpenCV or mrcal backend) from a session or image folders"
@@ -29,12 +30,13 @@ def add_arguments(p):
     p.add_argument("--workers", type=number_in(int, 1, 512), help="detection processes (default: all available cores)")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--no-progress", action="store_true")
+    add_detector_argument(p)
 
 
 def run(args) -> int:
     from pathlib import Path
 
-    from bubblebox_cal.calibration.board_detection import detect_session
+    from bubblebox_cal.calibration.board_detection import detect_session, problem_lines
     from bubblebox_cal.calibration.intrinsics import (
         CalibrationError,
         calibrate_intrinsics,
@@ -50,11 +52,13 @@ def run(args) -> int:
     if args.backend == "mrcal":
         require_mrcal("intrinsics --backend mrcal (the default; --backend opencv works without it)")
     det = detect_session(sess, args.target, out=args.detections or out / "detections.json",
-                         workers=args.workers, progress=not args.no_progress, cameras=args.camera)
+                         workers=args.workers, progress=not args.no_progress, cameras=args.camera,
+                         detector=args.detector)
     bad = det.unusable_images()
     doc = {"detections": str(det.path), "cameras": {}, "unusable_images": bad, "missing_files": det.missing}
     lines = [f"skipped {b['camera']} frame {b['frame']} ({b['file']}): {b['reason']}" for b in bad]
     lines += [f"missing: {m}" for m in det.missing]
+    lines += [f"skipped {p}" for p in problem_lines(det, args.camera, skip_unusable=True)]
     for cam in (args.camera or det.camera_names):
         obs = det.observations(cam)
         counts = det.counts(cam)

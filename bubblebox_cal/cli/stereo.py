@@ -1,6 +1,7 @@
 """`bubblebox-cal stereo SESSION --target SPEC --cameras CAM0,CAM1 --out DIR`."""
 from __future__ import annotations
 
+from bubblebox_cal.cli.options import add_detector_argument
 from bubblebox_core.arg_types import nonneg_int
 from bubblebox_core.cli import emit
 from bubblebox_core.errors import InputError
@@ -24,6 +25,7 @@ def add_arguments(p):
     p.add_argument("--world-board-mount", choices=("plumb", "level"), default="plumb",
                    help="how the reference board was mounted (default plumb: vertical, rows horizontal, top up)")
     p.add_argument("--out", required=True, help="output folder")
+    add_detector_argument(p)
 
 
 def _phase_printer(prefix: str):
@@ -44,12 +46,14 @@ def run(args) -> int:
     from bubblebox_cal.calibration.session_views import views_from_session
     from bubblebox_cal.calibration.targets import load_target
     from bubblebox_cal.calibration.workflows import calibrate_stereo
+    from bubblebox_cal.cli.options import print_problem
     from bubblebox_cal.geometry.rig import Rig
 
     files = [f for f in args.cameras.split(",") if f]
     board = load_target(args.target)
     cams = [load_camera(f) for f in files]
-    names, views = views_from_session(args.session, board, progress=not args.json)
+    names, views = views_from_session(args.session, board, progress=not args.json, detector=args.detector,
+                                      report=print_problem)
     if len(names) != len(cams):
         raise InputError(f"the session has cameras {names} but --cameras gives {len(cams)} files")
     rep = calibrate_stereo(dict(zip(names, cams)), views, refine_housings=args.refine_housings,

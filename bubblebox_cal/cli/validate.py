@@ -1,6 +1,7 @@
 """`bubblebox-cal validate BUNDLE [--session SESSION --target SPEC]`: the validation gates and the verdict."""
 from __future__ import annotations
 
+from bubblebox_cal.cli.options import add_detector_argument
 from bubblebox_core.arg_types import number_in
 
 HELP = "validate a bundle against a session's board views (or re-check it); exit 0 PASS, 1 WARN/FAIL"
@@ -17,6 +18,7 @@ def add_arguments(p):
     p.add_argument("bundle", help="bundle .json file or directory with bundle.json")
     p.add_argument("--session", help="capture session (or image folders) showing the board to both cameras")
     p.add_argument("--target", help="board spec or board file, e.g. checkerboard:9x6:0.025")
+    add_detector_argument(p)
     p.add_argument("--observations", help="JSON {observations: {camera: {frame: {ids, pixels}}}, target?}")
     p.add_argument("--profile", help="thresholds profile (.json or .toml); default: the built-in profile")
     p.add_argument("--cameras", nargs=2, metavar=("A", "B"), help="the stereo pair to check (default: first two)")
@@ -179,15 +181,16 @@ def run(args) -> int:
     if args.observations:
         _check_ids(args.observations, obs, board)
     if args.session:
-        from bubblebox_cal.calibration.board_detection import detect_session
+        from bubblebox_cal.calibration.board_detection import detect_session, problem_lines
 
-        det = detect_session(args.session, board, progress=True)
+        det = detect_session(args.session, board, progress=True, detector=args.detector)
         obs = {c: det.observations(c) for c in det.camera_names}
         session_info = {"session": str(args.session), "detections": str(det.path) if det.path else None,
                         "counts": det.counts(), "unusable_images": det.unusable_images(),
                         "missing_files": det.missing}
         warnings += [f"skipped {b['camera']} frame {b['frame']} ({b['file']}): {b['reason']}"
                      for b in det.unusable_images()]
+        warnings += [f"skipped {p}" for p in problem_lines(det, skip_unusable=True)]
         warnings += [f"missing: {m}" for m in det.missing]
     rig = rig_of(doc, str(f))
     try:
