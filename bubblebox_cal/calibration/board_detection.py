@@ -9,6 +9,7 @@ finished images. Per image: status `found` / `not_found` / `rejected` (with a re
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import os
 import time
 from pathlib import Path
@@ -212,14 +213,21 @@ class _Detector:
         size = (board.inner_x, board.inner_y)
         mode = self.settings.detector
         flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
+        h, w = gray.shape
+        half = max(h, w) >= 1000  # the detectors' cost grows with the image: a half-size image is 4x cheaper
         if mode in ("auto", "classic"):
-            # on the image flattened to its local black-to-white range first: glare and uneven light make the
-            # classic detector fail (slowly) on the raw image, and it is faster on the flattened one
-            ok, c = cv2.findChessboardCorners(flatten_illumination(gray), size, flags=flags)
-            yield "classic", (c.reshape(-1, 2).astype(np.float64) if ok and c is not None else None)
+            # on the image flattened to its local black-to-white range: glare and uneven light make the classic
+            # detector fail (slowly) on the raw image; at half size when the image is large (refined at full)
+            flat = flatten_illumination(gray)
+            if half:
+                small = cv2.resize(flat, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+                ok, c = cv2.findChessboardCorners(small, size, flags=flags)
+                yield "classic", (c.reshape(-1, 2).astype(np.float64) * 2 + 0.5 if ok and c is not None else None)
+            else:
+                ok, c = cv2.findChessboardCorners(flat, size, flags=flags)
+                yield "classic", (c.reshape(-1, 2).astype(np.float64) if ok and c is not None else None)
         if mode == "auto":
-            h, w = gray.shape
-            if max(h, w) >= 1000:  # SB's cost grows with the image: a half-size image is 4x cheaper
+            if half:
                 small = cv2.resize(gray, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
                 ok, c = cv2.findChessboardCornersSB(small, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
                 # pixel centres: full = 2 * half + 0.5
@@ -235,14 +243,21 @@ class _Detector:
                                                 cv2.CALIB_CB_EXHAUSTIVE)
             yield "sb-exhaustive", (c.reshape(-1, 2).astype(np.float64) if ok and c is not None else None)
 
-    def _checked_grid(self, gray, board: Board, *, first_only: bool = False):
+    def _checked_grid(self, gray, board: Board, *, first_only: bool = False, on_first_failure=None):
         """The first candidate that passes every check: (detector, px in id order, None, metrics), or (None,
-        the last rejected candidate's px or None, [(detector, code, reason)...], {})."""
+        the last rejected candidate's px or None, [(detector, code, reason)...], {}). `on_first_failure()`:
+        called when the first (fast) candidate failed; True stops the search (the slow detectors are skipped)."""
         from bubblebox_cal.calibration.board_checks import check_checkerboard
 
         rejected = []
         last = None
-        for name, corners in self._candidates(gray, board):
+        it = self._candidates(gray, board)  # lazy: a candidate's detector runs only when it is drawn
+        for i in itertools.count():
+            if i == 1 and on_first_failure is not None and on_first_failure():
+                break
+            name, corners = next(it, (None, None))
+            if name is None:
+                break
             if corners is None:
                 continue
             px = _canonical_checkerboard_order(gray, board, corners)
@@ -266,10 +281,16 @@ class _Detector:
     def _checkerboard(self, gray):
         b = self.board
         ids = np.arange(b.n_corners)
-        name, px, rejected, metrics = self._checked_grid(gray, b)
+        probe = {}
+
+        def spec_probe() -> bool:  # the smaller board found and checked: the spec's grid cannot be there
+            probe["hint"] = self._spec_hint(gray)
+            return probe["hint"] is not None
+
+        name, px, rejected, metrics = self._checked_grid(gray, b, on_first_failure=spec_probe)
         if name is not None:
             return ids, px, None, {"detector": name, "checks": metrics}
-        hint = self._spec_hint(gray)
+        hint = probe["hint"] if "hint" in probe else self._spec_hint(gray)
         if rejected:
             d, code, reason, metrics = rejected[0]
             extra = {"detector": d, "reason_code": code, "checks": metrics,
