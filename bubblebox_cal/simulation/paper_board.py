@@ -69,6 +69,54 @@ def _bbox(camera: Camera, camera_from_board: np.ndarray, ext: tuple[float, float
     return r0, r1, c0, c1
 
 
+RAY_STEP = 4  # sub-pixel samples between exact back-projections; bilinear in between (smooth: < 1e-3 px)
+
+
+def _interp_matrix(n: int, step: int) -> tuple[np.ndarray, np.ndarray]:
+    """Node indices (0, step, ..., covering n - 1) and the (n, nodes) linear-interpolation matrix."""
+    nodes = np.arange(0, n, step)
+    if nodes[-1] != n - 1:
+        nodes = np.r_[nodes, n - 1]
+    j = np.arange(n)
+    k = np.minimum(np.searchsorted(nodes, j, side="right") - 1, len(nodes) - 2) if len(nodes) > 1 else \
+        np.zeros(n, int)
+    W = np.zeros((n, len(nodes)))
+    if len(nodes) == 1:
+        W[:, 0] = 1.0
+        return nodes, W
+    t = (j - nodes[k]) / (nodes[k + 1] - nodes[k])
+    W[j, k] = 1 - t
+    W[j, k + 1] = t
+    return nodes, W
+
+
+def _board_coordinates(camera: Camera, T: np.ndarray, u: np.ndarray, v: np.ndarray, ext):
+    """Board-plane coordinates X, Y (m) of the rays of sub-pixels u (columns) x v (rows), flattened, and
+    whether each ray hits the rectangle `ext`. Exact back-projection (lens + housing) every RAY_STEP samples,
+    bilinear interpolation of the plane coordinates in between."""
+    ni, Wu = _interp_matrix(len(u), RAY_STEP)
+    nj, Wv = _interp_matrix(len(v), RAY_STEP)
+    uu, vv = np.meshgrid(u[ni], v[nj])
+    o, d, ok = camera.backproject_valid(np.stack([uu.ravel(), vv.ravel()], 1))
+    board_from_camera = poses.invert(T)
+    R, t = board_from_camera[:3, :3], board_from_camera[:3, 3]
+    ob = o @ R.T + t
+    db = d @ R.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = -ob[:, 2] / db[:, 2]
+        Xc = ob[:, 0] + lam * db[:, 0]
+        Yc = ob[:, 1] + lam * db[:, 1]
+    good = ok & (lam > 0) & np.isfinite(Xc) & np.isfinite(Yc)
+    shape = (len(nj), len(ni))
+    Xc = np.where(good, Xc, 1e3).reshape(shape)
+    Yc = np.where(good, Yc, 1e3).reshape(shape)
+    X = (Wv @ Xc @ Wu.T).ravel()
+    Y = (Wv @ Yc @ Wu.T).ravel()
+    valid = (Wv @ good.reshape(shape).astype(float) @ Wu.T).ravel() > 0.999
+    hit = valid & (X >= ext[0]) & (X <= ext[1]) & (Y >= ext[2]) & (Y <= ext[3])
+    return np.where(hit, X, 0.0), np.where(hit, Y, 0.0), hit
+
+
 def _texture_field(seed: int, ext, res_m: float = 0.001) -> tuple[np.ndarray, float, float]:
     """A zero-mean unit-ish random field over the backing's extent: fine grain plus blotches."""
     import cv2
@@ -102,19 +150,7 @@ def render_paper_view(camera: Camera, camera_from_board, board: Board, look: Pap
     if r1 > r0 and c1 > c0:
         u = (np.arange(c0 * s, c1 * s) + 0.5) / s - 0.5
         v = (np.arange(r0 * s, r1 * s) + 0.5) / s - 0.5
-        uu, vv = np.meshgrid(u, v)
-        o, d, ok = camera.backproject_valid(np.stack([uu.ravel(), vv.ravel()], 1))
-        board_from_camera = poses.invert(T)
-        R, t = board_from_camera[:3, :3], board_from_camera[:3, 3]
-        ob = o @ R.T + t
-        db = d @ R.T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            lam = -ob[:, 2] / db[:, 2]
-            X = ob[:, 0] + lam * db[:, 0]
-            Y = ob[:, 1] + lam * db[:, 1]
-        hit = ok & (lam > 0) & (X >= ext[0]) & (X <= ext[1]) & (Y >= ext[2]) & (Y <= ext[3])
-        X = np.where(hit, X, 0.0)
-        Y = np.where(hit, Y, 0.0)
+        X, Y, hit = _board_coordinates(camera, T, u, v, ext)
         on_paper = (X >= -m) & (X <= gw + m) & (Y >= -m) & (Y <= gh + m)
         in_grid = (X >= 0) & (X < gw) & (Y >= 0) & (Y < gh)
         sq = board.square_size
