@@ -190,6 +190,22 @@ def test_session_finds_all_names_the_turned_view(tmp_path):
     assert any("turned" in line and "006.png" in line for line in bd.problem_lines(again))
 
 
+def test_detect_cli_names_every_rejected_image(tmp_path, capsys):
+    import json
+
+    from bubblebox_cal.cli import main
+
+    Hs = [_homography((5 * k - 10, 8 - 4 * k, 3 * k), (0.05 * (k - 2), 0.0, 1.0 + 0.06 * k)) for k in range(5)]
+    Hs.append(_homography((10, 5, 90), (0.0, 0.0, 1.1)))
+    d, _ = _folder(tmp_path, Hs)
+    rc = main(["detect", str(d), "--target", BOARD.spec, "--out", str(tmp_path / "d.json"), "--workers", "1",
+               "--no-progress", "--detector", "classic", "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert rc == 0 and doc["counts"]["cam0"]["found"] == 5 and doc["counts"]["cam0"]["rejected"] == 1
+    (frame, status, reason), = doc["problems"]["cam0"]
+    assert frame == 5 and status == "rejected" and "turned" in reason
+
+
 def test_spec_counting_squares_is_refused(tmp_path):
     Hs = [_homography((5 * k, -5 * k, 2 * k), (0.0, 0.0, 1.0 + 0.1 * k)) for k in range(4)]
     d, _ = _folder(tmp_path, Hs)
