@@ -23,9 +23,9 @@ $(STAMP): pyproject.toml tools/find-python312.sh | apt
 	  py=$$(bash tools/find-python312.sh); echo "venv: creating $(VENV) with $$py"; \
 	  "$$py" -m venv $(VENV); fi
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test,cameras]'
+	$(PY) -m pip install -q -e '.[test,cameras,cluster]'
 	$(PY) -m pip install -q --no-deps mrcal==$(MRCAL_VERSION)
-	$(PY) -c 'import numpy, scipy, cv2, mrcal, serial, gi; print("venv ok: numpy", numpy.__version__, "cv2", cv2.__version__, "mrcal ok")'
+	$(PY) -c 'import numpy, scipy, cv2, mrcal, serial, gi, distributed; print("venv ok: numpy", numpy.__version__, "cv2", cv2.__version__, "mrcal ok")'
 	@touch $(STAMP)
 
 firmware: apt

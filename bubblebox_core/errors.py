@@ -58,6 +58,21 @@ def require_mrcal(purpose: str):
                                 f"{MRCAL_INSTALL}") from None
 
 
+DASK_INSTALL = 'pip install "bubblebox[cluster]"  (or: pip install "dask[distributed]")'
+
+
+def require_dask_distributed(purpose: str):
+    """Import and return `distributed` (Dask's cluster scheduler), or raise MissingDependency naming `purpose`
+    and the install command. Optional: only `reconstruct-batch` needs it (the `cluster` extra)."""
+    import importlib
+
+    try:
+        return importlib.import_module("distributed")
+    except ImportError:
+        raise MissingDependency(f"{purpose} needs Dask distributed, which is not installed; install it with: "
+                                f"{DASK_INSTALL}") from None
+
+
 __all__ = ["BubbleboxError", "InputError", "CheckFailed", "HardwareError", "MissingDependency", "MRCAL_INSTALL",
-           "require_mrcal",
+           "require_mrcal", "DASK_INSTALL", "require_dask_distributed",
            "EXIT_OK", "EXIT_CHECK_FAILED", "EXIT_USAGE", "EXIT_INTERNAL"]

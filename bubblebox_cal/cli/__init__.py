@@ -23,6 +23,7 @@ COMMANDS: list[tuple[str, str]] = [
     ("lens-convert", "bubblebox_cal.cli.lens_convert"),
     ("simulate-bubbles", "bubblebox_cal.cli.simulate_bubbles"),
     ("reconstruct", "bubblebox_cal.cli.reconstruct"),
+    ("reconstruct-batch", "bubblebox_cal.cli.reconstruct_batch"),
     ("health", "bubblebox_cal.cli.health"),
 ]
 

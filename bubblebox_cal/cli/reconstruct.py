@@ -27,6 +27,19 @@ def add_arguments(p):
     p.add_argument("bundle", help="calibration bundle (.json or a folder holding bundle.json)")
     p.add_argument("sequence", nargs="+", help="session folder, or LEFT_DIR RIGHT_DIR")
     p.add_argument("--out", required=True, help="output folder")
+    add_reconstruction_options(p)
+    p.add_argument("--workers", type=number_in(int, 1, 512), default=1,
+                   help="processes for the per-frame work (default 1; frames are independent up to tracking, "
+                        "so N cores give ~N times the frames per second, docs/benchmarks.md)")
+    p.add_argument("--up", choices=("auto",), default=None,
+                   help="'auto': estimate the vertical from the bubbles' mean rise direction (flagged) where the "
+                        "bundle has no world frame; default: the bundle's world frame (refused without one)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def add_reconstruction_options(p):
+    """The options of the pipeline itself (shared with `reconstruct-batch`)."""
     p.add_argument("--fps", type=positive_float, default=None, help="frame rate (Hz) where frames carry no timestamps")
     p.add_argument("--allow-unvalidated", action="store_true",
                    help="accept a NOT_VALIDATED bundle (results are flagged as such)")
@@ -49,30 +62,75 @@ def add_arguments(p):
                    help="3D size: 'cone' (default: the vertical spheroid tangent to the rays of both contours, the "
                         "intersection of the two viewing cones, sub-pixel edges) or 'moments' (second moments of "
                         "the back-projected silhouettes, ~15 %% faster per sequence)")
-    p.add_argument("--workers", type=number_in(int, 1, 512), default=1,
-                   help="processes for the per-frame work (default 1; frames are independent up to tracking, "
-                        "so N cores give ~N times the frames per second, docs/benchmarks.md)")
-    p.add_argument("--up", choices=("auto",), default=None,
-                   help="'auto': estimate the vertical from the bubbles' mean rise direction (flagged) where the "
-                        "bundle has no world frame; default: the bundle's world frame (refused without one)")
-    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args) -> int:
-    from bubblebox_cal.bundle.errors import BundleNotValidatedError
-    from bubblebox_cal.bundle.loader import load_bundle
     from bubblebox_cal.reconstruction import vertical
-    from bubblebox_cal.reconstruction.outputs import merged_summary, write_outputs
-    from bubblebox_cal.reconstruction.pipeline import ReconstructionOptions, reconstruct_bundle
+    from bubblebox_cal.reconstruction.outputs import merged_summary
+    from bubblebox_cal.reconstruction.pipeline import reconstruct_bundle
     from bubblebox_core.cli import emit
-    from bubblebox_core.errors import InputError
     from bubblebox_core.session import open_session
+
+    rig, unvalidated, options = bundle_and_options(args)
+    if args.up is None:
+        vertical.world_frame(rig)   # refuses a bundle without a world frame before any work
+    session = open_session(args.sequence)
+    n = len(session.synchronized_frames(list(options.cams)))
+    bar = None
+    if not args.no_progress and not args.json:
+        from bubblebox_core.progress import progress_bar
+        bar = progress_bar(n, "reconstructing", "frame")
+    try:
+        result = reconstruct_bundle(rig, session, options, up=args.up or "bundle",
+                                    progress=(lambda i: bar.update(1)) if bar else None)
+    finally:
+        if bar:
+            bar.close()
+    data_flags = write_result(result, rig, unvalidated, args.out, plots=not args.no_plots)
+    s = merged_summary(result)
+    emit(args, s, summary_line(args.out, s))
+    return 1 if data_flags else 0
+
+
+def summary_line(out, s) -> str:
+    """The one-paragraph text a reconstruction prints (counts, volumes, rise, flux, flags and notes)."""
+    flags = "".join(f"\n  FLAG: {f}" for f in s["flags"]) + "".join(f"\n  NOTE: {f}" for f in s.get("notes", []))
+    mv = s["mean_volume_m3"]
+    return (f"{out}: {s['count']} bubbles ({s['count_stereo']} stereo, {s['count_monocular']} "
+            f"monocular), total {s['total_volume_m3'] * 1e6:.4f} mL, mean "
+            f"{(mv or 0) * 1e9:.2f} uL, mean rise {s['mean_rise_speed_m_s'] or float('nan'):.3f} m/s, "
+            f"flux {s['flux_ml_min']:.3f} mL/min{flags}")
+
+
+def write_result(result, rig, unvalidated: bool, out, *, plots: bool = True) -> list:
+    """The result's folder (`outputs.write_outputs`) with the bundle's identity in summary.json; returns the
+    data flags (those raised by the data, not the unvalidated bundle's)."""
+    from bubblebox_cal.reconstruction.outputs import write_outputs
+
+    s = result["summary"]
+    s["bundle"] = {"path": str(rig.info.path), "bundle_id": rig.info.bundle_id, "verdict": rig.verdict,
+                   "sha256": rig.info.sha256}
+    s["unvalidated_bundle"] = unvalidated
+    data_flags = list(s["flags"])
+    if unvalidated:
+        s["flags"].append("bundle NOT_VALIDATED: reconstructed with --allow-unvalidated")
+    write_outputs(result, out, plots=plots)
+    if result.get("preprocessor") is not None and plots:
+        result["preprocessor"].save_pngs(out)
+    return data_flags
+
+
+def bundle_and_options(args):
+    """(bundle rig, unvalidated, ReconstructionOptions) from the arguments `add_arguments` defines (and
+    `reconstruct-batch` shares); bad values raise InputError naming the option and the fix."""
+    from bubblebox_cal.bundle.errors import BundleNotValidatedError
+    from bubblebox_cal.bundle.format import read_bundle
+    from bubblebox_cal.bundle.loader import load_bundle
+    from bubblebox_cal.reconstruction.pipeline import ReconstructionOptions
+    from bubblebox_core.errors import InputError
 
     if args.fps is not None and args.fps <= 0:
         raise InputError(f"--fps {args.fps}: give a positive frame rate in Hz")
-    from bubblebox_cal.bundle.format import read_bundle
-
     try:
         rig = load_bundle(args.bundle, allow_unvalidated=args.allow_unvalidated)
     except BundleNotValidatedError:
@@ -111,35 +169,4 @@ def run(args) -> int:
     options = ReconstructionOptions(cams=cams, fps=args.fps, mono_distance_m=args.mono_distance_m,
                                     flux_plane_z_m=args.flux_plane_z_m, roi=roi, deblur=deblur,
                                     shape_method=args.shape, workers=args.workers)
-    if args.up is None:
-        vertical.world_frame(rig)   # refuses a bundle without a world frame before any work
-    session = open_session(args.sequence)
-    n = len(session.synchronized_frames(list(cams)))
-    bar = None
-    if not args.no_progress and not args.json:
-        from bubblebox_core.progress import progress_bar
-        bar = progress_bar(n, "reconstructing", "frame")
-    try:
-        result = reconstruct_bundle(rig, session, options, up=args.up or "bundle",
-                                    progress=(lambda i: bar.update(1)) if bar else None)
-    finally:
-        if bar:
-            bar.close()
-    s = result["summary"]
-    s["bundle"] = {"path": str(rig.info.path), "bundle_id": rig.info.bundle_id, "verdict": rig.verdict,
-                   "sha256": rig.info.sha256}
-    s["unvalidated_bundle"] = unvalidated
-    data_flags = list(s["flags"])
-    if unvalidated:
-        s["flags"].append("bundle NOT_VALIDATED: reconstructed with --allow-unvalidated")
-    write_outputs(result, args.out, plots=not args.no_plots)
-    if result.get("preprocessor") is not None and not args.no_plots:
-        result["preprocessor"].save_pngs(args.out)
-    s = merged_summary(result)
-    flags = "".join(f"\n  FLAG: {f}" for f in s["flags"]) + "".join(f"\n  NOTE: {f}" for f in s.get("notes", []))
-    mv = s["mean_volume_m3"]
-    emit(args, s, f"{args.out}: {s['count']} bubbles ({s['count_stereo']} stereo, {s['count_monocular']} "
-                  f"monocular), total {s['total_volume_m3'] * 1e6:.4f} mL, mean "
-                  f"{(mv or 0) * 1e9:.2f} uL, mean rise {s['mean_rise_speed_m_s'] or float('nan'):.3f} m/s, "
-                  f"flux {s['flux_ml_min']:.3f} mL/min{flags}")
-    return 1 if data_flags else 0
+    return rig, unvalidated, options

@@ -19,7 +19,8 @@ from bubblebox_cal.reconstruction.options import SHAPE_METHODS, ReconstructionEr
 from bubblebox_cal.reconstruction.preprocess import Preprocessor
 from bubblebox_cal.reconstruction.summary import FrameStats, summarize
 
-__all__ = ["reconstruct", "reconstruct_bundle", "reconstruct_frame", "ReconstructionOptions", "ReconstructionError", "Observation",
+__all__ = ["reconstruct", "reconstruct_bundle", "reconstruct_frame", "plan_frames", "frame_function", "link_frames",
+           "cached_rig", "with_world_fields", "FramePlan", "ReconstructionOptions", "ReconstructionError", "Observation",
            "SHAPE_METHODS"]
 
 
@@ -27,19 +28,58 @@ def reconstruct(rig, session, options: ReconstructionOptions | None = None, *, p
     """Run the pipeline over a `bubblebox_core.session.Session` with `options` (keyword arguments override its
     fields, e.g. `cams=("cam0", "cam2")`). `rig`'s frame is the frame of every output position (the world
     frame, +z up, when given a `BundleRig.in_world()`). `progress(n)` is called after each frame.
-    Returns {"tracks", "rows", "summary", "preprocessor"}."""
+    Returns {"tracks", "rows", "summary", "preprocessor"}.
+
+    The stages are public for callers that spread the frame stage elsewhere (`reconstruct-batch` on a
+    cluster): `plan_frames` -> `frame_function` per frame (any process, any order) -> `link_frames`."""
     opt = dataclasses.replace(options or ReconstructionOptions(), **overrides)
+    rig = cached_rig(rig)
+    plan = plan_frames(rig, session, opt)
+    one = frame_function(rig, session, plan)
+    per_frame = []
+    for n, (f, t, r) in enumerate(_frame_results(one, plan.frames, plan.times, opt.workers)):
+        per_frame.append((f, t, r))
+        if progress:
+            progress(n)
+    return link_frames(rig, plan, per_frame)
+
+
+@dataclasses.dataclass
+class FramePlan:
+    """What the frame stage needs for one sequence, fixed before any frame is reconstructed: the options,
+    the frames (indices, times s, in time order), the fitted preprocessing stage (or None) and its ROIs.
+    Picklable (it travels to cluster workers with the rig)."""
+    options: ReconstructionOptions
+    frames: list
+    times: list
+    preprocessor: object = None
+    rois: dict | None = None
+
+
+def cached_rig(rig):
+    """`rig` with its per-pixel ray cache (a `CachedRig`; unchanged when it is one already)."""
+    if isinstance(rig, CachedRig):
+        return rig
+    # sub-pixel rays (centres, contour samples) from the cached whole-pixel rays: < 0.5 um at 0.4 m
+    # against the exact model (tests/test_reconstruction_speed.py), saves a refractive call per stage
+    return CachedRig(rig, subpixel="bilinear")
+
+
+def plan_frames(rig, session, opt: ReconstructionOptions) -> FramePlan:
+    """Check the options against the rig and session, list the frames and their times and fit the
+    preprocessing stage (on frames spread over the whole sequence)."""
     _check(opt, rig, session)
-    if not isinstance(rig, CachedRig):
-        # sub-pixel rays (centres, contour samples) from the cached whole-pixel rays: < 0.5 um at 0.4 m
-        # against the exact model (tests/test_reconstruction_speed.py), saves a refractive call per stage
-        rig = CachedRig(rig, subpixel="bilinear")
     cams = opt.cams
     idx = session.synchronized_frames(list(cams))
     if not idx:
         raise ReconstructionError(f"{session.root}: no frame was captured by " + " and ".join(cams))
     times = _frame_times(session, cams[0], idx, opt.fps)
+    pre = _fit_preprocessor(session, idx, _reader(rig, session, cams), opt)
+    rois = {c: pre.roi(c) for c in cams} if pre is not None and opt.roi is not None else None
+    return FramePlan(opt, list(idx), times, pre, rois)
 
+
+def _reader(rig, session, cams):
     def read(f):
         images = {c: session.read_image(c, f, 0) for c in cams}
         for c in cams:
@@ -48,9 +88,14 @@ def reconstruct(rig, session, options: ReconstructionOptions | None = None, *, p
                     f"{session.root}: frame {f} of {c} is {images[c].shape[1]}x{images[c].shape[0]}, the "
                     f"bundle's {c} is {rig.cameras[c].width}x{rig.cameras[c].height}: wrong bundle for these images")
         return images
+    return read
 
-    pre = _fit_preprocessor(session, idx, read, opt)
-    rois = {c: pre.roi(c) for c in cams} if pre is not None and opt.roi is not None else None
+
+def frame_function(rig, session, plan: FramePlan):
+    """frame index -> `frame.reconstruct_frame`'s result for that frame of `session` (read, preprocessed)."""
+    opt, pre, rois = plan.options, plan.preprocessor, plan.rois
+    cams = opt.cams
+    read = _reader(rig, session, cams)
 
     def one(f):
         images = read(f)
@@ -59,19 +104,25 @@ def reconstruct(rig, session, options: ReconstructionOptions | None = None, *, p
         return reconstruct_frame(rig, images, cams, mono_distance_m=opt.mono_distance_m, rois=rois,
                                  shape_method=opt.shape_method, gate_px=opt.epipolar_gate_px,
                                  max_ray_gap_m=opt.max_ray_gap_m)
+    return one
 
-    stats = FrameStats(cams, list(idx), times)
-    per_frame = []
-    for n, (f, t, r) in enumerate(_frame_results(one, idx, times, opt.workers)):
+
+def link_frames(rig, plan: FramePlan, per_frame) -> dict:
+    """per_frame: [(frame, time s, frame result)] for every frame of `plan`, in time order -> the result
+    (tracks, rows, summary): tracking runs once over the whole sequence's observations."""
+    opt = plan.options
+    if [f for f, _, _ in per_frame] != list(plan.frames):
+        raise ReconstructionError("link_frames: the frame results do not cover the plan's frames in order")
+    stats = FrameStats(opt.cams, list(plan.frames), list(plan.times))
+    obs = []
+    for f, t, r in per_frame:
         stats.add(r)
-        per_frame.append((f, t, r["bubbles"]))
-        if progress:
-            progress(n)
-    linked = _tracks.link(per_frame, opt)
+        obs.append((f, t, r["bubbles"]))
+    linked = _tracks.link(obs, opt)
     rows = _tracks.bubble_rows(linked.tracks, opt)
-    summary = summarize(rows, linked, stats, opt, rig=rig, preprocessor=pre)
-    return {"tracks": linked.tracks, "rows": rows, "summary": summary, "preprocessor": pre,
-            "observations": per_frame}
+    summary = summarize(rows, linked, stats, opt, rig=rig, preprocessor=plan.preprocessor)
+    return {"tracks": linked.tracks, "rows": rows, "summary": summary, "preprocessor": plan.preprocessor,
+            "observations": obs}
 
 
 def reconstruct_bundle(bundle_rig, session, options: ReconstructionOptions | None = None, *, up: str = "bundle",
@@ -87,6 +138,12 @@ def reconstruct_bundle(bundle_rig, session, options: ReconstructionOptions | Non
     if world["world_from_rig"] is None:
         world, _ = vertical.estimate_world(bundle_rig, session, opt, reconstruct)
     result = reconstruct(bundle_rig.in_world(world["world_from_rig"]), session, opt, progress=progress)
+    return with_world_fields(result, world)
+
+
+def with_world_fields(result: dict, world: dict) -> dict:
+    """`result` (of `reconstruct` in the frame `world` describes, `vertical.world_frame`) with the vertical's
+    fields and the rise-direction check in its summary."""
     fields, flags = vertical.vertical_check(result["tracks"], world)
     s = result["summary"]
     s.update(fields)

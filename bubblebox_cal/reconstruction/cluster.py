@@ -1,0 +1,98 @@
+"""The frame stage of a cruise on Dask distributed: an embedded `LocalCluster` of processes, or any running
+scheduler (`tcp://host:8786`). Each segment (`batch.SegmentTask`) is one task; a finished one is stored (the
+client writes it atomically as it arrives) and never submitted again; a worker lost mid-segment has its task
+rerun elsewhere by the scheduler (tasks are pure: same frames, same result).
+
+Dask is optional (the `cluster` extra): `bubblebox_core.errors.require_dask_distributed`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+
+from bubblebox_cal.reconstruction.batch import SegmentStore, SequenceJob, run_segment
+from bubblebox_core.errors import InputError, require_dask_distributed
+
+
+@dataclasses.dataclass
+class BatchStats:
+    """What a run did: segments reused from the store, computed now, their frames; the cluster."""
+    segments_total: int = 0
+    segments_reused: int = 0
+    segments_computed: int = 0
+    frames_computed: int = 0
+    workers: int = 0
+    scheduler: str | None = None
+    wall_s: float = 0.0
+
+
+def run_segments(jobs: list[SequenceJob], store: SegmentStore, *, scheduler: str | None = None,
+                 n_workers: int | None = None, progress=None, sequence_done=None,
+                 purpose: str = "reconstruct-batch") -> BatchStats:
+    """Compute every segment of `jobs` not yet in `store`. `progress(frames)` after each stored segment (and
+    once for the reused ones); `sequence_done(job)` once a sequence has all its segments, in the order they
+    complete (reused sequences first)."""
+    t0 = time.monotonic()
+    st = BatchStats(segments_total=sum(len(j.tasks) for j in jobs), scheduler=scheduler)
+    pending = {}
+    for j in jobs:
+        todo = [t for t in j.tasks if store.load(t) is None]
+        st.segments_reused += len(j.tasks) - len(todo)
+        if todo:
+            pending[j.name] = todo
+    if progress and st.segments_reused:
+        progress(sum(len(t.frames) for j in jobs for t in j.tasks) - sum(len(t.frames) for ts in pending.values()
+                                                                         for t in ts))
+    for j in jobs:
+        if j.name not in pending and sequence_done:
+            sequence_done(j)
+    if not pending:
+        st.wall_s = time.monotonic() - t0
+        return st
+    distributed = require_dask_distributed(purpose)
+    client, cluster = _connect(distributed, scheduler, n_workers)
+    try:
+        st.workers = len(client.scheduler_info().get("workers", {}))
+        futures = {}
+        order = {j.name: k for k, j in enumerate(jobs)}
+        for name, tasks in pending.items():
+            for t in tasks:
+                fut = client.submit(run_segment, t, key=f"bubblebox-segment-{t.key}-{t.sequence}-{t.index}",
+                                    pure=False, priority=-order[name], retries=0)
+                futures[fut] = t
+        left = {name: len(ts) for name, ts in pending.items()}
+        by_name = {j.name: j for j in jobs}
+        for fut in distributed.as_completed(list(futures)):
+            t = futures.pop(fut)
+            results = fut.result()     # a task's own error (bad frame, wrong bundle) is raised here
+            fut.release()
+            store.save(t, results)
+            st.segments_computed += 1
+            st.frames_computed += len(t.frames)
+            if progress:
+                progress(len(t.frames))
+            left[t.sequence] -= 1
+            if left[t.sequence] == 0 and sequence_done:
+                sequence_done(by_name[t.sequence])
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    st.wall_s = time.monotonic() - t0
+    return st
+
+
+def _connect(distributed, scheduler, n_workers):
+    """(client, LocalCluster or None). The embedded cluster: `n_workers` processes (default: the cores) of one
+    thread each, no dashboard."""
+    if scheduler:
+        try:
+            return distributed.Client(scheduler, timeout=30), None
+        except OSError as e:
+            raise InputError(f"--scheduler {scheduler}: cannot reach a Dask scheduler there ({e}); start one "
+                             "(`dask scheduler`) or leave --scheduler out for the embedded cluster") from None
+    n = n_workers or os.cpu_count() or 1
+    cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                                       silence_logs=40)
+    return distributed.Client(cluster), cluster
