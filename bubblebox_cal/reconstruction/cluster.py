@@ -88,7 +88,7 @@ def _connect(distributed, scheduler, n_workers):
     thread each, no dashboard."""
     if scheduler:
         try:
-            return distributed.Client(scheduler, timeout=30), None
+            return distributed.Client(scheduler), None   # waits distributed.comm.timeouts.connect (30 s)
         except OSError as e:
             raise InputError(f"--scheduler {scheduler}: cannot reach a Dask scheduler there ({e}); start one "
                              "(`dask scheduler`) or leave --scheduler out for the embedded cluster") from None
