@@ -78,8 +78,8 @@ def run(args) -> int:
 
     done = {}
 
-    def sequence_done(job):
-        result = with_world_fields(batch.merge(job, store, rig_world), world)
+    def sequence_done(job, result):
+        result = with_world_fields(result, world)
         data_flags = write_result(result, rig, unvalidated, out / job.name, plots=not args.no_plots)
         s = merged_summary(result)
         done[job.name] = (s, data_flags)
@@ -89,7 +89,7 @@ def run(args) -> int:
             print(summary_line(out / job.name, s))
 
     try:
-        st = cluster.run_segments(jobs, store, scheduler=args.scheduler, n_workers=args.workers_embedded,
+        st = cluster.run_segments(jobs, store, rig_world, scheduler=args.scheduler, n_workers=args.workers_embedded,
                                   progress=(lambda n: bar.update(n)) if bar else None, sequence_done=sequence_done)
     finally:
         if bar:

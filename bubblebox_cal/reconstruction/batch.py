@@ -179,7 +179,8 @@ def plan_sequence(root, rig_world, rig_identity: str, options, segment_frames: i
 
 def merge(job: SequenceJob, store: SegmentStore, rig_world) -> dict:
     """The sequence's result from its stored segments: observations in frame order, tracked once over the whole
-    sequence (`pipeline.link_frames`), as `pipeline.reconstruct` returns it."""
+    sequence (`pipeline.link_frames`), as `pipeline.reconstruct` returns it (without its per-frame
+    "observations", which the output folder does not need: this also runs on a worker and travels back)."""
     t_of = dict(zip(job.plan.frames, job.plan.times))
     per_frame = []
     for task in job.tasks:
@@ -187,7 +188,9 @@ def merge(job: SequenceJob, store: SegmentStore, rig_world) -> dict:
         if res is None:
             raise RuntimeError(f"segment {task.name} is not stored ({store.path(task)})")
         per_frame += [(f, t_of[f], r) for f, r in res]
-    return pipeline.link_frames(pipeline.cached_rig(rig_world), job.plan, per_frame)
+    result = pipeline.link_frames(pipeline.cached_rig(rig_world), job.plan, per_frame)
+    result.pop("observations", None)
+    return result
 
 
 def rig_identity(bundle_sha256: str, world_from_rig, cams) -> str:

@@ -1,7 +1,10 @@
-"""The frame stage of a cruise on Dask distributed: an embedded `LocalCluster` of processes, or any running
-scheduler (`tcp://host:8786`). Each segment (`batch.SegmentTask`) is one task; a finished one is stored (the
-client writes it atomically as it arrives) and never submitted again; a worker lost mid-segment has its task
-rerun elsewhere by the scheduler (tasks are pure: same frames, same result).
+"""A cruise on Dask distributed: an embedded `LocalCluster` of processes, or any running scheduler
+(`tcp://host:8786`). Each segment (`batch.SegmentTask`) is one task; a finished one is stored (the client writes
+it atomically as it arrives) and never submitted again; a worker lost mid-segment has its task rerun elsewhere by
+the scheduler (tasks are pure: same frames, same result). Once a sequence has all its segments, its tracking
+(`batch.merge`: the merged observations tracked once) is one more task, so the dives of a cruise are tracked in
+parallel while the other dives' frames are still being computed; it reads the stored segments, so the workers
+must see the output folder (as they see the cruise folder) under the same path.
 
 Dask is optional (the `cluster` extra): `bubblebox_core.errors.require_dask_distributed`.
 """
@@ -11,7 +14,7 @@ import dataclasses
 import os
 import time
 
-from bubblebox_cal.reconstruction.batch import SegmentStore, SequenceJob, run_segment
+from bubblebox_cal.reconstruction.batch import SegmentStore, SequenceJob, merge, run_segment
 from bubblebox_core.errors import InputError, require_dask_distributed
 
 
@@ -27,12 +30,14 @@ class BatchStats:
     wall_s: float = 0.0
 
 
-def run_segments(jobs: list[SequenceJob], store: SegmentStore, *, scheduler: str | None = None,
+def run_segments(jobs: list[SequenceJob], store: SegmentStore, rig_world, *, scheduler: str | None = None,
                  n_workers: int | None = None, progress=None, sequence_done=None,
-                 purpose: str = "reconstruct-batch") -> BatchStats:
-    """Compute every segment of `jobs` not yet in `store`. `progress(frames)` after each stored segment (and
-    once for the reused ones); `sequence_done(job)` once a sequence has all its segments, in the order they
-    complete (reused sequences first)."""
+                 purpose: str = "reconstruct-batch", client=None) -> BatchStats:
+    """Compute every segment of `jobs` not yet in `store` (on `client`'s cluster when given, else on the
+    scheduler at `scheduler`, else on an embedded LocalCluster of `n_workers` processes), and track each
+    sequence once it is complete. `progress(frames)` after each stored segment (and once for the reused ones);
+    `sequence_done(job, result)` with each sequence's result (`batch.merge`), in the order they complete.
+    With every segment stored already no cluster is started: the sequences are tracked here."""
     t0 = time.monotonic()
     st = BatchStats(segments_total=sum(len(j.tasks) for j in jobs), scheduler=scheduler)
     pending = {}
@@ -44,41 +49,62 @@ def run_segments(jobs: list[SequenceJob], store: SegmentStore, *, scheduler: str
     if progress and st.segments_reused:
         progress(sum(len(t.frames) for j in jobs for t in j.tasks) - sum(len(t.frames) for ts in pending.values()
                                                                          for t in ts))
-    for j in jobs:
-        if j.name not in pending and sequence_done:
-            sequence_done(j)
     if not pending:
+        for j in jobs:
+            if sequence_done:
+                sequence_done(j, merge(j, store, rig_world))
         st.wall_s = time.monotonic() - t0
         return st
     distributed = require_dask_distributed(purpose)
-    client, cluster = _connect(distributed, scheduler, n_workers)
+    own = client is None
+    cluster = None
+    if own:
+        client, cluster = _connect(distributed, scheduler, n_workers)
     try:
         st.workers = len(client.scheduler_info().get("workers", {}))
-        futures = {}
         order = {j.name: k for k, j in enumerate(jobs)}
+        by_name = {j.name: j for j in jobs}
+        segments, links = {}, {}
+        ac = distributed.as_completed()
+
+        def track(job):
+            fut = client.submit(merge, job, store, rig_world, key=f"bubblebox-track-{job.tasks[0].key}-{job.name}",
+                                pure=False, priority=1 - order[job.name])
+            links[fut] = job
+            ac.add(fut)
+
+        for j in jobs:
+            if j.name not in pending:
+                track(j)
         for name, tasks in pending.items():
             for t in tasks:
                 fut = client.submit(run_segment, t, key=f"bubblebox-segment-{t.key}-{t.sequence}-{t.index}",
-                                    pure=False, priority=-order[name], retries=0)
-                futures[fut] = t
+                                    pure=False, priority=-order[name])
+                segments[fut] = t
+                ac.add(fut)
         left = {name: len(ts) for name, ts in pending.items()}
-        by_name = {j.name: j for j in jobs}
-        for fut in distributed.as_completed(list(futures)):
-            t = futures.pop(fut)
-            results = fut.result()     # a task's own error (bad frame, wrong bundle) is raised here
+        for fut in ac:
+            result = fut.result()     # a task's own error (bad frame, wrong bundle) is raised here
             fut.release()
-            store.save(t, results)
+            if fut in links:
+                job = links.pop(fut)
+                if sequence_done:
+                    sequence_done(job, result)
+                continue
+            t = segments.pop(fut)
+            store.save(t, result)
             st.segments_computed += 1
             st.frames_computed += len(t.frames)
             if progress:
                 progress(len(t.frames))
             left[t.sequence] -= 1
-            if left[t.sequence] == 0 and sequence_done:
-                sequence_done(by_name[t.sequence])
+            if left[t.sequence] == 0:
+                track(by_name[t.sequence])
     finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+        if own:
+            client.close()
+            if cluster is not None:
+                cluster.close()
     st.wall_s = time.monotonic() - t0
     return st
 
