@@ -62,9 +62,6 @@ def main():
         print(f"one process (reconstruct): {w1:.2f} s wall, {c1:.2f} s CPU -> {a.frames / w1:.2f} pairs/s wall, "
               f"{a.frames / c1:.2f} pairs/s CPU")
         plan_w = rig.in_world(vertical.world_frame(rig)["world_from_rig"])
-        per_frame = [(f, t, None) for f, t in zip(*(lambda p: (p.frames, p.times))(
-            pipeline.plan_frames(plan_w, open_session(seq), opt)))]
-        del per_frame
         ident = batch.rig_identity(rig.info.sha256, rig.world_from_rig, opt.cams)
 
         for n in (1, 2):
@@ -84,10 +81,10 @@ def main():
             cpu = sum(client.run(_cpu).values()) - cpu0
             client_cpu = time.process_time() - cc0
             t0, cc0 = time.perf_counter(), time.process_time()
-            res = batch.merge(job, store, plan_w)
+            res = batch.merge(job, store, plan_w)   # here: the tracking task's cost, measured in this process
             link_w, link_c = time.perf_counter() - t0, time.process_time() - cc0
             same = [r["path_m"] for r in res["rows"]] == [r["path_m"] for r in ref["rows"]]
-            print(f"LocalCluster {n} worker(s): start {start:.1f} s; frame stage {wall:.2f} s wall "
+            print(f"LocalCluster {n} worker(s): start {start:.1f} s; segments + tracking task {wall:.2f} s wall "
                   f"({st.segments_computed} segments) -> {a.frames / wall:.2f} pairs/s wall; workers' CPU "
                   f"{cpu:.2f} s ({a.frames / cpu:.2f} pairs/s CPU), client CPU {client_cpu:.2f} s; merge + "
                   f"tracking {link_w:.3f} s wall / {link_c:.3f} s CPU ({1e3 * link_c / a.frames:.2f} ms CPU per "

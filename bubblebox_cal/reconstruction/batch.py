@@ -126,6 +126,10 @@ class SegmentStore:
     def path(self, task: SegmentTask) -> Path:
         return self.root / task.key / task.sequence / f"{task.frames[0]:09d}-{task.frames[-1]:09d}.pkl"
 
+    def has(self, task: SegmentTask) -> bool:
+        """The segment is stored (its file exists: written whole or not at all; the path holds the run key)."""
+        return self.path(task).is_file()
+
     def load(self, task: SegmentTask):
         """The stored results, or None when the segment is not stored (or its file is not a segment of this
         task: then it is recomputed and replaced)."""
@@ -186,7 +190,9 @@ def merge(job: SequenceJob, store: SegmentStore, rig_world) -> dict:
     for task in job.tasks:
         res = store.load(task)
         if res is None:
-            raise RuntimeError(f"segment {task.name} is not stored ({store.path(task)})")
+            raise pipeline.ReconstructionError(
+                f"{store.path(task)}: segment {task.name} is missing or unreadable (damaged storage?); delete the "
+                "file and rerun the same command: only that segment is computed again")
         per_frame += [(f, t_of[f], r) for f, r in res]
     result = pipeline.link_frames(pipeline.cached_rig(rig_world), job.plan, per_frame)
     result.pop("observations", None)

@@ -42,7 +42,7 @@ def run_segments(jobs: list[SequenceJob], store: SegmentStore, rig_world, *, sch
     st = BatchStats(segments_total=sum(len(j.tasks) for j in jobs), scheduler=scheduler)
     pending = {}
     for j in jobs:
-        todo = [t for t in j.tasks if store.load(t) is None]
+        todo = [t for t in j.tasks if not store.has(t)]
         st.segments_reused += len(j.tasks) - len(todo)
         if todo:
             pending[j.name] = todo

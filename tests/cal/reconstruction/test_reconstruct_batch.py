@@ -118,6 +118,12 @@ def test_local_cluster_gives_the_one_process_result(cruise, capsys):
     assert rc == cruise["rc"] and doc["batch"]["segments_reused"] == 5 and doc["batch"]["segments_computed"] == 0
     assert doc["batch"]["workers"] == 0
     _assert_same_as_reference(cruise, out)
+    # a damaged stored segment: exit 2 naming the file and the fix, no traceback
+    seg = sorted((out / ".segments").rglob("*.pkl"))[1]
+    seg.write_bytes(seg.read_bytes()[:100])
+    assert main(_batch_args(cruise, out)) == 2
+    err = capsys.readouterr().err
+    assert str(seg) in err and "delete the file and rerun" in err and "Traceback" not in err
 
 
 @pytest.fixture
