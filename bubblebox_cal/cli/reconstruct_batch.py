@@ -6,8 +6,8 @@ from bubblebox_core.arg_types import number_in
 HELP = "reconstruct every sequence of a cruise folder with one bundle on a Dask cluster (resumable)"
 DESCRIPTION = """CRUISE_DIR holds one session folder per sequence (dive). Each sequence is cut into segments of
 --segment-frames frames; the segments run as tasks on Dask distributed: an embedded LocalCluster of --workers
-processes by default, or the running scheduler at --scheduler (its workers must see CRUISE_DIR under the same
-path and have bubblebox installed). Each finished segment is stored in DIR/.segments/ as it arrives and is never
+processes by default, or the running scheduler at --scheduler (its workers must see CRUISE_DIR and DIR under the same
+path and have bubblebox installed). Each finished segment is stored in DIR/.segments/ by its worker and is never
 recomputed (rerun the same command after an interruption); a segment lost with its worker reruns elsewhere.
 Tracking then runs once over each sequence's merged observations, so the results are exactly those of
 `bubblebox-cal reconstruct` on that sequence: DIR/<sequence>/ receives the same files (bubbles.csv, bubbles.json,

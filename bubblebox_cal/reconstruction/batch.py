@@ -97,8 +97,10 @@ _RIGS: dict = {}       # rig_token -> CachedRig, per worker process (its ray cac
 _SESSIONS: dict = {}   # session root -> Session
 
 
-def run_segment(task: SegmentTask) -> list:
-    """[(frame, frame result)] of the segment's frames, in order (runs on a worker)."""
+def run_segment(task: SegmentTask, store: "SegmentStore | None" = None):
+    """[(frame, frame result)] of the segment's frames, in order (runs on a worker); with `store`, the worker
+    stores them itself (atomically: on a cluster nothing but the file's path travels back) and returns the
+    path."""
     import cv2
 
     cv2.setNumThreads(1)   # one core per worker process: no OpenCV thread pool competing with the others
@@ -112,7 +114,8 @@ def run_segment(task: SegmentTask) -> list:
             _SESSIONS.clear()
         session = _SESSIONS[task.session_root] = open_session(task.session_root)
     one = pipeline.frame_function(rig, session, task.plan)
-    return [(f, one(f)) for f in task.frames]
+    results = [(f, one(f)) for f in task.frames]
+    return results if store is None else str(store.save(task, results))
 
 
 class SegmentStore:

@@ -1,10 +1,12 @@
 """A cruise on Dask distributed: an embedded `LocalCluster` of processes, or any running scheduler
-(`tcp://host:8786`). Each segment (`batch.SegmentTask`) is one task; a finished one is stored (the client writes
-it atomically as it arrives) and never submitted again; a worker lost mid-segment has its task rerun elsewhere by
+(`tcp://host:8786`). Each segment (`batch.SegmentTask`) is one task; the worker stores its result atomically in
+the output folder (only the path travels back to the client, which checks it is there) and a stored one is never
+submitted again; a worker lost mid-segment has its task rerun elsewhere by
 the scheduler (tasks are pure: same frames, same result). Once a sequence has all its segments, its tracking
 (`batch.merge`: the merged observations tracked once) is one more task, so the dives of a cruise are tracked in
 parallel while the other dives' frames are still being computed; it reads the stored segments, so the workers
-must see the output folder (as they see the cruise folder) under the same path.
+must see the output folder (as they see the cruise folder) under the same path: the client refuses to go on
+when a segment a worker stored is not there.
 
 Dask is optional (the `cluster` extra): `bubblebox_core.errors.require_dask_distributed`.
 """
@@ -78,7 +80,7 @@ def run_segments(jobs: list[SequenceJob], store: SegmentStore, rig_world, *, sch
                 track(j)
         for name, tasks in pending.items():
             for t in tasks:
-                fut = client.submit(run_segment, t, key=f"bubblebox-segment-{t.key}-{t.sequence}-{t.index}",
+                fut = client.submit(run_segment, t, store, key=f"bubblebox-segment-{t.key}-{t.sequence}-{t.index}",
                                     pure=False, priority=-order[name])
                 segments[fut] = t
                 ac.add(fut)
@@ -92,7 +94,9 @@ def run_segments(jobs: list[SequenceJob], store: SegmentStore, rig_world, *, sch
                     sequence_done(job, result)
                 continue
             t = segments.pop(fut)
-            store.save(t, result)
+            if not store.has(t):
+                raise InputError(f"{store.path(t)}: a worker stored segment {t.name} there, but this machine does not "
+                                 "see it; give an --out folder on a file system the workers share with this one")
             st.segments_computed += 1
             st.frames_computed += len(t.frames)
             if progress:

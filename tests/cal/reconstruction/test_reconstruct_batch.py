@@ -210,8 +210,9 @@ def test_resume_after_an_interrupted_run_recomputes_nothing_finished(cruise, das
     q = subprocess.run([sys.executable, "-c", CLI, *args], capture_output=True, text=True, env=_env(), timeout=300)
     assert q.returncode == cruise["rc"], q.stderr
     doc = json.loads(q.stdout)
-    assert doc["batch"]["segments_reused"] == len(before)
-    assert doc["batch"]["segments_computed"] == total - len(before)
+    # (workers may finish the segments they were running when the client died: those are reused too)
+    assert len(before) <= doc["batch"]["segments_reused"] < total
+    assert doc["batch"]["segments_computed"] == total - doc["batch"]["segments_reused"]
     for f, stamp in before.items():   # never rewritten
         assert (f.stat().st_ino, f.stat().st_mtime_ns) == stamp, f
     assert len(_segment_files(out)) == total
