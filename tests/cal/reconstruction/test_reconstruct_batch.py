@@ -82,9 +82,9 @@ def _assert_same_as_reference(cruise, out):
         assert s == r, name
 
 
-def _batch_args(cruise, out, *extra):
+def _batch_args(cruise, out, *extra, progress=False):
     return ["reconstruct-batch", str(cruise["root"]), "--bundle", str(cruise["bundle"]), "--out", str(out),
-            "--segment-frames", str(SEG), "--no-progress", *extra]
+            "--segment-frames", str(SEG), *([] if progress else ["--no-progress"]), *extra]
 
 
 def test_reference_has_tracks_across_the_seams(cruise):
@@ -172,8 +172,8 @@ def _segment_files(out):
 def test_scheduler_with_a_worker_killed_mid_run(cruise, dask_cluster):
     addr, pids, client = dask_cluster
     out = cruise["dir"] / "killed"
-    p = subprocess.Popen([sys.executable, "-c", CLI, *_batch_args(cruise, out, "--scheduler", addr, "--json",
-                                                                  "--segment-frames", "3")],
+    p = subprocess.Popen([sys.executable, "-c", CLI, *_batch_args(cruise, out, "--scheduler", addr,
+                                                                  "--segment-frames", "3", progress=True)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
     killed = None
     t0 = time.monotonic()
@@ -186,8 +186,11 @@ def test_scheduler_with_a_worker_killed_mid_run(cruise, dask_cluster):
     stdout, stderr = p.communicate(timeout=300)
     assert killed is not None, "the run finished before a worker could be killed"
     assert p.returncode == cruise["rc"], stderr
-    doc = json.loads(stdout)
+    doc = json.loads((out / "cruise-summary.json").read_text())
     assert doc["batch"]["segments_computed"] == doc["batch"]["segments_total"] == 7 + 4
+    # progress outside a terminal: plain lines over the cruise's frames, then one summary line per dive
+    assert "reconstructing: 32/32 frame (100 %)" in stderr and "2/2 sequences written" in stderr
+    assert "dive-a: " in stdout and "dive-b: " in stdout and "segments: 11 computed, 0 reused of 11" in stdout
     _assert_same_as_reference(cruise, out)
     assert killed not in client.scheduler_info()["workers"]   # it did die
 
