@@ -112,6 +112,7 @@ def test_local_cluster_gives_the_one_process_result(cruise, capsys):
     assert [Path(s["folder"]).name for s in on_disk["skipped"]] == ["notes"]
     html = (out / "report.html").read_text()
     assert "dive-a/report.html" in html and "dive-b/report.html" in html and (out / "cruise-dives.png").is_file()
+    _browse(out)
     # a second run reuses every segment and starts no cluster
     rc = main(_batch_args(cruise, out, "--json"))
     doc = json.loads(capsys.readouterr().out)
@@ -124,6 +125,26 @@ def test_local_cluster_gives_the_one_process_result(cruise, capsys):
     assert main(_batch_args(cruise, out)) == 2
     err = capsys.readouterr().err
     assert str(seg) in err and "delete the file and rerun" in err and "Traceback" not in err
+
+
+def _browse(out):
+    """The cruise report in headless Chromium: its verdict, the dive table, the plot decoded, and each dive's
+    link opening that dive's report."""
+    from selenium.webdriver.common.by import By
+    from test_html_reports import _chromium, _open
+
+    drv = _chromium()
+    try:
+        assert len(_open(drv, out / "report.html")) == 1
+        table = drv.find_elements(By.TAG_NAME, "table")
+        assert any("dive-a" in t.text and "dive-b" in t.text for t in table)
+        hrefs = [a.get_attribute("href") for a in drv.find_elements(By.CSS_SELECTOR, "#links a")]
+        assert [h.rsplit("/", 2)[-2] for h in hrefs] == list(SEQS)
+        for h in hrefs:
+            drv.get(h)
+            assert drv.find_element(By.ID, "verdict").is_displayed() and "bubble reconstruction" in drv.title
+    finally:
+        drv.quit()
 
 
 @pytest.fixture
