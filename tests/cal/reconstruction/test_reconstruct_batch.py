@@ -131,6 +131,7 @@ def _browse(out):
     """The cruise report in headless Chromium: its verdict, the dive table, the plot decoded, and each dive's
     link opening that dive's report."""
     from selenium.webdriver.common.by import By
+
     from test_html_reports import _chromium, _open
 
     drv = _chromium()
