@@ -31,7 +31,7 @@ def add_arguments(p):
     p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
                    help="address of a running Dask scheduler; default: an embedded LocalCluster")
     p.add_argument("--workers", type=number_in(int, 1, 4096), default=None,
-                   help="processes of the embedded LocalCluster (default: the cores; ignored with --scheduler)")
+                   help="processes of the embedded LocalCluster (default: the cores this process may use; ignored with --scheduler)")
     p.add_argument("--segment-frames", type=number_in(int, 1, 10_000_000), default=600,
                    help="frames per task (default 600: 5 s at 120 Hz, ~1 min of CPU at 20 bubbles in view)")
     add_reconstruction_options(p)

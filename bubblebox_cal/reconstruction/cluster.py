@@ -122,7 +122,7 @@ def _connect(distributed, scheduler, n_workers):
         except OSError as e:
             raise InputError(f"--scheduler {scheduler}: cannot reach a Dask scheduler there ({e}); start one "
                              "(`dask scheduler`) or leave --scheduler out for the embedded cluster") from None
-    n = n_workers or os.cpu_count() or 1
+    n = n_workers or len(os.sched_getaffinity(0)) or 1
     cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
                                        silence_logs=40)
     return distributed.Client(cluster), cluster
