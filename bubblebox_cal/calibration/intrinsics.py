@@ -5,9 +5,16 @@ and return the same `IntrinsicsResult`: the lens model, a mrcal `.cameramodel`, 
 residuals, outliers with the reason, `camera_from_board` poses, a coverage map, mrcal's projection uncertainty
 at a given distance and plain-language advice.
 
-RMS convention: `rms_px` is the RMS over all residual *coordinates* (mrcal's `rms_reproj_error__pixels`), so
-for Gaussian noise of sigma px per axis it tends to sigma. `rms_opencv_px` is OpenCV's figure (RMS of the 2-D
-residual length, sqrt(2) x larger for isotropic noise), reported as cv2.calibrateCamera returns it.
+RMS convention: the project's one definition (`bubblebox_core.residuals`): `rms_px` is the RMS residual
+*length* over the inlier corners, px — OpenCV's figure, the same as housing / stereo / solve / validate.
+`rms_px_per_axis` (= rms_px / sqrt(2), mrcal's `rms_reproj_error__pixels` without regularization) is reported
+beside it, named as such; for Gaussian noise of sigma px per axis it tends to sigma. `rms_opencv_px` is what
+cv2.calibrateCamera returned (OpenCV backend) or the same length figure (mrcal backend).
+
+Degenerate models: a fitted lens whose radial map folds inside the image, whose radial coefficients are beyond
+a real lens's bounds, or whose projection uncertainty exceeds 1 px at the working distance is refused in favour
+of the next smaller model (FULL_OPENCV -> OPENCV -> PINHOLE), with the reason (`diagnostics.lens_model_problems`,
+`IntrinsicsResult.model_refusals`); `keep_model=True` keeps it with a WARN.
 
 Model names: our LensModel names (PINHOLE, OPENCV, FULL_OPENCV, OPENCV_FISHEYE) for the OpenCV backend; the
 mrcal backend takes PINHOLE / OPENCV / FULL_OPENCV (= LENSMODEL_PINHOLE / _OPENCV4 / _OPENCV8) or any mrcal
@@ -21,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bubblebox_cal.calibration import diagnostics
 from bubblebox_cal.calibration.reproducible import opencv_single_thread
 from bubblebox_cal.calibration.targets import Board
 from bubblebox_cal.geometry.camera import Camera
@@ -29,6 +37,7 @@ from bubblebox_cal.geometry.poses import matrix_from_rt, rt_from_matrix
 from bubblebox_cal.io.camera_files import camera_file_dict
 from bubblebox_core.atomic import atomic_write_bytes, atomic_write_json
 from bubblebox_core.errors import InputError, MissingDependency, require_mrcal
+from bubblebox_core.residuals import RMS_DEFINITION, rms_px
 
 BACKENDS = ("opencv", "mrcal")
 OPENCV_MODELS = ("PINHOLE", "OPENCV", "FULL_OPENCV", "OPENCV_FISHEYE")
@@ -58,27 +67,36 @@ class IntrinsicsResult:
     residuals: dict[int, np.ndarray]  # observed - projected, px, (N,2) per frame
     inlier: dict[int, np.ndarray]     # (N,) bool per frame
     outliers: list[dict]             # {"frame", "id", "residual_px", "reason"}
-    rms_px: float
+    rms_px: float                    # RMS residual length over the inliers, px (bubblebox_core.residuals)
     rms_opencv_px: float
     opencv_flags: int | None = None
     uncertainty: dict | None = None   # {"distance_m", "grid_u", "grid_v", "stdev_px" (Ny,Nx), "max_px", ...}
     coverage: dict | None = None
     advice: list[str] = dataclasses.field(default_factory=list)
     notes: list[str] = dataclasses.field(default_factory=list)
+    findings: list = dataclasses.field(default_factory=list)      # diagnostics.Finding
+    model_refusals: list[dict] = dataclasses.field(default_factory=list)  # {"model", "reasons", "rms_px"}
+
+    @property
+    def rms_px_per_axis(self) -> float:
+        return self.rms_px / math.sqrt(2.0)
+
+    @property
+    def verdict(self) -> str:
+        return diagnostics.verdict(self.findings)
 
     def per_image_rms(self) -> dict[int, float]:
-        out = {}
-        for f in self.frames:
-            r = self.residuals[f][self.inlier[f]]
-            out[f] = float(np.sqrt(np.mean(r ** 2))) if r.size else float("nan")
-        return out
+        """RMS residual length over each image's inlier corners, px."""
+        return {f: rms_px(self.residuals[f][self.inlier[f]]) for f in self.frames}
 
     def summary(self) -> dict:
         d = {"backend": self.backend, "model": self.model, "image_size": list(self.image_size),
              "views": len(self.frames), "corners": int(sum(len(v) for v in self.ids.values())),
-             "outliers": len(self.outliers), "rms_px": self.rms_px, "rms_opencv_px": self.rms_opencv_px,
+             "outliers": len(self.outliers), "rms_px": self.rms_px, "rms_px_per_axis": self.rms_px_per_axis,
+             "rms_definition": RMS_DEFINITION, "rms_opencv_px": self.rms_opencv_px,
              "per_image_rms_px": {str(k): v for k, v in self.per_image_rms().items()},
-             "advice": self.advice, "notes": self.notes}
+             "verdict": self.verdict, "findings": [f.to_dict() for f in self.findings],
+             "model_refusals": self.model_refusals, "advice": self.advice, "notes": self.notes}
         if self.lens is not None:
             d["lens"] = self.lens.to_dict()
         if self.mrcal_model is not None:
@@ -160,16 +178,57 @@ def opencv_inputs(observations: dict, board: Board):
 def calibrate_intrinsics(observations: dict, board: Board, image_size, *, backend: str = "opencv",
                          model: str | None = None, source: str = "observations",
                          outlier_sigma: float = 5.0, uncertainty_distance_m: float | None = 1.0,
-                         reject_outliers: bool = True) -> IntrinsicsResult:
+                         reject_outliers: bool = True, keep_model: bool = False,
+                         labels: dict | None = None) -> IntrinsicsResult:
     """Calibrate one camera. `observations`: {frame: (ids (N,), pixels (N,2))}; `image_size` (width, height).
 
     `outlier_sigma`: the OpenCV backend drops corners whose residual exceeds this many robust sigmas and
-    refits (mrcal uses its own rejection). `uncertainty_distance_m`: distance (m) of the uncertainty map.
+    refits (mrcal uses its own rejection). `uncertainty_distance_m`: distance (m) of the uncertainty map (the
+    working distance). A fitted model degenerate for the data (`diagnostics.lens_model_problems`) is refused in
+    favour of the next smaller one unless `keep_model`; each refusal is in `model_refusals` and `notes`.
+    `labels` {frame: image file} names the images in the findings.
     """
     model = normalize_model(backend, model)
     _check_inputs(observations, board, image_size, source)
     observations = {int(f): (np.asarray(i, int), np.asarray(p, float).reshape(-1, 2))
                     for f, (i, p) in observations.items()}
+    res = _calibrate_one(observations, board, image_size, backend, model, outlier_sigma, reject_outliers,
+                         uncertainty_distance_m)
+    refusals = []
+    while not keep_model and res.model in diagnostics.SMALLER_MODEL:
+        probs = diagnostics.lens_model_problems(res.lens, res.uncertainty)
+        if not probs:
+            break
+        smaller = diagnostics.SMALLER_MODEL[res.model]
+        alt = _calibrate_one(observations, board, image_size, backend, smaller, outlier_sigma, reject_outliers,
+                             uncertainty_distance_m)
+        alt_probs = diagnostics.lens_model_problems(alt.lens, alt.uncertainty)
+        codes = {c for c, _ in probs}
+        # an impossible model (folding, absurd coefficients) always goes; one only too uncertain goes when the
+        # smaller one is better determined and fits as well (RMS within the ~1/sqrt(2N) spread of an RMS of N
+        # residuals, and 5 %)
+        n = sum(int(v.sum()) for v in res.inlier.values())
+        fits = alt.rms_px <= res.rms_px * (1.0 + max(0.05, 3.0 / math.sqrt(2.0 * max(n, 1))))
+        u_big = (res.uncertainty or {}).get("max_px", math.inf)
+        u_small = (alt.uncertainty or {}).get("max_px", math.inf)
+        better = bool(codes & {"fold", "coefficients"}) or (
+            fits and (len(alt_probs) < len(probs) or u_small < 0.8 * u_big))
+        if not better:
+            break
+        refusals.append({"model": res.model, "reasons": [p for _, p in probs], "rms_px": res.rms_px,
+                         "replaced_by": smaller, "replacement_rms_px": alt.rms_px})
+        alt.notes.append(f"{res.model} refused: " + "; ".join(p for _, p in probs) +
+                         f" (RMS {res.rms_px:.3g} px); {smaller} fitted instead (RMS {alt.rms_px:.3g} px). "
+                         "Pass --keep-model to keep the larger model anyway")
+        res = alt
+    res.model_refusals = refusals
+    res.advice = advice(res, board)
+    res.findings = diagnostics.diagnose_intrinsics(res, labels=labels)
+    return res
+
+
+def _calibrate_one(observations, board, image_size, backend, model, outlier_sigma, reject_outliers,
+                   uncertainty_distance_m) -> IntrinsicsResult:
     if backend == "opencv":
         res = _calibrate_opencv(observations, board, image_size, model, outlier_sigma, reject_outliers)
     else:
@@ -182,7 +241,6 @@ def calibrate_intrinsics(observations: dict, board: Board, image_size, *, backen
             res.notes.append(f"projection uncertainty not computed: {type(e).__name__}: {e}")
     elif uncertainty_distance_m and not any("projection uncertainty map" in n for n in res.notes):
         res.notes.append(f"projection uncertainty needs a mrcal model; {res.model} has none in mrcal")
-    res.advice = advice(res, board)
     return res
 
 
@@ -248,9 +306,8 @@ def _calibrate_opencv(obs, board, image_size, model, outlier_sigma, reject_outli
     ids = {f: obs[f][0] for f in frames}
     px = {f: obs[f][1] for f in frames}
     r_in = np.concatenate([resid[f][inlier[f]] for f in frames])
-    rms_coord = float(np.sqrt(np.mean(r_in ** 2)))
     res = IntrinsicsResult("opencv", model, lens, None, tuple(image_size), frames, poses, ids, px, resid,
-                           inlier, outliers, rms_coord, float(rms), opencv_flags=flags)
+                           inlier, outliers, rms_px(r_in), float(rms), opencv_flags=flags)
     if model != "OPENCV_FISHEYE":
         try:
             res.mrcal_model = _mrcal_model_from_solution(res, board)
@@ -396,7 +453,7 @@ def _calibrate_mrcal(obs, board, image_size, model, reject_outliers) -> Intrinsi
             outliers.append({"frame": f, "id": int(ids[j]), "residual_px": float(np.linalg.norm(resid[f][j])),
                              "reason": "mrcal outlier rejection (residual inconsistent with the solve's noise)"})
     r_in = np.concatenate([resid[f][inlier[f]] for f in frames])
-    rms = float(np.sqrt(np.mean(r_in ** 2)))
+    rms = rms_px(r_in)
     lens = None
     if lm in _FROM_MRCAL:
         ours = _FROM_MRCAL[lm]
@@ -409,9 +466,9 @@ def _calibrate_mrcal(obs, board, image_size, model, reject_outliers) -> Intrinsi
             lens = LensModel("FULL_OPENCV", intr[:12], w, h)
     res = IntrinsicsResult("mrcal", ours if lens else lm, lens, mmodel, tuple(image_size), frames, poses,
                            {f: obs[f][0] for f in frames}, {f: obs[f][1] for f in frames}, resid, inlier,
-                           outliers, rms, float(np.sqrt(np.mean(np.sum(r_in ** 2, axis=1)))))
-    res.notes.append(f"mrcal rms_reproj_error__pixels {stats['rms_reproj_error__pixels']:.4f} "
-                     f"(includes regularization), {stats.get('Noutliers', len(outliers))} outliers")
+                           outliers, rms, rms)
+    res.notes.append(f"mrcal rms_reproj_error__pixels {stats['rms_reproj_error__pixels']:.4f} (per axis, "
+                     f"includes regularization), {stats.get('Noutliers', len(outliers))} outliers")
     return res
 
 
@@ -554,7 +611,8 @@ def write_html_report(res: IntrinsicsResult, out, name: str, source: str, writte
 
     from bubblebox_core.html_report import file_input, write_report
 
-    figures = [{"name": "reprojection RMS (per coordinate)", "value": res.rms_px, "unit": "px"},
+    figures = [{"name": "reprojection RMS (residual length, OpenCV's figure)", "value": res.rms_px, "unit": "px"},
+               {"name": "reprojection RMS per axis (mrcal's figure)", "value": res.rms_px_per_axis, "unit": "px"},
                {"name": "views used", "value": len(res.frames)},
                {"name": "outliers", "value": len(res.outliers)}]
     if res.coverage:
@@ -565,12 +623,13 @@ def write_html_report(res: IntrinsicsResult, out, name: str, source: str, writte
         figures += [{"name": f"projection uncertainty at {u['distance_m']:g} m, worst", "value": u["max_px"],
                      "unit": "px"}, {"name": "projection uncertainty, image centre", "value": u["centre_px"],
                                      "unit": "px"}]
-    verdict = "WARN" if res.advice else "OK"
+    verdict = res.verdict if res.findings else ("WARN" if res.advice else "OK")
     files = [p for p in (written.get("camera"), written.get("cameramodel")) if p]
     return write_report(Path(out) / "report.html", title=f"intrinsics of {name}", command=" ".join(sys.argv),
                         verdict=verdict, summary=f"{res.backend} {res.model}: RMS {res.rms_px:.4g} px over "
                         f"{len(res.frames)} views ({source})", figures=figures,
-                        images=written.get("plots", []), warnings=list(res.notes),
+                        images=written.get("plots", []),
+                        warnings=[f.line() for f in res.findings] + list(res.notes),
                         next_steps=list(res.advice) or [
                             "calibrate the housing in water: `bubblebox-cal housing SESSION --intrinsics "
                             f"{files[0] if files else name + '.camera.json'}`"],

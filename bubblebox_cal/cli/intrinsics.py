@@ -12,14 +12,25 @@ DESCRIPTION = """Detect the board (resuming an existing detections file) and cal
 
 Models: PINHOLE, OPENCV, FULL_OPENCV (rational; = mrcal LENSMODEL_OPENCV8), OPENCV_FISHEYE (opencv backend),
 LENSMODEL_SPLINED_STEREOGRAPHIC_... or 'splined' (mrcal backend). DIR/CAMERA/ receives CAMERA.camera.json (our
-camera file), CAMERA.cameramodel (mrcal), intrinsics-report.json and PNG plots."""
+camera file), CAMERA.cameramodel (mrcal), intrinsics-report.json and PNG plots.
+
+RMS: residual length over the inlier corners (OpenCV's figure, the same in every command); the per-axis
+figure (mrcal's) is printed beside it. A model whose distortion folds inside the image, whose radial
+coefficients are beyond a real lens's, or whose projection uncertainty at --uncertainty-distance exceeds 1 px is
+refused in favour of the next smaller model (--keep-model to keep it). A RMS far above the detection noise or
+more than 3 % outliers is a WARN naming the likely cause and the worst images.
+Exit codes: 0 calibrated (verdict OK or WARN), 2 bad input."""
 
 
 def add_arguments(p):
     p.add_argument("session", nargs="+", metavar="SESSION", help="session folder, or one or two image folders")
     p.add_argument("--target", required=True, help="board spec string or board file (.json/.yaml)")
     p.add_argument("--backend", choices=("mrcal", "opencv"), default="mrcal", help="solver (default mrcal)")
-    p.add_argument("--model", default="FULL_OPENCV", help="lens model (default FULL_OPENCV)")
+    p.add_argument("--model", default="FULL_OPENCV",
+                   help="lens model (default FULL_OPENCV); refused in favour of a smaller one (OPENCV, PINHOLE) "
+                        "when it is degenerate for the views, with the reason")
+    p.add_argument("--keep-model", action="store_true",
+                   help="keep --model even when it is degenerate for the views (a WARN instead of a smaller model)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--camera", action="append", help="only this camera (repeatable)")
     p.add_argument("--detections", help="detections file (default: DIR/detections.json)")
@@ -43,6 +54,7 @@ def run(args) -> int:
     )
     from bubblebox_core.cli import emit
     from bubblebox_core.errors import require_mrcal
+    from bubblebox_core.residuals import RMS_DEFINITION
 
     out = Path(args.out)
     sess = args.session if len(args.session) > 1 else args.session[0]
@@ -64,17 +76,25 @@ def run(args) -> int:
                 f"{src}: no usable board detections ({', '.join(f'{v} {k}' for k, v in counts.items())}); "
                 f"check --target {det.board.spec} against the printed board's label. Reasons: " +
                 "; ".join(sorted({r for _, _, r in det.problems(cam)})[:3]))
+        labels = {f: r.get("file", f"frame {f}") for f, r in det.results(cam).items()}
         res = calibrate_intrinsics(obs, det.board, det.image_size(cam), backend=args.backend,
                                    model=args.model, source=src,
-                                   uncertainty_distance_m=args.uncertainty_distance)
+                                   uncertainty_distance_m=args.uncertainty_distance,
+                                   keep_model=args.keep_model, labels=labels)
         files = write_outputs(res, out / cam, name=cam, source=src, plots=not args.no_plots)
         doc["cameras"][cam] = res.summary() | {"files": files, "detections": counts,
                                                "unusable_images": det.unusable_images(cam)}
-        lines.append(f"{cam}: {res.backend} {res.model}, {len(res.frames)} views, RMS {res.rms_px:.3f} px, "
-                     f"{len(res.outliers)} outliers -> {out / cam}")
+        lines.append(f"{cam}: {res.backend} {res.model}, {len(res.frames)} views, RMS {res.rms_px:.3f} px "
+                     f"(residual length; {res.rms_px_per_axis:.3f} px per axis), {len(res.outliers)} outliers "
+                     f"-> {out / cam}")
+        for r in res.model_refusals:
+            lines.append(f"  refused {r['model']} ({'; '.join(r['reasons'])}); fitted {r['replaced_by']} instead")
         if res.lens is not None:
             fx, fy, cx, cy = res.lens.intrinsics()
             lines.append(f"  fx {fx:.2f}  fy {fy:.2f}  cx {cx:.2f}  cy {cy:.2f} px")
+        lines.append(f"  verdict: {res.verdict}")
+        lines += [f"  {f.line()}" for f in res.findings]
         lines += [f"  advice: {a}" for a in res.advice]
+    doc["rms_definition"] = RMS_DEFINITION
     emit(args, doc, "\n".join(lines))
     return 0
