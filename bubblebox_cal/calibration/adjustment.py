@@ -265,7 +265,8 @@ class Adjustment:
 
     # -- solve
     def solve(self, *, loss: str = "soft_l1", f_scale_px: float = 1.0, max_nfev: int | None = None,
-              verbose: int = 0) -> AdjustmentResult:
+              verbose: int = 0, progress=None) -> AdjustmentResult:
+        """`progress`: an object with `update(n)` (bubblebox_core.progress), told of every residual evaluation."""
         n_res = sum(2 * len(o["frame_idx"]) for o in self.obs.values())
         if n_res < self.x0.size:
             raise InputError(f"{n_res} residuals cannot determine {self.x0.size} parameters: too few views")
@@ -276,7 +277,12 @@ class Adjustment:
             # one BLAS thread: LSMR's work is level-1 BLAS on vectors of 1e4-1e5 residuals, where threads only
             # add synchronization (3-4x the CPU time on a loaded 2-core machine, measured)
             with threadpool_limits(limits=1, user_api="blas"):
-                res = least_squares(self.residual_vector, self.x0, jac=self.solver_jacobian, method="trf",
+                fun = self.residual_vector
+                if progress is not None:
+                    def fun(x):
+                        progress.update(1)
+                        return self.residual_vector(x)
+                res = least_squares(fun, self.x0, jac=self.solver_jacobian, method="trf",
                                     loss=loss, f_scale=f_scale_px, x_scale="jac", max_nfev=max_nfev,
                                     ftol=1e-9, xtol=1e-9, gtol=1e-9, tr_solver="lsmr", verbose=verbose)
             x = res.x

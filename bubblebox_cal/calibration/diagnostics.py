@@ -218,4 +218,6 @@ def explain_undetermined(names) -> str:
         parts.append("add views with more tilt, a wider distance range and coverage of the whole image, or hold "
                      "these housing parameters fixed; a wrong housing dimension (e.g. a radius in millimetres "
                      "instead of metres) also leaves the problem undetermined")
+    if not parts:
+        parts.append("add views with more tilt, distance range and image coverage, or hold these parameters fixed")
     return "; ".join(parts)

@@ -6,10 +6,12 @@ from pathlib import Path
 
 import numpy as np
 
+from bubblebox_cal.calibration.diagnostics import diagnose_adjustment, verdict
 from bubblebox_cal.calibration.workflows import CalibrationReport
 from bubblebox_cal.geometry import poses
 from bubblebox_cal.io.camera_files import save_camera
 from bubblebox_core.atomic import atomic_write_bytes, atomic_write_json
+from bubblebox_core.residuals import RMS_DEFINITION
 
 
 def write_outputs(report: CalibrationReport, out_dir, *, plots: bool = True, extra: dict | None = None,
@@ -19,6 +21,14 @@ def write_outputs(report: CalibrationReport, out_dir, *, plots: bool = True, ext
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     doc = report.to_json()
+    findings = diagnose_adjustment(report.result)
+    doc["rms_definition"] = RMS_DEFINITION
+    doc["verdict"] = verdict(findings)
+    doc["findings"] = [f.to_dict() for f in findings]
+    doc["finding_lines"] = [f.line() for f in findings]
+    if doc["verdict"] != "OK" and doc.get("trust"):
+        # "either" / "refractive" compare two fits; neither is to be trusted when the calibration is lost
+        doc["trust"] = f"undecided: the calibration is {doc['verdict']} (see findings); was: {doc['trust']}"
     files, notes = [], []
     names = list(report.result.cameras)
     for i, (k, cam) in enumerate(report.result.cameras.items()):
@@ -56,7 +66,7 @@ def write_html_report(report: CalibrationReport, doc: dict, out: Path, inputs=()
     from bubblebox_core.html_report import write_report
 
     r = report.result
-    figures = [{"name": "reprojection RMS (all cameras)", "value": r.rms_px, "unit": "px"},
+    figures = [{"name": "reprojection RMS, residual length (all cameras)", "value": r.rms_px, "unit": "px"},
                {"name": "projections that failed", "value": r.n_invalid, "threshold": 0,
                 "status": "OK" if r.n_invalid == 0 else "WARN",
                 "reason": "" if r.n_invalid == 0 else "points the model cannot image: check the housing"}]
@@ -72,10 +82,12 @@ def write_html_report(report: CalibrationReport, doc: dict, out: Path, inputs=()
     if report.triangulation_std_m is not None:
         figures.append({"name": "triangulation 1-sigma at the corridor centre", "unit": "mm",
                         "value": report.triangulation_std_m * 1e3})
-    warn = list(doc.get("warnings", []))
+    warn = list(doc.get("finding_lines", [])) + list(doc.get("warnings", []))
     if r.rank_deficient:
         warn.append("the problem is rank deficient: some parameters are not determined by these views")
-    verdict = "WARN" if warn else "OK"
+    verdict = doc.get("verdict", "OK")
+    if verdict == "OK" and warn:
+        verdict = "WARN"
     nxt = {"housing": "calibrate the pair with `bubblebox-cal stereo` (or the whole rig with `solve`)",
            "stereo": "build and validate the bundle: `bubblebox-cal bundle import` / `validate`",
            "solve": "validate the bundle against a separate session: `bubblebox-cal validate`"}

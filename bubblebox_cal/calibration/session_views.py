@@ -7,11 +7,13 @@ from bubblebox_cal.calibration.targets import Board
 from bubblebox_core.session import open_session
 
 
-def views_from_session(session, board: Board, *, progress: bool = True, min_corners: int = 6) -> tuple[list, list]:
-    """(session camera names, views) — detection results are cached in the session's detections file."""
+def views_from_session(session, board: Board, *, progress: bool = True, min_corners: int = 6,
+                       out=None) -> tuple[list, list]:
+    """(session camera names, views) — detection results are cached in the detections file `out` (default the
+    session's detections.json; the CLIs pass one in their output folder, never the user's image folder)."""
 
     sess = open_session(session) if not hasattr(session, "cameras") else session
-    det = detect_session(sess, board, progress=progress)
+    det = detect_session(sess, board, progress=progress, out=out)
     X = board.corner_points()
     views = []
     for c in sess.cameras:

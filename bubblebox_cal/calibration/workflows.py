@@ -11,6 +11,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from bubblebox_cal.calibration.adjustment import Adjustment, AdjustmentResult, Estimate, View
+from bubblebox_cal.calibration.diagnostics import explain_undetermined
 from bubblebox_cal.calibration.initialization import initial_poses
 from bubblebox_cal.calibration.reproducible import opencv_single_thread
 from bubblebox_cal.geometry import poses
@@ -106,8 +107,7 @@ def _tilt_check(cft: Mapping[tuple[str, int], np.ndarray], views: Sequence[View]
 def _check_determined(result: AdjustmentResult):
     bad = [n for n in result.rank_deficient if not n.startswith("target_pose")]
     if bad:
-        raise DegenerateInputError(f"the views do not determine {', '.join(bad)}; add views with more tilt, "
-                                   "distance range and image coverage, or hold these parameters fixed")
+        raise DegenerateInputError(f"the views do not determine {', '.join(bad)}: {explain_undetermined(bad)}")
 
 
 def _unsync_check(result: AdjustmentResult, views: Sequence[View], independent_rms, warnings: list[str]):
@@ -203,7 +203,8 @@ def _trust(refr_rms: float, persp: dict | None, n_residuals: int) -> str | None:
 
 
 def calibrate_housing(camera: Camera, views: Sequence[View], *, housing_params: Sequence[str] | None = None,
-                      lens_params: Sequence[str] = (), compare_perspective: bool = True) -> CalibrationReport:
+                      lens_params: Sequence[str] = (), compare_perspective: bool = True,
+                      progress=None) -> CalibrationReport:
     """Housing parameters of one camera from underwater views, in-air intrinsics given (or `lens_params` too)."""
     if camera.housing is None:
         raise InputError("the camera has no housing to calibrate; give the nominal port (flat or dome)")
@@ -218,7 +219,7 @@ def calibrate_housing(camera: Camera, views: Sequence[View], *, housing_params: 
     views = _usable(st, warnings)
     _tilt_check(st.camera_from_target, views, warnings)
     adj = Adjustment(cams, views, st.rig_from_camera, st.rig_from_target, Estimate(lens={name: lens_params}, housing={name: hp}))
-    res = adj.solve()
+    res = adj.solve(progress=progress)
     _check_determined(res)
     persp = _perspective_fit(cams, views, res.rig_from_camera, res.rig_from_target, ()) if compare_perspective else None
     return CalibrationReport("housing", res, persp, warnings, trust=_trust(res.rms_px, persp, sum(len(v.pixels) for v in views)),

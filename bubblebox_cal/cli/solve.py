@@ -30,9 +30,11 @@ def run(args) -> int:
 
     doc = write_outputs(rep, args.out, plots=not args.no_plots,
                         inputs=[file_input(args.correspondences, "correspondences")])
-    lines = [f"solve: RMS {doc['rms_px']:.4f} px over {len(views)} images -> {args.out}"]
+    lines = [f"solve: RMS {doc['rms_px']:.4f} px (residual length) over {len(views)} images -> {args.out}"]
     for n, p in doc["parameters"].items():
         lines.append(f"  {n:40s} {p['value']: .6g} ± {p['std']:.2g}")
+    lines.append(f"  verdict: {doc['verdict']}")
+    lines += [f"  {f}" for f in doc.get("finding_lines", [])]
     lines += [f"  warning: {w}" for w in doc.get("warnings", [])]
     emit(args, doc, "\n".join(lines))
-    return 0
+    return 1 if doc["verdict"] == "FAIL" else 0

@@ -63,7 +63,7 @@ def run(args) -> int:
 
     inputs = [file_input(s, "session") for s in args.session] + [file_input(args.target, "target")]
     doc = write_outputs(rep, args.out, extra=extra, inputs=inputs + [file_input(f, "camera file") for f in files])
-    lines = [f"stereo: RMS {doc['rms_px']:.3f} px over {len(views)} views -> {args.out}"]
+    lines = [f"stereo: RMS {doc['rms_px']:.3f} px (residual length) over {len(views)} views -> {args.out}"]
     for k, T in rep.result.rig_from_camera.items():
         t = np.asarray(T)[:3, 3] * 1e3
         lines.append(f"  rig_from_{k}: t = [{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] mm")
@@ -72,8 +72,10 @@ def run(args) -> int:
         w = extra["world"]
         lines.append(f"  world frame from board view {args.world_board} ({args.world_board_mount}): up in rig "
                      f"{np.round(np.asarray(w['world_from_rig'])[2, :3], 4).tolist()} +- {w['up_sigma_deg']:.3f} deg")
-    if rep.trust:
-        lines.append(f"  trust: {rep.trust}")
+    if doc.get("trust"):
+        lines.append(f"  trust: {doc['trust']}")
+    lines.append(f"  verdict: {doc['verdict']}")
+    lines += [f"  {f}" for f in doc.get("finding_lines", [])]
     lines += [f"  warning: {w}" for w in doc.get("warnings", [])]
     emit(args, doc, "\n".join(lines))
-    return 0
+    return 1 if doc["verdict"] == "FAIL" else 0

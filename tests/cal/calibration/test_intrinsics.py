@@ -61,7 +61,7 @@ def test_accuracy_in_air_30_views(backend, model):
     tf = true.intrinsics()
     assert abs(fx / tf[0] - 1) < 5e-4 and abs(fy / tf[1] - 1) < 5e-4
     assert abs(cx - tf[2]) < 0.3 and abs(cy - tf[3]) < 0.3
-    assert abs(r.rms_px / 0.3 - 1) < 0.1
+    assert abs(r.rms_px_per_axis / 0.3 - 1) < 0.1
     assert not r.outliers
     # the whole lens, not only K: the fitted lens and poses reproduce the noise-free true pixels
     C = BOARD.corner_points()
@@ -125,7 +125,7 @@ def test_mrcal_splined_model_fits_the_lens(tmp_path):
                              model="LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=8_Ny=8_fov_x_deg=110",
                              uncertainty_distance_m=1.0)
     assert r.lens is None and r.model.startswith("LENSMODEL_SPLINED")
-    assert abs(r.rms_px / 0.3 - 1) < 0.1
+    assert abs(r.rms_px_per_axis / 0.3 - 1) < 0.1
     lm, intr = r.mrcal_model.intrinsics()
     # mrcal's fitted splined model at its fitted poses vs the noise-free true pixels
     C = BOARD.corner_points()
@@ -155,7 +155,7 @@ def test_outliers_found_with_reason_both_backends():
         hits = [o for o in r.outliers if o["frame"] == 7 and o["id"] == int(ids[10])]
         assert hits and hits[0]["residual_px"] > 5 and hits[0]["reason"], backend
         assert len(r.outliers) <= 3
-        assert abs(r.rms_px / 0.3 - 1) < 0.1
+        assert abs(r.rms_px_per_axis / 0.3 - 1) < 0.1
 
 
 def test_advice_for_poor_coverage_and_face_on_views():
@@ -223,7 +223,7 @@ def test_cli_intrinsics_from_images_both_backends(tmp_path, capsys):
         fx, fy, cx, cy = cam["lens"]["parameters"]
         assert fx == pytest.approx(560, rel=1e-3) and fy == pytest.approx(560, rel=1e-3)
         assert abs(cx - 319.5) < 1.0 and abs(cy - 239.5) < 1.0
-        assert cam["rms_px"] < 0.15
+        assert cam["rms_px_per_axis"] < 0.15
         m = mrcal.cameramodel(str(out / "cam0" / "cam0.cameramodel"))
         assert m.intrinsics()[0] == "LENSMODEL_PINHOLE"
         np.testing.assert_allclose(m.intrinsics()[1], [fx, fy, cx, cy], rtol=1e-9)

@@ -36,7 +36,7 @@ def test_inair_session_intrinsics_match_truth(inair, tmp_path, capsys, backend):
         t = np.asarray(true_params)[:4]
         assert abs(fx / t[0] - 1) < 5e-4 and abs(fy / t[1] - 1) < 5e-4, (cam, fx, fy, t)
         assert abs(cx - t[2]) < 0.3 and abs(cy - t[3]) < 0.3, (cam, cx, cy, t)
-        assert doc["cameras"][cam]["rms_px"] < 0.1
+        assert doc["cameras"][cam]["rms_px_per_axis"] < 0.1
     # detected corners are where the renderer put them, except a few in views > 60 deg oblique, where
     # OpenCV's ChArUco interpolation is off by up to ~3 px (outlier rejection removes them from the fit);
     # edge-on views are explained, not blamed on the spec

@@ -56,7 +56,7 @@ def test_calibration_from_rendered_session(rendered_session, tmp_path, backend):
     t = TRUE.intrinsics()
     assert abs(fx / t[0] - 1) < 1e-3 and abs(fy / t[1] - 1) < 1e-3
     assert abs(cx - t[2]) < 0.5 and abs(cy - t[3]) < 0.5
-    assert r.rms_px < 0.12
+    assert r.rms_px_per_axis < 0.12
     # mrcal's projection uncertainty at the centre is consistent with the true error there
     assert 0 < r.uncertainty["centre_px"] < 0.2
     for f in r.frames:
