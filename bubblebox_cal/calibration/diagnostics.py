@@ -158,7 +158,9 @@ def lens_model_problems(lens, uncertainty: dict | None = None, *,
         r_img = _image_corner_radius(lens)
         rf = lens.fold_radius
         if np.isfinite(rf):
-            rd = float(np.hypot(*lens.distort(np.array([[rf, 0.0]]))[0]))  # distorted radius at the fold
+            fx, fy, cx, cy = lens.intrinsics()
+            u, v = lens.distort(np.array([[rf, 0.0]]))[0]
+            rd = float(np.hypot((u - cx) / fx, (v - cy) / fy))  # distorted normalized radius at the fold
             if rd < 1.02 * r_img:
                 out.append(("fold", f"its radial distortion folds inside the image (the map stops increasing at "
                                     f"{rd / r_img:.0%} of the image-corner radius)"))

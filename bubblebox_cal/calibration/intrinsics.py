@@ -194,7 +194,7 @@ def calibrate_intrinsics(observations: dict, board: Board, image_size, *, backen
                     for f, (i, p) in observations.items()}
     res = _calibrate_one(observations, board, image_size, backend, model, outlier_sigma, reject_outliers,
                          uncertainty_distance_m)
-    refusals = []
+    refusals, refused_notes = [], []
     while not keep_model and res.model in diagnostics.SMALLER_MODEL:
         probs = diagnostics.lens_model_problems(res.lens, res.uncertainty)
         if not probs:
@@ -217,11 +217,12 @@ def calibrate_intrinsics(observations: dict, board: Board, image_size, *, backen
             break
         refusals.append({"model": res.model, "reasons": [p for _, p in probs], "rms_px": res.rms_px,
                          "replaced_by": smaller, "replacement_rms_px": alt.rms_px})
-        alt.notes.append(f"{res.model} refused: " + "; ".join(p for _, p in probs) +
+        refused_notes.append(f"{res.model} refused: " + "; ".join(p for _, p in probs) +
                          f" (RMS {res.rms_px:.3g} px); {smaller} fitted instead (RMS {alt.rms_px:.3g} px). "
                          "Pass --keep-model to keep the larger model anyway")
         res = alt
     res.model_refusals = refusals
+    res.notes[:0] = refused_notes
     res.advice = advice(res, board)
     res.findings = diagnostics.diagnose_intrinsics(res, labels=labels)
     return res
