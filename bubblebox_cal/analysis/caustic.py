@@ -490,6 +490,7 @@ class CausticCheck:
     skipped_samples: int           # samples inside the housing (depth before the last surface)
     water: dict | None = None
     image_box: tuple = ()          # (u0, v0, u1, v1) px of the part of the image checked
+    notes: list = dataclasses.field(default_factory=list)  # what else a person must know (e.g. a bad lens model)
 
     @property
     def caustic_axial_extent_m(self) -> float:
@@ -528,6 +529,8 @@ class CausticCheck:
         }
         if self.water is not None:
             d["water"] = self.water
+        if self.notes:
+            d["notes"] = list(self.notes)
         return _finite_or_none(d)
 
 

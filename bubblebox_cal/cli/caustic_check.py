@@ -38,9 +38,10 @@ def add_arguments(p):
     p.add_argument("--bubble-diameter", type=positive_float, default=0.005, help="bubble diameter, m (0.005)")
     p.add_argument("--bubble-depth", type=positive_float, default=None,
                    help="bubble depth z, m (default: the middle of the range, i.e. of the corridor)")
-    p.add_argument("--deploy-water", default="3:35:1500", metavar="T:S:DEPTH",
-                   help="deployment water: °C:PSU:metres (default 3:35:1500); 'none' to skip. The calibration "
-                        "water is the camera's own (its housing's outer index)")
+    p.add_argument("--deploy-water", default="none", metavar="T:S:DEPTH",
+                   help="also show the effect of using the camera in other water: °C:PSU:metres, e.g. 3:35:1500, "
+                        "or 'deep-sea' (= 3:35:1500). Default 'none': the camera's own water (its housing's outer "
+                        "index: the tank or session water it was calibrated in)")
     p.add_argument("--roi", metavar="U0:V0:U1:V1", default=None,
                    help="check only this pixel box (e.g. the bubble region of interest); default the whole image")
     p.add_argument("--plot", metavar="PNG", help="write the error heat maps and the caustic to this PNG")
@@ -83,10 +84,15 @@ def parse_roi(text):
         raise InputError(f"--roi {text!r}: expected U0:V0:U1:V1 in pixels, e.g. 320:180:960:540") from None
 
 
+DEEP_SEA = "3:35:1500"  # °C:PSU:m, the Bubble Box's design deployment
+
+
 def parse_water(text: str):
     """'T:S:DEPTH' -> WaterConditions, or None for 'none'."""
     if str(text).lower() == "none":
         return None
+    if str(text).lower() in ("deep-sea", "deepsea"):
+        text = DEEP_SEA
     from bubblebox_cal.geometry.water import WaterConditions, WaterError
 
     parts = str(text).split(":")
@@ -161,7 +167,12 @@ def report_text(label: str, camera, r, deploy=None) -> str:
             f"    keeping the perspective calibration: max {w['perspective_max_px']:.3g} px, "
             f"RMS {w['perspective_rms_px']:.3g} px, 3D max {w['perspective_max_3d_m'] * 1e3:.3g} mm",
         ]
-    rel = "<=" if r.verdict == "perspective-ok" else ">"
+    if r.water is None and camera.housing is not None:
+        n_own = getattr(camera.housing, "outer_index", None)
+        lines.append(f"  water: the camera's own (n = {n_own:.5f}, from its housing); --deploy-water T:S:DEPTH "
+                     "(e.g. deep-sea) shows the effect of other water" if n_own else "  water: the camera's own")
+    lines += [f"  note: {n}" for n in r.notes]
+    rel = "<=" if r.max_reprojection_error_px <= r.threshold_px else ">"
     lines.append(f"verdict: {r.verdict.upper()} (worst {r.max_reprojection_error_px:.3g} px {rel} threshold "
                  f"{r.threshold_px:g} px)")
     return "\n".join(lines)
@@ -184,11 +195,35 @@ def run_check(camera, z_range, *, threshold_px=None, model="OPENCV", grid=31, de
     if deploy is not None and camera.housing is not None:
         n_deploy = deploy.refractive_index()
     try:
-        return caustic.check(camera, z_range, threshold_px=threshold_px, model=model, n=grid, n_depths=depths,
-                             bubble_depth=bubble_depth, bubble_diameter=bubble_diameter, deploy_index=n_deploy,
-                             roi=roi)
+        r = caustic.check(camera, z_range, threshold_px=threshold_px, model=model, n=grid, n_depths=depths,
+                          bubble_depth=bubble_depth, bubble_diameter=bubble_diameter, deploy_index=n_deploy,
+                          roi=roi)
     except InputError as e:
         raise InputError(f"--roi: {e}" if str(e).startswith("region of interest") else str(e)) from None
+    if camera.housing is None:
+        no_housing_verdict(camera, r)
+    return r
+
+
+def no_housing_verdict(camera, r) -> None:
+    """A camera without a housing has one viewpoint: it is perspective by construction, whatever the fit says.
+    A fit that misses is the lens model's fault (absurd or folding distortion, a model the fitted family cannot
+    hold), never refraction: the verdict stays perspective-ok and the notes say what is wrong with the lens."""
+    from bubblebox_cal.analysis.caustic import PERSPECTIVE_OK
+    from bubblebox_cal.calibration.diagnostics import lens_model_problems
+
+    r.notes.append("no housing: a single-viewpoint camera is perspective by construction (no caustic); the "
+                   "verdict is perspective-ok whatever the lens")
+    problems = lens_model_problems(camera.lens)
+    if problems:
+        r.notes.append(f"the lens model ({camera.lens.name}) is degenerate: " + "; ".join(p for _, p in problems)
+                       + " — recalibrate it (`bubblebox-cal intrinsics`, which refuses such models in favour of a "
+                       "smaller one)")
+    if r.verdict != PERSPECTIVE_OK:
+        r.notes.append(f"the fitted {r.model} model misses this lens model by up to {r.max_reprojection_error_px:.3g}"
+                       f" px: that is the lens model (try --model FULL_OPENCV, or recalibrate the lens), not "
+                       "refraction")
+        r.verdict = PERSPECTIVE_OK
 
 
 def export_perspective(args, label, camera, r) -> dict:

@@ -24,7 +24,7 @@ height: 1200
 
 def test_json_fields_and_exit_zero():
     p = subprocess.run([sys.executable, "-m", "bubblebox_cal", "caustic-check", "default:dome",
-                        "--range", "0.11:0.306", "--json", *FAST],
+                        "--range", "0.11:0.306", "--json", "--deploy-water", "deep-sea", *FAST],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     doc = json.loads(p.stdout)
@@ -118,3 +118,33 @@ def test_demo_prints_verdicts_and_writes_heat_maps(tmp_path, capsys):
         assert (out / f"caustic-{name}.png").read_bytes()[:4] == b"\x89PNG"
         doc = json.loads((out / f"caustic-{name}.json").read_text())
         assert doc["verdict"] == {"flatport": "refractive-required", "dome": "perspective-ok"}[name]
+
+
+def test_water_defaults_to_the_cameras_own_not_the_deep_sea(tmp_path, capsys):
+    """A tank camera (its housing's outer index) is checked in its own water unless another is asked for."""
+    f = tmp_path / "calibration.yaml"
+    f.write_text(CALIBMAR_FLAT)
+    assert main(["caustic-check", str(f), "--range", "0.05:0.30", "--json", *FAST]) == 0
+    assert "water" not in json.loads(capsys.readouterr().out)
+    assert main(["caustic-check", str(f), "--range", "0.05:0.30", *FAST]) == 0
+    out = capsys.readouterr().out
+    assert "water: the camera's own" in out and "1500" not in out
+    assert main(["caustic-check", str(f), "--range", "0.05:0.30", "--json", "--deploy-water", "3:35:1500", *FAST]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["water"]["deployment_conditions"]["depth_m"] == 1500
+
+
+def test_no_housing_is_never_refractive_required_and_an_absurd_lens_is_named(tmp_path, capsys):
+    """The issue's in-air FULL_OPENCV fit (k1 -26.9, k2 177, k3 59) without a housing: one viewpoint, so
+    perspective by construction; the note names the absurd coefficients instead of blaming refraction."""
+    from bubblebox_cal.geometry.camera import Camera
+    from bubblebox_cal.geometry.lenses.models import LensModel
+    from bubblebox_cal.io.camera_files import save_camera
+
+    lens = LensModel("FULL_OPENCV", [2416, 2416, 720, 540, -26.9, 177, 0, 0, 59, 0, 0, 0], 1440, 1080)
+    save_camera(Camera(lens), tmp_path / "air.camera.json")
+    rc = main(["caustic-check", str(tmp_path / "air.camera.json"), "--range", "0.9:1.3", "--json", *FAST])
+    doc = json.loads(capsys.readouterr().out)
+    assert rc == 0 and doc["verdict"] == "perspective-ok"
+    notes = " ".join(doc["notes"])
+    assert "no housing" in notes and "k2 177" in notes and "recalibrate" in notes
