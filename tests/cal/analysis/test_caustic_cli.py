@@ -135,16 +135,18 @@ def test_water_defaults_to_the_cameras_own_not_the_deep_sea(tmp_path, capsys):
 
 
 def test_no_housing_is_never_refractive_required_and_an_absurd_lens_is_named(tmp_path, capsys):
-    """The issue's in-air FULL_OPENCV fit (k1 -26.9, k2 177, k3 59) without a housing: one viewpoint, so
-    perspective by construction; the note names the absurd coefficients instead of blaming refraction."""
+    """An absurd in-air FULL_OPENCV fit (OpenCV's, on 8 near-fronto views of the issue's board: |k| up to 4e4)
+    without a housing: one viewpoint, so perspective by construction (the check used to say refractive-required,
+    1.7 px); the note names the absurd coefficients instead of blaming refraction."""
     from bubblebox_cal.geometry.camera import Camera
     from bubblebox_cal.geometry.lenses.models import LensModel
     from bubblebox_cal.io.camera_files import save_camera
 
-    lens = LensModel("FULL_OPENCV", [2416, 2416, 720, 540, -26.9, 177, 0, 0, 59, 0, 0, 0], 1440, 1080)
+    lens = LensModel("FULL_OPENCV", [2416, 2416, 720, 540, -31.93, -1188, 0, 0, 37780, -31.79, -1197,
+                                      37934], 1440, 1080)
     save_camera(Camera(lens), tmp_path / "air.camera.json")
     rc = main(["caustic-check", str(tmp_path / "air.camera.json"), "--range", "0.9:1.3", "--json", *FAST])
     doc = json.loads(capsys.readouterr().out)
     assert rc == 0 and doc["verdict"] == "perspective-ok"
     notes = " ".join(doc["notes"])
-    assert "no housing" in notes and "k2 177" in notes and "recalibrate" in notes
+    assert "no housing" in notes and "k2 -1188" in notes and "recalibrate" in notes
