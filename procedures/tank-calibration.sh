@@ -11,6 +11,9 @@
 # the board hung plumb from its top edge (rows horizontal, checked with a plumb line along one side) at the
 # corridor centre, both cameras seeing it (MOUNT plumb, default), or laid face up on a levelled plate (MOUNT
 # level). Capture it last. Without it the bundle has no world frame and `reconstruct` needs --up auto.
+# HOUSING_ARGS (environment): the nominal housing dimensions in metres for `bubblebox-cal housing`; default for
+# a flat port "--distance 0.02 --glass-thickness 0.01" (the Bubble Box port design); a dome needs them, e.g.
+# HOUSING_ARGS="--dome-radius 0.05 --glass-thickness 0.008".
 # Steps: caustic check -> intrinsics per camera -> housings + stereo -> validation -> bundle in OUT_DIR/bundle.
 # Exits non-zero at the first failing step; the bundle is written only when validation passes.
 set -euo pipefail
@@ -18,6 +21,11 @@ set -euo pipefail
 AIR=$1 WATER=$2 OUT=$3
 TARGET=${4:-charuco:10x7:0.020:0.015:DICT_5X5_100}
 PORT=${5:-flat}
+if [ -z "${HOUSING_ARGS:-}" ]; then
+  [ "$PORT" = flat ] || { echo "PORT=$PORT: set HOUSING_ARGS to the dome's dimensions in metres, e.g." \
+    'HOUSING_ARGS="--dome-radius 0.05 --glass-thickness 0.008"' >&2; exit 2; }
+  HOUSING_ARGS="--distance 0.02 --glass-thickness 0.01"
+fi
 WORLD=()
 [ -n "${6:-}" ] && WORLD=(--world-board "$6" --world-board-mount "${7:-plumb}")
 CAL=${BUBBLEBOX_CAL:-bubblebox-cal}
@@ -36,7 +44,10 @@ echo "== 3/5 housings (one camera at a time, in-air lens held fixed)"
 starts=()
 for c in "${cams[@]}"; do
   name=$(basename "$c" .camera.json)
-  "$CAL" housing "$WATER" --target "$TARGET" --intrinsics "$c" --port "$PORT" --camera "$name" --out "$OUT/housing-$name"
+  # shellcheck disable=SC2086  # HOUSING_ARGS is a list of options
+  # the water detections are shared with the stereo step (which reads WATER/detections.json)
+  "$CAL" housing "$WATER" --target "$TARGET" --intrinsics "$c" --port "$PORT" --camera "$name" $HOUSING_ARGS \
+    --detections "$WATER/detections.json" --out "$OUT/housing-$name"
   starts+=("$OUT/housing-$name/$name.camera.json")
 done
 

@@ -29,6 +29,7 @@ from bubblebox_cal.bundle.format import utc_now
 from bubblebox_cal.geometry.triangulation import corridor_centre, triangulate_pixels
 from bubblebox_core.errors import InputError
 from bubblebox_core.jsonio import read_versioned_json
+from bubblebox_core.residuals import rms_px
 
 PROFILE_DIR = Path(__file__).with_name("profiles")
 PROFILE_FORMAT = "bubblebox-validation-profile"
@@ -266,10 +267,11 @@ def validate_observations(rig, observations: dict, board, profile: dict | None =
         Xo, fo, io = X[ok], frames[ok], ids[ok]
         for cam, px in ((cam_a, pa[ok]), (cam_b, pb[ok])):
             proj = rig.project(cam, Xo)
-            r = np.linalg.norm(proj - px, axis=1)
-            rms = float(np.sqrt(np.nanmean(r ** 2))) if np.isfinite(r).any() else float("nan")
-            checks.append(_check("reprojection_rms_px", rms, "px", th, cam,
-                                 "triangulated corners do not project back onto their detections"))
+            # the one RMS definition (residual length, bubblebox_core.residuals), as every command reports it
+            c = _check("reprojection_rms_px", rms_px(px - proj), "px", th, cam,
+                       "triangulated corners do not project back onto their detections")
+            c["reason"] = c["reason"].replace(" px [", " px (residual length) [", 1)
+            checks.append(c)
         checks.append(_check("epipolar_rms_m", float(np.sqrt(np.mean(dist[ok] ** 2))), "m", th, None,
                              "the two rays of a corner miss each other: the relative pose or a housing is off "
                              "across the epipolar plane"))

@@ -115,7 +115,10 @@ def _print(args, v, f, written):
         lines.append(f"  warning: {w}")
     if written:
         lines.append(f"verdict written to {written}")
-    emit(args, dict(v, bundle=str(f), written=str(written) if written else None), "\n".join(lines))
+    from bubblebox_core.residuals import RMS_DEFINITION
+
+    emit(args, dict(v, bundle=str(f), written=str(written) if written else None, rms_definition=RMS_DEFINITION),
+         "\n".join(lines))
 
 
 def write_html_report(path, v, doc, f, written, args):

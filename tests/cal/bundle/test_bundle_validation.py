@@ -40,6 +40,7 @@ def test_true_rig_passes(truth):
     assert v["verdict"] == "PASS", v["reason"]
     # noise sigma 0.3 px: two-view reprojection RMS of the midpoint is about sigma / sqrt(2)
     assert 0.15 < by_name(v, "reprojection_rms_px", "cam0")["value"] < 0.3
+    assert "px (residual length)" in by_name(v, "reprojection_rms_px", "cam0")["reason"]  # the one RMS definition
     assert abs(by_name(v, "scale_error")["scale"] - 1) < 3e-4
     assert by_name(v, "kfold_holdout_px")["status"] == "NOT_RUN"
     assert v["data"]["triangulated"] == 20 * BOARD.n_corners

@@ -58,7 +58,9 @@ def test_a_fold_inside_the_image_is_found():
 
 def test_degenerate_full_opencv_is_refused_in_favour_of_a_smaller_model_opencv_backend():
     """8 near-fronto views of the issue's board at 1-1.3 m: OpenCV's rational fit goes absurd (|k| in the
-    thousands). Refused; the smaller model is closer to the true lens over the whole image."""
+    thousands; the true lens has |k| <= 0.1). Refused; the absurd model cannot even image the true rays of the
+    whole image (no finite projection somewhere), the smaller model does, within tens of pixels of the truth (the
+    views, all near the centre, leave the corners extrapolated)."""
     obs = _obs(8, np.random.default_rng(0), distance=(1.0, 1.3), tilt_deg=(5, 20), spread=0.03)
     kept = calibrate_intrinsics(obs, BOARD, SIZE, backend="opencv", model="FULL_OPENCV", keep_model=True,
                                 uncertainty_distance_m=1.0)
@@ -68,12 +70,14 @@ def test_degenerate_full_opencv_is_refused_in_favour_of_a_smaller_model_opencv_b
     assert r.model_refusals[0]["model"] == "FULL_OPENCV"
     assert any("radial coefficients beyond" in x for x in r.model_refusals[0]["reasons"])
     assert any("FULL_OPENCV refused" in n for n in r.notes)
-    assert _grid_error(r.lens) < _grid_error(kept.lens)
+    assert np.max(np.abs(kept.lens.distortion())) > 100 * np.max(np.abs(TRUE.distortion()))
+    assert not np.isfinite(_grid_error(kept.lens)) and _grid_error(r.lens) < 50
 
 
 def test_too_uncertain_model_is_refused_mrcal_backend():
-    """mrcal's regularized fit stays sane but its uncertainty at 1 m is several px: a smaller model that fits as
-    well replaces it, and is no further from the true lens over the image."""
+    """mrcal's regularized fit stays sane but its uncertainty at 1 m (mrcal's own figure) is several px: a smaller
+    model that fits as well replaces it. (Over the unobserved image corners the smaller model is not closer to the
+    truth in general - neither is determined there; the WARN that remains says to take more views.)"""
     obs = _obs(8, np.random.default_rng(0), distance=(1.0, 1.3), tilt_deg=(5, 20), spread=0.03)
     kept = calibrate_intrinsics(obs, BOARD, SIZE, backend="mrcal", model="FULL_OPENCV", keep_model=True,
                                 uncertainty_distance_m=1.0)
@@ -81,7 +85,7 @@ def test_too_uncertain_model_is_refused_mrcal_backend():
     assert kept.uncertainty["max_px"] > 1.0
     assert r.model != "FULL_OPENCV" and any("uncertainty" in x for x in r.model_refusals[0]["reasons"])
     assert r.uncertainty["max_px"] < kept.uncertainty["max_px"]
-    assert _grid_error(r.lens) < 1.5 * _grid_error(kept.lens)
+    assert r.rms_px < 1.05 * kept.rms_px
 
 
 @pytest.mark.parametrize("backend", ["opencv", "mrcal"])

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import calib_scenes as S
-from bubblebox_cal.calibration.board_detection import DetectorSettings, Detections
+from bubblebox_cal.calibration.board_detection import Detections, DetectorSettings
 from bubblebox_cal.cli import main
 from bubblebox_cal.geometry.camera import Camera
 from bubblebox_cal.geometry.housings.dome import DomePort
