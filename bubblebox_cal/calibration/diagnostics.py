@@ -106,9 +106,11 @@ def _rms_and_outlier_findings(rms: float, n_points: int, n_outliers: int, per_im
 
 # --------------------------------------------------------------------------------------------- adjustment
 def diagnose_adjustment(result, *, expected_noise_px: float = EXPECTED_NOISE_PX, view_sizes: dict | None = None,
+                        labels: dict | None = None,
                         model_hint: str = "housing kind or dimensions, or the in-air lens") -> list[Finding]:
     """Findings of one bundle adjustment (`adjustment.AdjustmentResult`). `view_sizes` {(camera, frame): n
-    points} weights each view's share of the residual (equal weights without it)."""
+    points} weights each view's share of the residual (equal weights without it); `labels` {(camera, frame):
+    image file} names the images (default "camera/frame")."""
     out = []
     status = str(result.status or "")
     if ITERATION_LIMIT_TEXT in status.lower():
@@ -123,7 +125,7 @@ def diagnose_adjustment(result, *, expected_noise_px: float = EXPECTED_NOISE_PX,
     e = np.linalg.norm(allr[ok], axis=1)
     sigma = _robust_sigma(e)
     n_out = int(np.sum(e > max(OUTLIER_SIGMAS * sigma, 0.5))) if e.size else 0
-    per_image = {f"{c}/{f}": (float(v), (view_sizes or {}).get((c, f), 1))
+    per_image = {(labels or {}).get((c, f)) or f"{c}/{f}": (float(v), (view_sizes or {}).get((c, f), 1))
                  for (c, f), v in result.view_rms.items()}
     out += _rms_and_outlier_findings(rms_px(allr), int(ok.sum()), n_out, per_image, what="the adjustment's",
                                      model_hint=model_hint, expected_noise_px=expected_noise_px)

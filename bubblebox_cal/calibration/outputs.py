@@ -15,13 +15,14 @@ from bubblebox_core.residuals import RMS_DEFINITION
 
 
 def write_outputs(report: CalibrationReport, out_dir, *, plots: bool = True, extra: dict | None = None,
-                  inputs=()) -> dict:
+                  inputs=(), labels: dict | None = None) -> dict:
     """Returns the result document (also written as result.json; `report.html` beside it). `inputs`:
-    [{kind, path, sha256}] shown in the report."""
+    [{kind, path, sha256}] shown in the report; `labels` {(camera, frame): image file} names the images in the
+    findings."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     doc = report.to_json()
-    findings = diagnose_adjustment(report.result)
+    findings = diagnose_adjustment(report.result, labels=labels)
     doc["rms_definition"] = RMS_DEFINITION
     doc["verdict"] = verdict(findings)
     doc["findings"] = [f.to_dict() for f in findings]

@@ -192,10 +192,14 @@ def run(args) -> int:
         bar.close()
     from bubblebox_core.html_report import file_input
 
+    from bubblebox_cal.calibration.board_detection import Detections
+
+    det = Detections.load(det_path)
+    labels = {(c, int(f)): f"{c}/{f} ({r.get('file')})" for c in det.camera_names for f, r in det.results(c).items()}
     inputs = [file_input(s, "session") for s in args.session]
     doc = write_outputs(rep, args.out, inputs=inputs + [file_input(args.target, "target"),
                                                         file_input(args.intrinsics, "intrinsics")],
-                        extra={"detections": str(det_path), "assumed": assumed})
+                        extra={"detections": str(det_path), "assumed": assumed}, labels=labels)
     h = rep.result.cameras[name].housing
     lines = [f"housing ({args.port}) of {name}: RMS {doc['rms_px']:.3f} px (residual length) over {len(views)} "
              f"views -> {args.out}"]

@@ -149,7 +149,8 @@ def test_bad_detections_in_a_few_images_are_a_warn_naming_them(tmp_path, capsys)
     assert rc == 0 and doc["verdict"] == "WARN"
     f = {x["code"]: x for x in doc["findings"]}
     assert "high-rms" in f and "bad detections in a few images" in f["high-rms"]["message"]
-    assert {i["image"] for i in f["high-rms"]["images"][:3]} == {f"cam0/{k}" for k in bad}
+    files = {r.frame: r.path.name for r in open_session(tmp_path / "s").frames("cam0")}
+    assert {i["image"] for i in f["high-rms"]["images"][:3]} == {f"cam0/{k} ({files[k]})" for k in bad}
     assert doc["trust"].startswith("undecided")
 
 
