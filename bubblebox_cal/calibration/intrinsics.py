@@ -537,8 +537,9 @@ def advice(res: IntrinsicsResult, board: Board) -> list[str]:
         out.append(f"all views at about the same distance ({np.median(d):.2f} m); vary the distance too")
     n_all = sum(len(v) for v in res.ids.values())
     if res.outliers and len(res.outliers) > 0.05 * n_all:
-        out.append(f"{len(res.outliers)} of {n_all} corners rejected as outliers: look for blurred frames, "
-                   "a bent board or a wrong --target")
+        out.append(f"{len(res.outliers)} of {n_all} corners rejected as outliers: look first at the images the "
+                   "findings name (wrong detections: a grid turned or on the board's border), then for blurred "
+                   "frames, a bent board or a wrong --target")
     if res.rms_px > 1.0:
         out.append(f"RMS residual {res.rms_px:.2f} px is high: try a richer model (FULL_OPENCV, splined), "
                    "check the board is flat and the spec is right")

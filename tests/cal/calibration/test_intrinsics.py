@@ -224,6 +224,8 @@ def test_cli_intrinsics_from_images_both_backends(tmp_path, capsys):
         assert fx == pytest.approx(560, rel=1e-3) and fy == pytest.approx(560, rel=1e-3)
         assert abs(cx - 319.5) < 1.0 and abs(cy - 239.5) < 1.0
         assert cam["rms_px_per_axis"] < 0.15
+        assert cam["rms_px"] == pytest.approx(cam["rms_px_per_axis"] * np.sqrt(2))  # one definition: length
+        assert "residual length" in doc["rms_definition"] and cam["verdict"] == "OK" and not cam["model_refusals"]
         m = mrcal.cameramodel(str(out / "cam0" / "cam0.cameramodel"))
         assert m.intrinsics()[0] == "LENSMODEL_PINHOLE"
         np.testing.assert_allclose(m.intrinsics()[1], [fx, fy, cx, cy], rtol=1e-9)
