@@ -128,8 +128,10 @@ def nominal_housing(args, file_housing, source: str):
             if centre is not None:
                 check_units("dome", radius=h.inner_radius, centre=centre)
                 h = type(h)(centre, h.inner_radius, h.thickness, h.glass_index, h.outer_index, h.inner_index)
-        elif centre is not None:
-            raise InputError("--dome-centre is for --port dome")
+        else:
+            if centre is not None:
+                raise InputError("--dome-centre is for --port dome")
+            check_units("flat", distance=h.distance, where=f"the flat port in {source}")
         return h, []
     glass_index = 1.49 if args.glass_index is None else args.glass_index
     water_index = 1.333 if args.water_index is None else args.water_index
@@ -190,9 +192,8 @@ def run(args) -> int:
                                 progress=bar)
     finally:
         bar.close()
-    from bubblebox_core.html_report import file_input
-
     from bubblebox_cal.calibration.board_detection import Detections
+    from bubblebox_core.html_report import file_input
 
     det = Detections.load(det_path)
     labels = {(c, int(f)): f"{c}/{f} ({r.get('file')})" for c in det.camera_names for f, r in det.results(c).items()}
