@@ -68,24 +68,32 @@ def _robust_sigma(lengths: np.ndarray) -> float:
 
 
 def _worst(per_image: dict, n: int = WORST_IMAGES) -> list[dict]:
-    """per_image: {label: (rms_px, n_points)} -> the `n` images with the largest share of the squared residual."""
+    """per_image: {label: (rms_px, n_points)} -> up to `n` images with the largest share of the squared residual,
+    only those carrying more than an equal share (1 / number of images)."""
     ss = {k: (r ** 2) * m for k, (r, m) in per_image.items() if np.isfinite(r)}
     total = sum(ss.values()) or 1.0
-    top = sorted(ss, key=ss.get, reverse=True)[:n]
+    top = [k for k in sorted(ss, key=ss.get, reverse=True) if ss[k] / total > 1.0 / len(ss)][:n]
     return [{"image": str(k), "rms_px": float(per_image[k][0]), "share": float(ss[k] / total)} for k in top]
 
 
-def _concentrated(worst_all: list[dict], n_images: int) -> bool:
+def _shares(per_image: dict) -> list[float]:
+    """Each image's share of the squared residual, largest first."""
+    ss = [(r ** 2) * m for r, m in per_image.values() if np.isfinite(r)]
+    total = sum(ss) or 1.0
+    return sorted((v / total for v in ss), reverse=True)
+
+
+def _concentrated(shares: list[float], n_images: int) -> bool:
     """Do the worst tenth of the images (at least one) carry more than half of the squared residual?"""
     k = max(1, int(math.ceil(0.1 * n_images)))
-    return n_images >= 3 and sum(i["share"] for i in worst_all[:k]) > 0.5
+    return n_images >= 3 and sum(shares[:k]) > 0.5
 
 
 def _rms_and_outlier_findings(rms: float, n_points: int, n_outliers: int, per_image: dict, *, what: str,
                               model_hint: str, expected_noise_px: float) -> list[Finding]:
     out = []
+    concentrated = _concentrated(_shares(per_image), len(per_image))
     worst_all = _worst(per_image, n=len(per_image))
-    concentrated = _concentrated(worst_all, len(per_image))
     if concentrated:
         cause = ("bad detections in a few images (a wrong grid: turned 90°, shifted by a row, or running onto the "
                  "board's border) — look at the worst images and drop or re-detect them")
