@@ -14,11 +14,13 @@ from bubblebox_core.errors import InputError
 
 def build_bundle(rig, *, out, water, method: str, observations: dict | None = None, board=None,
                  session=None, profile=None, operator: str | None = None, notes: str | None = None,
-                 inputs: list | None = None, acquisition: dict | None = None, world: dict | None = None):
+                 inputs: list | None = None, acquisition: dict | None = None, world: dict | None = None,
+                 calibration_covariance: dict | None = None):
     """Make a bundle of `rig`, validate it against `observations` of `board` when given (else it stays
     NOT_VALIDATED), record `session`'s fingerprint and acquisition settings, write it atomically to `out`.
     Returns (document, file path). `water`: refractive index, dict or WaterConditions. `world`: the bundle's
-    world section (`bundle.world.section`; default unknown)."""
+    world section (`bundle.world.section`; default unknown). `calibration_covariance`: the
+    calibration's covariance section (`bundle.covariance.section`), carried for the reconstruction's error bars."""
 
     inputs = list(inputs or [])
     if session is not None:
@@ -27,7 +29,7 @@ def build_bundle(rig, *, out, water, method: str, observations: dict | None = No
             acquisition = acquisition_from_session(session)
     w = water if isinstance(water, dict) else water_section(water)
     doc = make_bundle(rig, water=w, method=method, acquisition=acquisition, inputs=inputs, operator=operator,
-                      notes=notes, world=world)
+                      notes=notes, world=world, calibration_covariance=calibration_covariance)
     if observations is not None:
         if board is None:
             raise InputError("build_bundle: observations need the board they show")

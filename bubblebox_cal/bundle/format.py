@@ -84,8 +84,12 @@ def seal(doc: dict, schema_name: str = f"bundle-v{CURRENT_VERSION}.schema.json")
 
 def make_bundle(rig, *, water, method: str, acquisition: dict | None = None, inputs: list | None = None,
                 operator: str | None = None, notes: str | None = None, validation: dict | None = None,
-                bundle_id: str | None = None, rig_description: str | None = None, world: dict | None = None) -> dict:
+                bundle_id: str | None = None, rig_description: str | None = None, world: dict | None = None,
+                calibration_covariance: dict | None = None) -> dict:
     """A sealed bundle document from a `Rig`.
+
+    calibration_covariance: the optional `calibration_covariance` section (`bundle.covariance.section`; the
+    calibration's parameter covariance, which the reconstruction's error bars use); omitted when None.
 
     world: the `world` section (`world.section(...)`); default unknown (reconstruct then needs `--up auto`).
 
@@ -128,6 +132,8 @@ def make_bundle(rig, *, water, method: str, acquisition: dict | None = None, inp
                                      "reason": "not validated yet: run `bubblebox-cal validate`",
                                      "checks": []},
     }
+    if calibration_covariance is not None:
+        doc["calibration_covariance"] = dict(calibration_covariance)
     return seal(doc)
 
 

@@ -209,4 +209,23 @@ def import_bundle(cameras: list[tuple[str | None, str]], rig_json=None, *, water
                        "sha256": _sha(Path(world_from_rig_file))})
     return make_bundle(rig, water={"refractive_index": float(water_index), "source": "import"},
                        method="import", inputs=inputs, operator=operator, notes=notes,
-                       rig_description=source, acquisition=acquisition, world=world)
+                       rig_description=source, acquisition=acquisition, world=world,
+                       calibration_covariance=_rig_json_covariance(rig_json, rig) if rig_is_json else None)
+
+
+def _rig_json_covariance(rig_json, rig) -> dict | None:
+    """The `calibration_covariance` a stereo result.json carries (checked against the rig), else None."""
+    from bubblebox_cal.bundle import covariance
+
+    try:
+        d = json.loads(Path(rig_json).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    sec = d.get(covariance.FIELD) if isinstance(d, dict) else None
+    if not isinstance(sec, dict):
+        return None
+    try:
+        covariance.parse(sec, rig, f"{rig_json}")
+    except (KeyError, TypeError, ValueError) as e:
+        raise BundleError(f"{rig_json}: {covariance.FIELD}: {e}") from None
+    return sec

@@ -33,6 +33,8 @@ class BundleInfo:
     acquisition: dict
     document: dict = dataclasses.field(repr=False)
     world: dict = dataclasses.field(default_factory=lambda: dict(UNKNOWN))
+    # the calibration's covariance section (`bundle.covariance`), None for a bundle made without one
+    calibration_covariance: dict | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,6 +108,6 @@ def load_bundle(path: str | os.PathLike, *, allow_unvalidated: bool = False,
     info = BundleInfo(path=f, bundle_id=doc["bundle_id"], sha256=doc["checksum"]["sha256"], verdict=v["verdict"],
                       reason=v["reason"], created_utc=doc["created_utc"], water_at_calibration=doc["water"],
                       validation=v, provenance=doc["provenance"], acquisition=doc["acquisition"], document=doc,
-                      world=doc["world"])
+                      world=doc["world"], calibration_covariance=doc.get("calibration_covariance"))
     return BundleRig(rig.cameras, rig.rig_from_camera, info=info,
                      water_index=float(doc["water"]["refractive_index"]))

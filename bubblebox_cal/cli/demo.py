@@ -204,7 +204,11 @@ def _bundle_step(ctx) -> str:
     ref = ctx["water-session"]["reference_frame"]   # the board hung plumb at the corridor centre
     world = world_from_views(rig, ctx["views"], ref, parse_target(DEMO_TARGET), "plumb",
                              source_name=ctx["water-session"]["session"])
+    from bubblebox_cal.bundle.covariance import section as covariance_section
+
+    cov = covariance_section(r.parameter_names, r.covariance, rms_px=r.rms_px)
     doc, path = build_bundle(rig, out=out / "bundle", water=float(ctx["vrig"].water_index), method="calibration",
+                             calibration_covariance=cov,
                              observations=obs, board=parse_target(DEMO_TARGET), profile=profile,
                              session=ctx["water-session"]["session"], world=world,
                              notes="bubblebox demo on the built-in virtual tank (bubblebox-flatport)")

@@ -54,11 +54,17 @@ def run(args) -> int:
         raise InputError(f"the session has cameras {names} but --cameras gives {len(cams)} files")
     rep = calibrate_stereo(dict(zip(names, cams)), views, refine_housings=args.refine_housings,
                            log=None if args.json else _phase_printer("stereo"))
-    extra = None
+    from bubblebox_cal.bundle import covariance
+
+    r = rep.result
+    # the camera parameters' covariance, which `bundle import --rig result.json` carries into the bundle
+    cov = covariance.section(r.parameter_names, r.covariance, rms_px=r.rms_px)
+    extra = {covariance.FIELD: cov} if cov is not None else None
     if args.world_board is not None:
         r = rep.result
-        extra = {"world": world_from_views(Rig(dict(r.cameras), dict(r.rig_from_camera)), views, args.world_board,
-                                           board, args.world_board_mount, source_name=" ".join(args.session))}
+        extra = dict(extra or {})
+        extra["world"] = world_from_views(Rig(dict(r.cameras), dict(r.rig_from_camera)), views, args.world_board,
+                                           board, args.world_board_mount, source_name=" ".join(args.session))
     from bubblebox_core.html_report import file_input
 
     inputs = [file_input(s, "session") for s in args.session] + [file_input(args.target, "target")]
@@ -68,7 +74,7 @@ def run(args) -> int:
         t = np.asarray(T)[:3, 3] * 1e3
         lines.append(f"  rig_from_{k}: t = [{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] mm")
     lines.append(f"  triangulation std at the corridor centre: {rep.triangulation_std_m * 1e3:.4f} mm")
-    if extra:
+    if extra and "world" in extra:
         w = extra["world"]
         lines.append(f"  world frame from board view {args.world_board} ({args.world_board_mount}): up in rig "
                      f"{np.round(np.asarray(w['world_from_rig'])[2, :3], 4).tolist()} +- {w['up_sigma_deg']:.3f} deg")
