@@ -55,8 +55,23 @@ def add_arguments(p):
     p.add_argument("--up", choices=("auto",), default=None,
                    help="'auto': estimate the vertical from the bubbles' mean rise direction (flagged) where the "
                         "bundle has no world frame; default: the bundle's world frame (refused without one)")
+    p.add_argument("--no-error-bars", action="store_true",
+                   help="skip the per-bubble standard deviations (the *_std columns; docs/reconstruction-outputs.md)")
+    p.add_argument("--edge-sigma-px", type=positive_float, default=0.03, metavar="PX",
+                   help="edge-location uncertainty of the silhouettes (px, persistent over a track) in the size "
+                        "error bars (default 0.03, measured on the bubble simulator; blurred footage: larger)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _flux_std(s) -> str:
+    """' +- X' (1 sigma, mL/min) of the flux where the error bars were computed, ' +- ? (...)' where not."""
+    if "flux_m3_s_std" not in s:
+        return ""
+    v = s["flux_m3_s_std"]
+    if v is None or v != v:   # NaN
+        return " +- ? (calibration share missing)" if not s["error_bars"]["calibration_available"] else " +- ?"
+    return f" +- {v * 6e7:.3f}"
 
 
 def run(args) -> int:
@@ -110,7 +125,8 @@ def run(args) -> int:
         raise InputError(f"--workers {args.workers}: give a number of processes >= 1")
     options = ReconstructionOptions(cams=cams, fps=args.fps, mono_distance_m=args.mono_distance_m,
                                     flux_plane_z_m=args.flux_plane_z_m, roi=roi, deblur=deblur,
-                                    shape_method=args.shape, workers=args.workers)
+                                    shape_method=args.shape, workers=args.workers,
+                                    error_bars=not args.no_error_bars, edge_sigma_px=args.edge_sigma_px)
     if args.up is None:
         vertical.world_frame(rig)   # refuses a bundle without a world frame before any work
     session = open_session(args.sequence)
@@ -141,5 +157,5 @@ def run(args) -> int:
     emit(args, s, f"{args.out}: {s['count']} bubbles ({s['count_stereo']} stereo, {s['count_monocular']} "
                   f"monocular), total {s['total_volume_m3'] * 1e6:.4f} mL, mean "
                   f"{(mv or 0) * 1e9:.2f} uL, mean rise {s['mean_rise_speed_m_s'] or float('nan'):.3f} m/s, "
-                  f"flux {s['flux_ml_min']:.3f} mL/min{flags}")
+                  f"flux {s['flux_ml_min']:.3f}{_flux_std(s)} mL/min{flags}")
     return 1 if data_flags else 0

@@ -31,6 +31,9 @@ class ReconstructionOptions:
     workers: processes for the per-frame work; the result does not depend on it.
     epipolar_gate_px / max_ray_gap_m: a stereo pair's centre within this distance (px) of the other view's
         refractive epipolar curve, its two centre rays within this distance (m).
+    error_bars: per-bubble standard deviations (`uncertainty.py`: calibration and silhouette shares); False
+        skips them (the `*_std*` columns are then absent). edge_sigma_px: the silhouettes' edge-location
+        uncertainty (px, persistent over a track) in the silhouette share of the size error bars.
     """
     cams: tuple = ("cam0", "cam1")
     fps: float | None = None
@@ -46,6 +49,8 @@ class ReconstructionOptions:
     workers: int = 1
     epipolar_gate_px: float = 4.0
     max_ray_gap_m: float = 0.003
+    error_bars: bool = True
+    edge_sigma_px: float = 0.03
 
     def __post_init__(self):
         object.__setattr__(self, "cams", tuple(self.cams))

@@ -12,6 +12,7 @@ import numpy as np
 
 from bubblebox_cal.geometry.ray_cache import CachedRig
 from bubblebox_cal.reconstruction import tracks as _tracks
+from bubblebox_cal.reconstruction import uncertainty
 from bubblebox_cal.reconstruction import vertical
 from bubblebox_cal.reconstruction.frame import reconstruct_frame
 from bubblebox_cal.reconstruction.observation import Observation
@@ -23,13 +24,18 @@ __all__ = ["reconstruct", "reconstruct_bundle", "reconstruct_frame", "Reconstruc
            "SHAPE_METHODS"]
 
 
-def reconstruct(rig, session, options: ReconstructionOptions | None = None, *, progress=None, **overrides) -> dict:
+def reconstruct(rig, session, options: ReconstructionOptions | None = None, *, progress=None, calibration=None,
+                **overrides) -> dict:
     """Run the pipeline over a `bubblebox_core.session.Session` with `options` (keyword arguments override its
     fields, e.g. `cams=("cam0", "cam2")`). `rig`'s frame is the frame of every output position (the world
     frame, +z up, when given a `BundleRig.in_world()`). `progress(n)` is called after each frame.
+    `calibration`: the calibration covariance for the error bars (`uncertainty.CalibrationCovariance`);
+    default: the covariance `rig` carries when it is a `BundleRig` (none: the calibration share is NaN).
     Returns {"tracks", "rows", "summary", "preprocessor"}."""
     opt = dataclasses.replace(options or ReconstructionOptions(), **overrides)
     _check(opt, rig, session)
+    if calibration is None and opt.error_bars and not opt.mono and hasattr(rig, "info"):
+        calibration = uncertainty.CalibrationCovariance.from_bundle(rig, cams=opt.cams)
     if not isinstance(rig, CachedRig):
         # sub-pixel rays (centres, contour samples) from the cached whole-pixel rays: < 0.5 um at 0.4 m
         # against the exact model (tests/test_reconstruction_speed.py), saves a refractive call per stage
@@ -70,6 +76,12 @@ def reconstruct(rig, session, options: ReconstructionOptions | None = None, *, p
     linked = _tracks.link(per_frame, opt)
     rows = _tracks.bubble_rows(linked.tracks, opt)
     summary = summarize(rows, linked, stats, opt, rig=rig, preprocessor=pre)
+    if opt.error_bars:
+        summary.update(uncertainty.add_error_bars(rows, linked.tracks, rig, opt, calibration, stats.duration_s))
+        if calibration is None and not opt.mono and rows:
+            # a notice, not a data flag: the data are fine, their error bars lack a share (the exit code of
+            # `reconstruct` follows the data flags)
+            summary["notes"].append(uncertainty.MISSING)
     return {"tracks": linked.tracks, "rows": rows, "summary": summary, "preprocessor": pre,
             "observations": per_frame}
 
@@ -86,7 +98,10 @@ def reconstruct_bundle(bundle_rig, session, options: ReconstructionOptions | Non
     world = vertical.world_frame(bundle_rig, up)
     if world["world_from_rig"] is None:
         world, _ = vertical.estimate_world(bundle_rig, session, opt, reconstruct)
-    result = reconstruct(bundle_rig.in_world(world["world_from_rig"]), session, opt, progress=progress)
+    cal = (uncertainty.CalibrationCovariance.from_bundle(bundle_rig, world["world_from_rig"], opt.cams)
+           if opt.error_bars and not opt.mono else None)
+    result = reconstruct(bundle_rig.in_world(world["world_from_rig"]), session, opt, progress=progress,
+                         calibration=cal)
     fields, flags = vertical.vertical_check(result["tracks"], world)
     s = result["summary"]
     s.update(fields)

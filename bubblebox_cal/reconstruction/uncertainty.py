@@ -1,0 +1,324 @@
+"""Error bars per bubble: a standard deviation of each bubble's volume, equivalent diameter, mean position and
+rise speed from two sources, reported separately and combined (docs/reconstruction-outputs.md).
+
+- calibration: the bundle's `calibration_covariance` (`bundle.covariance`) propagated by re-running the
+  geometric part with the rig moved along each principal direction of the covariance (+-1 sigma, central
+  differences; linearised: sigma^2 = sum_k dq_k^2). Per bubble, its representative observation (the sized
+  one nearest the row's volume) is turned into silhouette pixels -- the rim of its spheroid seen from each
+  camera, projected through the exact refractive camera -- and those pixels are back-projected through each
+  moved rig and fitted again (`shape.ellipsoid_from_rays`, the cone fit's tangency problem); the mean centre
+  and the two ends of the fitted z(t) line are projected and triangulated again. What moves is the
+  calibration, the pixels stay: exactly the error a wrong calibration makes. The error is common to all
+  bubbles: the flux's calibration sigma sums each direction's volume changes over the bubbles before squaring
+  (fully correlated where they are), never divides by sqrt(N). Cost: (1 + 2K) fits per bubble (K <= the
+  number of camera parameters in the covariance), not per frame.
+- silhouette: the frame-to-frame scatter of the bubble's own per-frame estimates along its track (edge noise,
+  pixelisation, the fit's response to them): the row's volume is a median over n sized frames, so
+  sigma = sqrt(pi/2) s / sqrt(n) (s the sample standard deviation); positions and the z(t) slope from the
+  scatter of the path about its local straight line (each point against the interpolation of its neighbours,
+  so that a smooth zig-zag or acceleration is not counted as noise), sigma_mean = s / sqrt(n),
+  sigma_slope = s_z / sqrt(sum (t - mean t)^2).
+
+A bundle without a covariance: the calibration term is NaN (and so is the combined sigma) and the summary
+says so; never zero. Single-view bubbles (depth guessed) get NaN everywhere: no error bar is honest there.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from bubblebox_cal.bundle import covariance as _cov
+from bubblebox_cal.geometry.ray_cache import CachedRig
+from bubblebox_cal.geometry.triangulation import triangulate_midpoint
+from bubblebox_cal.reconstruction import shape
+
+# the row fields that get `<name>_std`, `<name>_std_calibration`, `<name>_std_silhouette`
+QUANTITIES = ("volume_m3", "equivalent_diameter_m", "rise_speed_m_s", "mean_x_m", "mean_y_m", "mean_z_m")
+SOURCES = ("calibration", "silhouette")
+RIM_SAMPLES = 32
+# edge-location uncertainty (px) of a silhouette, persistent over a track (threshold, blur and pixelisation bias
+# the same bubble the same way in every frame); measured on the bubble simulator (docs/reconstruction-outputs.md)
+EDGE_SIGMA_PX = 0.03
+MEDIAN_EFFICIENCY = float(np.sqrt(np.pi / 2))   # standard error of a median / that of a mean (normal data)
+MISSING = ("the bundle carries no calibration covariance (`calibration_covariance`): the calibration share of "
+           "every error bar (`*_std_calibration`, and so `*_std`) is NaN, not zero; rebuild the bundle from a "
+           "calibration (`bubblebox-cal stereo` result.json -> `bundle import --rig`, or the demo) to get it")
+
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationCovariance:
+    """The bundle's covariance as principal directions: `params` (the section's parameter records), `S` (K, n)
+    rows = one-sigma directions, `frame_from_rig` (4x4) the frame the reconstruction's rig is in."""
+    params: list
+    S: np.ndarray
+    frame_from_rig: np.ndarray
+    source: str = "bundle"
+
+    @classmethod
+    def from_bundle(cls, bundle_rig, frame_from_rig=None, cams=None) -> "CalibrationCovariance | None":
+        """From a `BundleRig` (None when it carries no covariance). `frame_from_rig`: the pose of the rig frame
+        in the frame the pipeline's rig uses (`world_from_rig` for `in_world`; identity for the rig itself)."""
+        info = getattr(bundle_rig, "info", None)
+        sec = getattr(info, "calibration_covariance", None) if info is not None else None
+        if not sec:
+            return None
+        params, C = _cov.parse(sec, bundle_rig, str(getattr(info, "path", "bundle")))
+        P, S = _cov.principal_directions(params, C, cams)
+        W = np.eye(4) if frame_from_rig is None else np.asarray(frame_from_rig, float)
+        return cls(P, S, W, sec.get("source", "bundle"))
+
+
+def _exact(rig):
+    return rig.rig if isinstance(rig, CachedRig) else rig
+
+
+def _row_tracks(rows, tracks):
+    """The track of each row (bubble_rows' order), None where it does not match."""
+    order = sorted(tracks, key=lambda tr: (tr.frames[0], tr.id))
+    out = []
+    for k, r in enumerate(rows):
+        tr = order[k] if k < len(order) else None
+        ok = tr is not None and tr.frames[0] == r["first_frame"] and len(tr.obs) == r["n_frames"]
+        out.append(tr if ok else None)
+    return out
+
+
+def _interp_scatter(t, X) -> np.ndarray:
+    """Per-column noise sigma of samples X (n, m) at times t (n,): each inner point against the linear
+    interpolation of its neighbours, r = x1 - (w0 x0 + w2 x2), var r = s^2 (1 + w0^2 + w2^2). NaN for n < 4."""
+    t = np.asarray(t, float)
+    X = np.asarray(X, float).reshape(len(t), -1)
+    if len(t) < 4:
+        return np.full(X.shape[1], np.nan)
+    t0, t1, t2 = t[:-2], t[1:-1], t[2:]
+    span = t2 - t0
+    ok = span > 0
+    w0 = np.where(ok, (t2 - t1) / np.where(ok, span, 1.0), 0.5)
+    w2 = 1.0 - w0
+    r = X[1:-1] - (w0[:, None] * X[:-2] + w2[:, None] * X[2:])
+    return np.sqrt(np.mean(r ** 2 / (1.0 + w0 ** 2 + w2 ** 2)[:, None], axis=0))
+
+
+def silhouette_terms(row, tr, probe, edge_sigma_px: float) -> dict:
+    """The silhouette share {quantity: sigma} of one stereo bubble: its track's frame-to-frame scatter (random
+    from frame to frame) and the edge-location term (persistent over the track: every silhouette edge of the
+    bubble placed `edge_sigma_px` too far out or in, which grows or shrinks each semi-axis a by that distance
+    at the bubble, dV/V = delta (2/a_h + 1/a_v))."""
+    out = dict.fromkeys(QUANTITIES, np.nan)
+    sized = [o for o in tr.obs if o.sized and not o.monocular]
+    v = np.array([o.volume_m3 for o in sized], float)
+    v = v[np.isfinite(v)]
+    V = row["volume_m3"]
+    ax = np.asarray(row.get("semi_axes_m", [np.nan] * 3), float)
+    a_h, a_v = float(np.sqrt(abs(ax[0] * ax[1]))), float(ax[2])
+    m_px = probe.m_per_px if probe is not None and probe.ok else np.nan
+    edge = V * edge_sigma_px * m_px * (2.0 / a_h + 1.0 / a_v)
+    if len(v) >= 3:
+        scatter = MEDIAN_EFFICIENCY * float(np.std(v, ddof=1)) / np.sqrt(len(v))
+        out["volume_m3"] = float(np.hypot(scatter, edge))
+        out["equivalent_diameter_m"] = row["equivalent_diameter_m"] / 3.0 * out["volume_m3"] / V
+    pos = [(t, o.centre_m) for t, o in zip(tr.times, tr.obs) if o.positioned]
+    if len(pos) >= 4:
+        t = np.array([p[0] for p in pos])
+        z = np.array([p[1][2] for p in pos], float)
+        sz = float(_interp_scatter(t, z[:, None])[0])
+        n = len(tr.obs)
+        # the vertical is seen by both views, each horizontal axis by one: s_h = sqrt(2) s_z (the horizontal
+        # path zig-zags, so its own scatter would count the motion as noise)
+        out["mean_z_m"] = sz / np.sqrt(n)
+        out["mean_x_m"] = out["mean_y_m"] = float(np.sqrt(2.0) * sz / np.sqrt(n))
+        out["rise_speed_m_s"] = float(sz / np.sqrt(np.sum((t - t.mean()) ** 2)))
+    return out
+
+
+def _rim_points(c, a_h, a_v, p, n=RIM_SAMPLES):
+    """Points (n,3) of the rim of the vertical spheroid (centre c, semi-axes a_h, a_h, a_v) seen from p: where
+    the rays from p touch it (the polar plane of p meets the surface)."""
+    s = np.array([a_h, a_h, a_v])
+    u = (p - c) / s                          # viewpoint in unit-sphere coordinates
+    uu = float(u @ u)
+    if not uu > 1.0:
+        return None
+    e1 = np.cross(u, [0.0, 0.0, 1.0] if abs(u[2]) < 0.9 * np.sqrt(uu) else [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u / np.sqrt(uu), e1)
+    th = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    y = u / uu + np.sqrt(1.0 - 1.0 / uu) * (np.cos(th)[:, None] * e1 + np.sin(th)[:, None] * e2)
+    return c + y * s
+
+
+def _line_ends(tr):
+    """(t_first, t_last, X(t_first), X(t_last)) of the least-squares straight line through the positioned path."""
+    sel = [(t, o.centre_m) for t, o in zip(tr.times, tr.obs) if o.positioned]
+    if len(sel) < 2:
+        return None
+    t = np.array([s[0] for s in sel])
+    X = np.array([s[1] for s in sel], float)
+    if t[-1] <= t[0]:
+        return None
+    A = np.c_[np.ones_like(t), t]
+    coef = np.linalg.lstsq(A, X, rcond=None)[0]
+    return t[0], t[-1], coef[0] + coef[1] * t[0], coef[0] + coef[1] * t[-1]
+
+
+class _Probe:
+    """One bubble's pixels: its spheroid's rim in both views and the pixels of its mean centre and line ends."""
+
+    def __init__(self, row, tr, rig, cams):
+        use = [o for o in tr.obs if o.sized and not o.monocular] or [o for o in tr.obs if o.positioned]
+        o = min(use, key=lambda ob: abs(ob.volume_m3 - row["volume_m3"]))
+        c = np.asarray(o.centre_m, float)
+        ax = np.asarray(o.semi_axes_m, float)
+        a_h, a_v = float(np.sqrt(abs(ax[0] * ax[1]))), float(ax[2])
+        ends = _line_ends(tr)
+        self.ok = bool(np.isfinite(a_h * a_v) and a_h > 0 and a_v > 0 and ends is not None)
+        if not self.ok:
+            return
+        self.c0 = c
+        self.dt = ends[1] - ends[0]
+        pts = np.vstack([np.asarray(row["mean_centre_m"], float), ends[2], ends[3]])
+        self.rim, self.centres = {}, {}
+        m_px = []
+        for cam in cams:
+            px, valid = rig.project_valid(cam, c.reshape(1, 3))
+            if not valid[0]:
+                self.ok = False
+                return
+            p, _ = rig.backproject(cam, px)
+            P = _rim_points(c, a_h, a_v, p[0])
+            if P is None:
+                self.ok = False
+                return
+            rim, v1 = rig.project_valid(cam, P)
+            cen, v2 = rig.project_valid(cam, pts)
+            if not (v1.all() and v2.all()):
+                self.ok = False
+                return
+            self.rim[cam], self.centres[cam] = rim, cen
+            m_px.append(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1))
+                        / max(np.sum(np.linalg.norm(np.diff(rim, axis=0), axis=1)), 1e-12))
+        self.m_per_px = float(np.mean(m_px))   # the rim's length in metres over its length in pixels
+
+
+def _measure(rig, probes, cams):
+    """Per probe (volume, mean centre (3,), z at the two line ends) through `rig`; NaN where a fit fails."""
+    rays, tri = {}, {}
+    live = [p for p in probes if p.ok]
+    for cam in cams:
+        if live:
+            o, d = rig.backproject(cam, np.vstack([p.rim[cam] for p in live]))
+            oc, dc = rig.backproject(cam, np.vstack([p.centres[cam] for p in live]))
+        else:
+            o = d = oc = dc = np.zeros((0, 3))
+        rays[cam] = (o.reshape(len(live), -1, 3), d.reshape(len(live), -1, 3))
+        tri[cam] = (oc.reshape(len(live), 3, 3), dc.reshape(len(live), 3, 3))
+    out = np.full((len(probes), 6), np.nan)
+    a, b = cams
+    X, _, ok = triangulate_midpoint(tri[a][0].reshape(-1, 3), tri[a][1].reshape(-1, 3),
+                                    tri[b][0].reshape(-1, 3), tri[b][1].reshape(-1, 3))
+    X = np.where(ok[:, None], X, np.nan).reshape(len(live), 3, 3)
+    k = 0
+    for i, p in enumerate(probes):
+        if not p.ok:
+            continue
+        O = np.vstack([rays[c][0][k] for c in cams])
+        D = np.vstack([rays[c][1][k] for c in cams])
+        vi = np.repeat(np.arange(len(cams)), RIM_SAMPLES)
+        fit = shape.ellipsoid_from_rays(O, D, vi, p.c0, prior="vertical-axis", ambiguity=False)
+        out[i] = [fit.volume_m3 if fit.success else np.nan, *X[k, 0], X[k, 1, 2], X[k, 2, 2]]
+        k += 1
+    return out
+
+
+def calibration_terms(rows, probes, rig, cams, cal: CalibrationCovariance):
+    """(per-row {quantity: sigma}, per-row volume change along each principal direction (N, K)) of the
+    stereo rows; NaN where a bubble cannot be probed. One-sided differences at one sigma (the geometric part
+    is smooth on that scale: central differences agree to < 1 % of sigma on the simulator's rig)."""
+    exact = _exact(rig)
+    base = _measure(exact, probes, cams)
+    K = len(cal.S)
+    dV = np.full((len(rows), K), np.nan)
+    dX = np.full((len(rows), K, 3), np.nan)
+    dS = np.full((len(rows), K), np.nan)
+    for k, s in enumerate(cal.S):
+        h = _measure(_cov.perturbed_rig(exact, cal.params, s, cal.frame_from_rig), probes, cams) - base
+        dV[:, k] = h[:, 0] / base[:, 0]                       # relative: applied to the row's own volume
+        dX[:, k] = h[:, 1:4]
+        dS[:, k] = np.array([(hh[5] - hh[4]) / p.dt if p.ok else np.nan for hh, p in zip(h, probes)])
+    out = []
+    for i, r in enumerate(rows):
+        rel = float(np.sqrt(np.sum(dV[i] ** 2)))
+        d = {"volume_m3": rel * r["volume_m3"], "equivalent_diameter_m": rel / 3.0 * r["equivalent_diameter_m"],
+             "rise_speed_m_s": float(np.sqrt(np.sum(dS[i] ** 2)))}
+        d["mean_x_m"], d["mean_y_m"], d["mean_z_m"] = np.sqrt(np.sum(dX[i] ** 2, axis=0)).tolist()
+        if not probes[i].ok:
+            d = dict.fromkeys(QUANTITIES, np.nan)
+        out.append(d)
+    return out, dV * np.array([r["volume_m3"] for r in rows])[:, None]
+
+
+class _NoProbe:
+    ok = False
+
+
+def add_error_bars(rows, tracks, rig, options, calibration: CalibrationCovariance | None, duration_s: float,
+                   crossing=None) -> dict:
+    """Add `<quantity>_std`, `_std_calibration`, `_std_silhouette` to every row (in place); return the
+    summary's fields (the flux's sigma and how the error bars were made)."""
+    mono_mode = options.mono
+    cams = tuple(options.cams)
+    trs = _row_tracks(rows, tracks)
+    n_dir = 0 if calibration is None else len(calibration.S)
+    exact = _exact(rig)
+    probes = [_Probe(r, tr, exact, cams) if tr is not None and not r["monocular"] and not mono_mode else _NoProbe()
+              for r, tr in zip(rows, trs)]
+    if calibration is not None and not mono_mode and n_dir:
+        cal, dV = calibration_terms(rows, probes, rig, cams, calibration)
+    elif calibration is not None and not mono_mode:     # a covariance of zero: the calibration is exact
+        cal = [dict.fromkeys(QUANTITIES, 0.0) for _ in rows]
+        dV = np.zeros((len(rows), 1))
+    else:
+        cal, dV = [dict.fromkeys(QUANTITIES, np.nan) for _ in rows], np.full((len(rows), 1), np.nan)
+    n_with = 0
+    edge_px = float(getattr(options, "edge_sigma_px", EDGE_SIGMA_PX))
+    for r, tr, c, pr in zip(rows, trs, cal, probes):
+        sil = (silhouette_terms(r, tr, pr, edge_px) if tr is not None and not r["monocular"] and not mono_mode
+               else dict.fromkeys(QUANTITIES, np.nan))
+        if r["monocular"] or mono_mode:
+            c = dict.fromkeys(QUANTITIES, np.nan)
+        for q in QUANTITIES:
+            a, b = float(c[q]), float(sil[q])
+            r[f"{q}_std"] = float(np.hypot(a, b))   # NaN when either share is
+            r[f"{q}_std_calibration"] = a
+            r[f"{q}_std_silhouette"] = b
+        n_with += bool(np.isfinite(r["volume_m3_std"]))
+    # the flux: bubbles crossing the plane; calibration shares summed per direction (correlated)
+    idx = [i for i, r in enumerate(rows) if r["crossing_time_s"] is not None] if crossing is None else crossing
+    T = duration_s if duration_s > 0 else np.nan
+    if idx:
+        f_cal = float(np.sqrt(np.sum(np.sum(dV[idx], axis=0) ** 2))) / T
+        f_sil = float(np.sqrt(np.sum([rows[i]["volume_m3_std_silhouette"] ** 2 for i in idx]))) / T
+    else:
+        f_cal = 0.0 if calibration is not None else np.nan
+        f_sil = 0.0
+    without = [rows[i]["id"] for i in idx if not np.isfinite(rows[i]["volume_m3_std"])]
+    fields = {
+        "flux_m3_s_std": float(np.hypot(f_cal, f_sil)),
+        "flux_m3_s_std_calibration": f_cal, "flux_m3_s_std_silhouette": f_sil,
+        "flux_ml_min_std": float(np.hypot(f_cal, f_sil)) * 6e7,
+        "error_bars": {
+            "calibration": ("missing" if calibration is None else
+                            f"bundle covariance ({calibration.source}): {n_dir} principal directions of "
+                            f"{len(calibration.params)} camera parameters, +-1 sigma, geometric part re-run"),
+            "calibration_available": calibration is not None,
+            "silhouette": "frame-to-frame scatter of the per-frame estimates along each track, plus an edge-"
+                          f"location uncertainty of {edge_px:g} px persistent over the track (sizes)",
+            "edge_sigma_px": edge_px,
+            "bubbles_with_error_bars": n_with, "bubbles": len(rows),
+            "flux_crossing_bubbles_without_error_bars": without,
+            "not_included": ["the world frame's own uncertainty (up_sigma_deg)", "counting (Poisson) statistics "
+                             "of the flux", "the size method's model error (shape prior)"],
+        },
+    }
+    return fields

@@ -1,0 +1,189 @@
+"""Per-bubble error bars (issue 19) against the bubble simulator's ground truth: the calibration share against
+reconstructions with bundles drawn from the covariance, the silhouette share against the truth, a bundle
+without a covariance (NaN + a notice, never zero), and the bundle's covariance section itself.
+
+The bigger check (30 bubbles, 24 frames, 10 draws) is benchmarks/error_bars_validation.py."""
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+from bubblebox_cal.bundle import covariance, world
+from bubblebox_cal.bundle.errors import BundleError
+from bubblebox_cal.bundle.format import make_bundle, with_validation, write_bundle
+from bubblebox_cal.bundle.loader import load_bundle
+from bubblebox_cal.cli import main
+from bubblebox_cal.reconstruction.options import ReconstructionOptions
+from bubblebox_cal.reconstruction.pipeline import reconstruct_bundle
+from bubblebox_cal.reconstruction.uncertainty import QUANTITIES
+from bubblebox_cal.simulation.rig_file import load_rig
+from bubblebox_core.session import open_session
+
+PASS = {"verdict": "PASS", "reason": "test verdict", "checks": [], "validated_utc": "2026-01-01T00:00:00Z",
+        "profile": {"name": "test"}}
+DRAWS = 8
+
+
+def _covariance(seed=0):
+    """A tank calibration's size of covariance (cam1 pose 0.2 mrad / 0.1 mm, focal lengths 0.5 px, port
+    normals 0.5 mrad, port distances 50 um) with random correlations."""
+    params, sig = [{"camera": "cam1", "block": "pose", "name": n} for n in ("rx", "ry", "rz", "tx", "ty", "tz")], \
+        [2e-4] * 3 + [1e-4] * 3
+    for c in ("cam0", "cam1"):
+        params += [{"camera": c, "block": "lens", "name": n} for n in ("fx", "fy")]
+        params += [{"camera": c, "block": "housing", "name": n} for n in ("normal_a", "normal_b", "distance")]
+        sig += [0.5, 0.5, 5e-4, 5e-4, 5e-5]
+    n = len(params)
+    A = np.random.default_rng(seed).normal(size=(n, n))
+    R = A @ A.T
+    R = 0.5 * R / np.sqrt(np.outer(np.diag(R), np.diag(R))) + 0.5 * np.eye(n)
+    return {"parameters": params, "covariance": (R * np.outer(sig, sig)).tolist(), "source": "test"}
+
+
+def _bundle(rig, index, path, cov):
+    doc = make_bundle(rig, water=index, method="test", world=world.section(np.eye(4), "nominal-rig-file"),
+                      calibration_covariance=cov)
+    return write_bundle(with_validation(doc, PASS), path)
+
+
+def _associate(truth, rows, tol_m=0.001):
+    out = {}
+    for i, r in enumerate(rows):
+        if r["monocular"]:
+            continue
+        P = np.array(r["path_m"])
+        T = np.array([[b["centre_m"] for b in truth["per_frame"][f]["bubbles"]] for f in r["frames"]])
+        d = np.linalg.norm(T - P[:, None, :], axis=2).mean(0)
+        if d.min() < tol_m:
+            out[i] = int(d.argmin())
+    return out
+
+
+def _value(row, q):
+    return row["mean_centre_m"]["xyz".index(q[5])] if q.startswith("mean_") else row[q]
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    d = tmp_path_factory.mktemp("errbars")
+    seq = d / "seq"
+    assert main(["simulate-bubbles", "--rig", "bubblebox-flatport", "--bubbles", "15", "--frames", "12",
+                 "--seed", "5", "--out", str(seq), "--no-progress"]) == 0
+    vr = load_rig("bubblebox-flatport")
+    rig = vr.rig("water")
+    cov = _covariance()
+    nominal = reconstruct_bundle(load_bundle(_bundle(rig, vr.water_index, d / "b.json", cov)), open_session(seq))
+    truth = json.loads((seq / "ground_truth" / "bubbles.json").read_text())
+    return {"dir": d, "seq": seq, "vr": vr, "rig": rig, "cov": cov, "nominal": nominal, "truth": truth}
+
+
+def test_calibration_sigma_predicts_the_errors_of_drawn_calibrations(sim):
+    """Reconstruct with DRAWS bundles drawn from the covariance: (drawn - nominal) / sigma_calibration over the
+    bubbles and draws has a spread within 0.8-1.25 for every quantity."""
+    params, C = covariance.parse(sim["cov"], sim["rig"])
+    w, V = np.linalg.eigh(C)
+    L = V * np.sqrt(np.maximum(w, 0))
+    rng = np.random.default_rng(11)
+    nom = {k: sim["nominal"]["rows"][i] for i, k in _associate(sim["truth"], sim["nominal"]["rows"]).items()}
+    assert len(nom) >= 12
+    ratio = {q: [] for q in QUANTITIES}
+    for j in range(DRAWS):
+        r2 = covariance.perturbed_rig(sim["rig"], params, L @ rng.standard_normal(len(params)))
+        rows = reconstruct_bundle(load_bundle(_bundle(r2, sim["vr"].water_index, sim["dir"] / f"d{j}.json",
+                                                      sim["cov"])), open_session(sim["seq"]))["rows"]
+        for i, k in _associate(sim["truth"], rows).items():
+            if k in nom and nom[k]["frames"] == rows[i]["frames"]:
+                for q in QUANTITIES:
+                    ratio[q].append((_value(rows[i], q) - _value(nom[k], q)) / rows[i][f"{q}_std_calibration"])
+    for q in QUANTITIES:
+        x = np.asarray(ratio[q])
+        assert len(x) >= 0.8 * DRAWS * len(nom) and np.all(np.isfinite(x)), q
+        assert 0.8 <= np.std(x) <= 1.25, (q, np.std(x))
+
+
+def test_silhouette_sigma_predicts_the_errors_against_the_truth(sim):
+    """With the true calibration, (estimate - truth) / sigma_silhouette: spread within 0.8-1.25 for the
+    volume, the diameter, the rise speed and the height; the calibration share is there and smaller."""
+    rows, truth = sim["nominal"]["rows"], sim["truth"]
+    found = _associate(truth, rows)
+    ratio = {q: [] for q in ("volume_m3", "equivalent_diameter_m", "rise_speed_m_s", "mean_z_m")}
+    for i, k in found.items():
+        r, b = rows[i], truth["bubbles"][k]
+        z = np.mean([truth["per_frame"][f]["bubbles"][k]["centre_m"][2] for f in r["frames"]])
+        tv = {"volume_m3": b["volume_m3"], "equivalent_diameter_m": b["equivalent_diameter_m"],
+              "rise_speed_m_s": b["rise_speed_m_s"], "mean_z_m": z}
+        for q in ratio:
+            ratio[q].append((_value(r, q) - tv[q]) / r[f"{q}_std_silhouette"])
+            assert r[f"{q}_std"] == pytest.approx(math.hypot(r[f"{q}_std_silhouette"], r[f"{q}_std_calibration"]))
+    for q, x in ratio.items():
+        assert 0.8 <= np.std(x) <= 1.25, (q, np.std(x))
+
+
+def test_flux_sigma_is_correlated_over_the_bubbles(sim):
+    """The flux's calibration sigma: each principal direction's volume changes summed over the crossing bubbles
+    (correlated), so it is close to the sum of the bubbles' sigmas (not sqrt N smaller)."""
+    s, rows = sim["nominal"]["summary"], sim["nominal"]["rows"]
+    cross = [r for r in rows if r["crossing_time_s"] is not None]
+    assert cross and s["flux_m3_s_std_calibration"] > 0
+    total = sum(r["volume_m3_std_calibration"] for r in cross) / s["duration_s"]
+    quad = math.sqrt(sum(r["volume_m3_std_calibration"] ** 2 for r in cross)) / s["duration_s"]
+    assert quad < s["flux_m3_s_std_calibration"] <= total * (1 + 1e-9)
+    assert s["flux_m3_s_std_calibration"] > 0.7 * total
+    assert s["flux_m3_s_std"] == pytest.approx(math.hypot(s["flux_m3_s_std_calibration"],
+                                                          s["flux_m3_s_std_silhouette"]))
+    assert s["error_bars"]["calibration_available"] is True
+
+
+def test_without_covariance_the_calibration_share_is_missing_not_zero(sim, tmp_path):
+    """An old bundle (no calibration_covariance): the CLI still exits 0, bubbles.csv has the columns, the
+    calibration share and the combined sigma are empty (NaN), the silhouette share is there, and the summary
+    says why."""
+    b = _bundle(sim["rig"], sim["vr"].water_index, tmp_path / "old.json", None)
+    assert load_bundle(b).info.calibration_covariance is None
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(b), str(sim["seq"]), "--out", str(out), "--no-progress", "--no-plots"]) == 0
+    rows = list(csv.DictReader((out / "bubbles.csv").open()))
+    stereo = [r for r in rows if r["monocular"] == "false"]
+    assert stereo
+    for r in stereo:
+        for q in QUANTITIES:
+            assert r[f"{q}_std_calibration"] in ("", "nan") and r[f"{q}_std"] in ("", "nan")
+        assert float(r["volume_m3_std_silhouette"]) > 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["error_bars"]["calibration_available"] is False
+    assert s["flux_m3_s_std"] is None and s["flux_m3_s_std_calibration"] is None
+    assert any("calibration_covariance" in n for n in s["notes"])
+
+
+def test_error_bars_do_not_change_the_results(sim):
+    res = reconstruct_bundle(load_bundle(sim["dir"] / "b.json"), open_session(sim["seq"]),
+                             ReconstructionOptions(error_bars=False))
+    a, b = res["rows"], sim["nominal"]["rows"]
+    assert len(a) == len(b)
+    for r, s in zip(a, b):
+        assert not any(k.endswith("_std") or "_std_" in k for k in r)
+        assert r["volume_m3"] == s["volume_m3"] and r["path_m"] == s["path_m"]
+
+
+def test_covariance_section_checks_and_pose_convention(sim):
+    rig, cov = sim["rig"], sim["cov"]
+    bad = dict(cov, covariance=(-np.asarray(cov["covariance"])).tolist())
+    with pytest.raises(BundleError, match="positive semi-definite"):
+        covariance.parse(bad, rig)
+    with pytest.raises(BundleError, match="no parameter"):
+        covariance.parse(dict(cov, parameters=[dict(cov["parameters"][0], name="qq")] + cov["parameters"][1:]), rig)
+    # adjustment names -> section: target poses dropped, camera blocks kept with their covariance
+    names = ["camera_pose[cam1].rx", "target_pose[0].tx", "lens[cam0].fx"]
+    C = np.diag([1e-8, 1e-6, 0.25])
+    sec = covariance.section(names, C)
+    assert [p["block"] for p in sec["parameters"]] == ["pose", "lens"]
+    assert np.allclose(sec["covariance"], np.diag([1e-8, 0.25]))
+    # a pose step rx turns cam1 about the rig x axis through its centre (independent: the rotation matrix)
+    params = [{"camera": "cam1", "block": "pose", "name": "rx"}]
+    r2 = covariance.perturbed_rig(rig, params, [0.01])
+    T0, T1 = rig.rig_from_camera["cam1"], r2.rig_from_camera["cam1"]
+    c, s = math.cos(0.01), math.sin(0.01)
+    Rx = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    assert np.allclose(T1[:3, 3], T0[:3, 3]) and np.allclose(T1[:3, :3], Rx @ T0[:3, :3])
