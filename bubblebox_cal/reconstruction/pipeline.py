@@ -12,8 +12,7 @@ import numpy as np
 
 from bubblebox_cal.geometry.ray_cache import CachedRig
 from bubblebox_cal.reconstruction import tracks as _tracks
-from bubblebox_cal.reconstruction import uncertainty
-from bubblebox_cal.reconstruction import vertical
+from bubblebox_cal.reconstruction import uncertainty, vertical
 from bubblebox_cal.reconstruction.frame import reconstruct_frame
 from bubblebox_cal.reconstruction.observation import Observation
 from bubblebox_cal.reconstruction.options import SHAPE_METHODS, ReconstructionError, ReconstructionOptions

@@ -36,7 +36,7 @@ from bubblebox_cal.reconstruction import shape
 # the row fields that get `<name>_std`, `<name>_std_calibration`, `<name>_std_silhouette`
 QUANTITIES = ("volume_m3", "equivalent_diameter_m", "rise_speed_m_s", "mean_x_m", "mean_y_m", "mean_z_m")
 SOURCES = ("calibration", "silhouette")
-RIM_SAMPLES = 32
+RIM_SAMPLES = 16
 # edge-location uncertainty (px) of a silhouette, persistent over a track (threshold, blur and pixelisation bias
 # the same bubble the same way in every frame); measured on the bubble simulator (docs/reconstruction-outputs.md)
 EDGE_SIGMA_PX = 0.03
@@ -100,6 +100,17 @@ def _interp_scatter(t, X) -> np.ndarray:
     return np.sqrt(np.mean(r ** 2 / (1.0 + w0 ** 2 + w2 ** 2)[:, None], axis=0))
 
 
+def _path_at(t, tc, Xc, k: int = 4) -> np.ndarray:
+    """The path (tc (n,), Xc (n,3)) at time t: linear interpolation inside, the straight line through the k
+    nearest points outside (a rising bubble's path continues; a constant would count the rise as error)."""
+    if tc[0] <= t <= tc[-1]:
+        return np.array([np.interp(t, tc, Xc[:, j]) for j in range(3)])
+    sl = slice(0, k) if t < tc[0] else slice(-k, None)
+    A = np.c_[np.ones(len(tc[sl])), tc[sl]]
+    c = np.linalg.lstsq(A, Xc[sl], rcond=None)[0]
+    return c[0] + c[1] * t
+
+
 def silhouette_terms(row, tr, probe, edge_sigma_px: float) -> dict:
     """The silhouette share {quantity: sigma} of one stereo bubble: its track's frame-to-frame scatter (random
     from frame to frame) and the edge-location term (persistent over the track: every silhouette edge of the
@@ -118,17 +129,27 @@ def silhouette_terms(row, tr, probe, edge_sigma_px: float) -> dict:
         scatter = MEDIAN_EFFICIENCY * float(np.std(v, ddof=1)) / np.sqrt(len(v))
         out["volume_m3"] = float(np.hypot(scatter, edge))
         out["equivalent_diameter_m"] = row["equivalent_diameter_m"] / 3.0 * out["volume_m3"] / V
-    pos = [(t, o.centre_m) for t, o in zip(tr.times, tr.obs) if o.positioned]
-    if len(pos) >= 4:
-        t = np.array([p[0] for p in pos])
-        z = np.array([p[1][2] for p in pos], float)
-        sz = float(_interp_scatter(t, z[:, None])[0])
+    clean = [(t, o.centre_m) for t, o in zip(tr.times, tr.obs) if o.positioned and not o.overlap]
+    if len(clean) >= 4 and all(o.positioned for o in tr.obs):
+        tc = np.array([c[0] for c in clean])
+        Xc = np.array([c[1] for c in clean], float)
+        sz = float(_interp_scatter(tc, Xc[:, 2:3])[0])
+        # a clean stereo centre: sz vertically and sqrt(2) sz horizontally (the vertical is seen by both views,
+        # each horizontal axis by one; the horizontal path zig-zags, so its own scatter would count the motion
+        # as noise). A centre placed on the chord of a merged silhouette (overlap): the rms distance of the
+        # track's overlap centres from the clean path interpolated at their times, on top
+        s_clean = np.array([np.sqrt(2.0) * sz, np.sqrt(2.0) * sz, sz])
+        ov = [(t, o.centre_m) for t, o in zip(tr.times, tr.obs) if o.overlap]
+        s_ov = s_clean
+        if ov:
+            r = np.array([np.asarray(x, float) - _path_at(t, tc, Xc) for t, x in ov])
+            s_ov = np.sqrt(np.mean(r ** 2, axis=0) + s_clean ** 2)
+        sig = np.array([s_ov if o.overlap else s_clean for o in tr.obs])
         n = len(tr.obs)
-        # the vertical is seen by both views, each horizontal axis by one: s_h = sqrt(2) s_z (the horizontal
-        # path zig-zags, so its own scatter would count the motion as noise)
-        out["mean_z_m"] = sz / np.sqrt(n)
-        out["mean_x_m"] = out["mean_y_m"] = float(np.sqrt(2.0) * sz / np.sqrt(n))
-        out["rise_speed_m_s"] = float(sz / np.sqrt(np.sum((t - t.mean()) ** 2)))
+        out["mean_x_m"], out["mean_y_m"], out["mean_z_m"] = (np.sqrt(np.sum(sig ** 2, axis=0)) / n).tolist()
+        t = np.asarray(tr.times, float)
+        w = (t - t.mean()) / np.sum((t - t.mean()) ** 2)       # the least-squares slope's weights
+        out["rise_speed_m_s"] = float(np.sqrt(np.sum(w ** 2 * sig[:, 2] ** 2)))
     return out
 
 
@@ -163,70 +184,86 @@ def _line_ends(tr):
 
 
 class _Probe:
-    """One bubble's pixels: its spheroid's rim in both views and the pixels of its mean centre and line ends."""
+    """One bubble's pixels: the rim of its spheroid in both views, once where its representative observation
+    is (for the size: the sized observation nearest the row's volume, which the median picks) and once at the
+    row's mean centre (for the mean position), and the pixels of the two ends of its z(t) line."""
 
     def __init__(self, row, tr, rig, cams):
         use = [o for o in tr.obs if o.sized and not o.monocular] or [o for o in tr.obs if o.positioned]
         o = min(use, key=lambda ob: abs(ob.volume_m3 - row["volume_m3"]))
-        c = np.asarray(o.centre_m, float)
         ax = np.asarray(o.semi_axes_m, float)
         a_h, a_v = float(np.sqrt(abs(ax[0] * ax[1]))), float(ax[2])
         ends = _line_ends(tr)
         self.ok = bool(np.isfinite(a_h * a_v) and a_h > 0 and a_v > 0 and ends is not None)
         if not self.ok:
             return
-        self.c0 = c
         self.dt = ends[1] - ends[0]
-        pts = np.vstack([np.asarray(row["mean_centre_m"], float), ends[2], ends[3]])
-        self.rim, self.centres = {}, {}
+        self.c0 = {"size": np.asarray(o.centre_m, float), "centre": np.asarray(row["mean_centre_m"], float)}
+        pts = np.vstack([ends[2], ends[3]])
+        self.rim = {"size": {}, "centre": {}}
+        self.ends = {}
         m_px = []
         for cam in cams:
-            px, valid = rig.project_valid(cam, c.reshape(1, 3))
-            if not valid[0]:
+            for key, c in self.c0.items():
+                px, valid = rig.project_valid(cam, c.reshape(1, 3))
+                if not valid[0]:
+                    self.ok = False
+                    return
+                p, _ = rig.backproject(cam, px)
+                P = _rim_points(c, a_h, a_v, p[0])
+                if P is None:
+                    self.ok = False
+                    return
+                rim, v1 = rig.project_valid(cam, P)
+                if not v1.all():
+                    self.ok = False
+                    return
+                self.rim[key][cam] = rim
+                if key == "size":   # the rim's length in metres over its length in pixels
+                    m_px.append(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1))
+                                / max(np.sum(np.linalg.norm(np.diff(rim, axis=0), axis=1)), 1e-12))
+            e, v2 = rig.project_valid(cam, pts)
+            if not v2.all():
                 self.ok = False
                 return
-            p, _ = rig.backproject(cam, px)
-            P = _rim_points(c, a_h, a_v, p[0])
-            if P is None:
-                self.ok = False
-                return
-            rim, v1 = rig.project_valid(cam, P)
-            cen, v2 = rig.project_valid(cam, pts)
-            if not (v1.all() and v2.all()):
-                self.ok = False
-                return
-            self.rim[cam], self.centres[cam] = rim, cen
-            m_px.append(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1))
-                        / max(np.sum(np.linalg.norm(np.diff(rim, axis=0), axis=1)), 1e-12))
-        self.m_per_px = float(np.mean(m_px))   # the rim's length in metres over its length in pixels
+            self.ends[cam] = e
+        self.m_per_px = float(np.mean(m_px))
 
 
 def _measure(rig, probes, cams):
-    """Per probe (volume, mean centre (3,), z at the two line ends) through `rig`; NaN where a fit fails."""
-    rays, tri = {}, {}
+    """Per probe (volume, mean centre (3,), z at the two line ends) through `rig`; NaN where a fit fails. One
+    back-projection call per camera for all probes."""
     live = [p for p in probes if p.ok]
-    for cam in cams:
-        if live:
-            o, d = rig.backproject(cam, np.vstack([p.rim[cam] for p in live]))
-            oc, dc = rig.backproject(cam, np.vstack([p.centres[cam] for p in live]))
-        else:
-            o = d = oc = dc = np.zeros((0, 3))
-        rays[cam] = (o.reshape(len(live), -1, 3), d.reshape(len(live), -1, 3))
-        tri[cam] = (oc.reshape(len(live), 3, 3), dc.reshape(len(live), 3, 3))
     out = np.full((len(probes), 6), np.nan)
+    if not live:
+        return out
+    n = RIM_SAMPLES
+    rays, ends = {}, {}
+    for cam in cams:
+        px = np.vstack([np.vstack([p.rim["size"][cam], p.rim["centre"][cam], p.ends[cam]]) for p in live])
+        o, d = rig.backproject(cam, px)
+        o, d = o.reshape(len(live), 2 * n + 2, 3), d.reshape(len(live), 2 * n + 2, 3)
+        rays[cam] = (o[:, :2 * n], d[:, :2 * n])
+        ends[cam] = (o[:, 2 * n:], d[:, 2 * n:])
     a, b = cams
-    X, _, ok = triangulate_midpoint(tri[a][0].reshape(-1, 3), tri[a][1].reshape(-1, 3),
-                                    tri[b][0].reshape(-1, 3), tri[b][1].reshape(-1, 3))
-    X = np.where(ok[:, None], X, np.nan).reshape(len(live), 3, 3)
+    X, _, ok = triangulate_midpoint(ends[a][0].reshape(-1, 3), ends[a][1].reshape(-1, 3),
+                                    ends[b][0].reshape(-1, 3), ends[b][1].reshape(-1, 3))
+    Z = np.where(ok, X[:, 2], np.nan).reshape(len(live), 2)
+    vi = np.repeat(np.arange(len(cams)), n)
     k = 0
     for i, p in enumerate(probes):
         if not p.ok:
             continue
-        O = np.vstack([rays[c][0][k] for c in cams])
-        D = np.vstack([rays[c][1][k] for c in cams])
-        vi = np.repeat(np.arange(len(cams)), RIM_SAMPLES)
-        fit = shape.ellipsoid_from_rays(O, D, vi, p.c0, prior="vertical-axis", ambiguity=False)
-        out[i] = [fit.volume_m3 if fit.success else np.nan, *X[k, 0], X[k, 1, 2], X[k, 2, 2]]
+        fits = {}
+        for j, key in enumerate(("size", "centre")):
+            O = np.vstack([rays[c][0][k, j * n:(j + 1) * n] for c in cams])
+            D = np.vstack([rays[c][1][k, j * n:(j + 1) * n] for c in cams])
+            fits[key] = shape.ellipsoid_from_rays(O, D, vi, p.c0[key], prior="vertical-axis", ambiguity=False)
+        # the size where the median's frame is; the mean centre as the pipeline's cone fit places centres (the
+        # tangent spheroid's centre); the z(t) line's ends triangulated (their pixels), for the rise speed
+        vol = fits["size"].volume_m3 if fits["size"].success else np.nan
+        cen = fits["centre"].centre_m if fits["centre"].success else np.full(3, np.nan)
+        out[i] = [vol, *cen, *Z[k]]
         k += 1
     return out
 
