@@ -7,6 +7,7 @@ import sys
 import numpy as np
 import pytest
 
+from bubblebox_cal.bundle.loader import load_bundle
 from bubblebox_cal.calibration.targets import parse_target
 from bubblebox_cal.geometry import poses
 from bubblebox_cal.geometry.camera import Camera
@@ -48,3 +49,18 @@ def test_stereo_cli_on_a_rendered_flatport_session(tmp_path):
         assert abs(h["distance"] - ht.distance) < 0.3e-3
         assert np.degrees(np.arccos(min(1.0, np.dot(h["normal"], ht.normal)))) < 0.2
     assert (out / "cam1.camera.json").exists() and (out / "residuals_cam0.png").exists()
+    # the camera parameters' covariance travels into result.json and through `bundle import --rig` into the
+    # bundle (issue 19: the reconstruction's error bars): the pose block of cam1 and the housings, with the
+    # standard deviations the adjustment reports for them
+    cov = res["calibration_covariance"]
+    names = [(p["camera"], p["block"], p["name"]) for p in cov["parameters"]]
+    assert ("cam1", "pose", "tx") in names and ("cam0", "housing", "distance") in names
+    sd = np.sqrt(np.diag(np.asarray(cov["covariance"])))
+    assert sd[names.index(("cam1", "pose", "tx"))] == pytest.approx(res["parameters"]["camera_pose[cam1].tx"]["std"])
+    assert 0 < sd[names.index(("cam1", "pose", "tx"))] < 0.3e-3
+    b = tmp_path / "bundle.json"
+    r = subprocess.run([sys.executable, "-m", "bubblebox_cal", "bundle", "import", "--camera", f"cam0={out / 'cam0.camera.json'}",
+                        "--camera", f"cam1={out / 'cam1.camera.json'}", "--rig", str(out / "result.json"), "--out", str(b)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert load_bundle(b, allow_unvalidated=True).info.calibration_covariance == cov
