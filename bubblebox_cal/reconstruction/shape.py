@@ -11,6 +11,7 @@ Two methods:
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -426,6 +427,224 @@ def _ambiguity(o, d, c, a, R, sigma_m, rms_m):
     return 0.5 * float(np.exp(logv.max()) - np.exp(logv.min())), float(ev[0] / ev[-1])
 
 
+# ---------------------------------------------------------------------------------------------------------
+# batched: the bubbles of one frame at once (the pipeline's hot path, no Python loop over rays or bubbles)
+
+def contour_samples_batch(contours, samples: int = 48, *, edge_offset_px: float | str = 0.5):
+    """`contour_samples` (without the sub-pixel edge) of several contours at once -> (edge points (C, n, 2),
+    outward normals (C, n, 2), valid (C,)); a contour `contour_samples` would refuse is NaN and not valid.
+    Same arithmetic as `contour_samples`, the contours concatenated along one arc-length axis."""
+    X, N, valid = _contour_frames(contours, samples)
+    return _offset_edge(X, N, edge_offset_px), N, valid
+
+
+def _offset_edge(X, N, edge_offset_px):
+    if edge_offset_px == "pixel-centre":
+        off = 0.5 * np.max(np.abs(N), axis=-1)
+    else:
+        off = np.full(X.shape[:-1], float(edge_offset_px))
+    return X + off[..., None] * N
+
+
+def _contour_frames(contours, samples):
+    """Evenly spaced points (C, n, 2) on closed contours and their outward unit normals (C, n, 2), valid (C,)."""
+    Ps = [np.asarray(c, float).reshape(-1, 2) for c in contours]
+    C = len(Ps)
+    if C == 0:
+        return np.empty((0, samples, 2)), np.empty((0, samples, 2)), np.zeros(0, bool)
+    K = np.array([len(p) for p in Ps])
+    P = np.concatenate(Ps) if K.sum() else np.empty((0, 2))
+    start = np.r_[0, np.cumsum(K)[:-1]]
+    cid = np.repeat(np.arange(C), K)
+    nxt = np.arange(len(P)) + 1
+    last = start + K - 1
+    nxt[last[K > 0]] = start[K > 0]
+    seg = np.linalg.norm(P[nxt] - P, axis=1)
+    L = np.bincount(cid, seg, minlength=C)
+    valid = (K >= 3) & np.isfinite(L) & (L > 0)
+    # one monotonic arc-length axis: contour i occupies [base_i, base_i + L_i], closed by its first point,
+    # with a gap of 1 to the next contour
+    Lsafe = np.where(valid, L, 0.0)
+    base = np.r_[0.0, np.cumsum(Lsafe + 1.0)[:-1]]
+    cs = np.r_[0.0, np.cumsum(seg)][:-1]
+    has = K > 0
+    within = cs - np.repeat(cs[start[has]], K[has])             # arc length at each point (0 at its start)
+    xs = np.empty(len(P) + C)
+    ys = np.empty((len(P) + C, 2))
+    pos = np.arange(len(P)) + np.repeat(np.arange(C), K)        # the slot of each point (one extra per contour)
+    xs[pos] = np.repeat(base, K) + within
+    ys[pos] = P
+    close = start + K + np.arange(C)                              # the closing slot after each contour
+    xs[close] = base + Lsafe
+    ys[close] = P[np.where(K > 0, start, 0)] if len(P) else 0.0
+    ok_slots = np.repeat(valid, K + 1)
+    xs, ys = xs[ok_slots], ys[ok_slots]
+    Lq = np.where(valid, L, 1.0)[:, None]
+    s = (np.arange(samples) + 0.5)[None, :] * (Lq / samples)       # (C, n)
+    h = np.maximum(2.0, 0.5 * Lq / samples)
+    Q = np.concatenate([s, s + h, s - h], axis=1)                   # (C, 3n)
+    Q = base[:, None] + np.mod(Q, Lq)
+    if not len(xs):
+        nan = np.full((C, samples, 2), np.nan)
+        return nan, nan.copy(), valid
+    Y = np.stack([np.interp(Q, xs, ys[:, 0]), np.interp(Q, xs, ys[:, 1])], axis=-1)   # (C, 3n, 2)
+    X = Y[:, :samples]
+    T = Y[:, samples:2 * samples] - Y[:, 2 * samples:]
+    T /= np.linalg.norm(T, axis=2, keepdims=True) + 1e-300
+    N = np.stack([T[..., 1], -T[..., 0]], axis=-1)
+    mean = np.stack([np.bincount(cid, P[:, 0], minlength=C), np.bincount(cid, P[:, 1], minlength=C)], 1) \
+        / np.maximum(K, 1)[:, None]
+    flip = np.einsum("cij,cij->c", N, X - mean[:, None, :]) < 0
+    N = np.where(flip[:, None, None], -N, N)
+    X[~valid], N[~valid] = np.nan, np.nan
+    return X, N, valid
+
+
+def _spheroid_rj(o, d, m, x, c0, r0):
+    """`_residuals_jacobian` of the vertical-axis prior (metric weights 1: the start is a sphere) for B
+    bubbles at once: o, d (B, N, 3), mask m (B, N) (0 for padding), x (B, 5), c0 (B, 3), r0 (B,) ->
+    residuals (B, N), Jacobian (B, N, 5)."""
+    v = (o - (c0 + r0[:, None] * x[:, 0:3])[:, None, :]) / r0[:, None, None]
+    Dg = np.exp(-2.0 * x[:, [3, 3, 4]])[:, None, :]
+    dD = d * Dg
+    k = (dD * v).sum(2) / (dD * d).sum(2)
+    w = v - k[..., None] * d
+    Dw = w * Dg
+    delta = np.maximum(np.sqrt((Dw * w).sum(2)), 1e-12)
+    g = m / delta
+    J = np.empty(o.shape[:2] + (5,))
+    J[..., 0:3] = -Dw * g[..., None]
+    J[..., 3] = -(Dw[..., 0] * w[..., 0] + Dw[..., 1] * w[..., 1]) * g
+    J[..., 4] = -Dw[..., 2] * w[..., 2] * g
+    return (delta - 1.0) * m, J
+
+
+def _solve_spheroids(o, d, m, c0, r0, *, tol: float = 1e-10, max_iter: int = 100):
+    """Levenberg-Marquardt (Marquardt's diagonal scaling, the 5x5 normal equations of every bubble solved
+    together) of the vertical-spheroid tangency problem from the sphere of radius r0 at c0 -> (x (B, 5),
+    converged (B,)). Converges to the minimum scipy's MINPACK LM finds (same residuals, same analytic
+    Jacobian), to a tighter step tolerance; a bubble that needs more than `max_iter` steps is not converged."""
+    B = len(o)
+    x = np.zeros((B, 5))
+    lam = np.full(B, 1e-3)
+    done = np.zeros(B, bool)
+    r, J = _spheroid_rj(o, d, m, x, c0, r0)
+    cost = (r * r).sum(1)
+    eye = np.eye(5)
+    for _ in range(max_iter):
+        act = ~done
+        if not act.any():
+            break
+        A = np.einsum("bni,bnj->bij", J[act], J[act])
+        g = np.einsum("bni,bn->bi", J[act], r[act])
+        dg = np.maximum(np.einsum("bii->bi", A), 1e-30)
+        Ad = A + (lam[act, None] * dg)[:, :, None] * eye
+        try:
+            step = -np.linalg.solve(Ad, g[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            step = -np.stack([np.linalg.lstsq(a_, g_, rcond=None)[0] for a_, g_ in zip(Ad, g)])
+        xn = x[act] + step
+        rn, Jn = _spheroid_rj(o[act], d[act], m[act], xn, c0[act], r0[act])
+        cn = (rn * rn).sum(1)
+        better = np.isfinite(cn) & (cn <= cost[act])
+        ia = np.flatnonzero(act)
+        ib = ia[better]
+        x[ib], r[ib], J[ib] = xn[better], rn[better], Jn[better]
+        small = np.linalg.norm(step, axis=1) <= tol * (tol + np.linalg.norm(xn, axis=1))
+        cost[ib] = cn[better]
+        lam[ib] = np.maximum(lam[ib] / 3.0, 1e-12)
+        lam[ia[~better]] *= 4.0
+        # an accepted step that small, or a rejected one (the step shrinks as lambda grows): at the minimum
+        done[ia[small | (lam[ia] > 1e16)]] = True
+    conv = done & np.all(np.isfinite(x), 1)
+    return x, conv
+
+
+def _spheroid_fits_batch(o, d, ok, c0, pixel_m, *, edge_sigma_m=None, min_rays_per_view: int = 6):
+    """The vertical-spheroid fit (`ellipsoid_from_rays`, prior "vertical-axis", no ambiguity measure) of B
+    bubbles at once: rays o, d (B, V, S, 3) of V views with S samples each, valid mask ok (B, V, S),
+    centre guesses c0 (B, 3), metres per pixel (B,) (NaN: unknown). Returns [EllipsoidFit]."""
+    prior = "vertical-axis"
+    B, V, S = ok.shape
+    ok = ok & np.all(np.isfinite(o), 3) & np.all(np.isfinite(d), 3)
+    counts = ok.sum(2)                                                  # (B, V)
+    good = counts >= min_rays_per_view
+    nv = good.sum(1)
+    keep = ok & good[:, :, None]
+    n = keep.sum((1, 2))
+    o = np.where(keep[..., None], o, 0.0).reshape(B, V * S, 3)
+    d = np.where(keep[..., None], d, 0.0).reshape(B, V * S, 3)
+    keep = keep.reshape(B, V * S)
+    fin_c = np.all(np.isfinite(c0), 1)
+    c0s = np.where(fin_c[:, None], c0, 0.0)
+    w = c0s[:, None, :] - o
+    perp = np.linalg.norm(w - (w * d).sum(2)[..., None] * d, axis=2)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)                # all-NaN rows: no size guess (NaN)
+        r0 = np.nanmedian(np.where(keep, perp, np.nan), axis=1)
+    fails = {}
+    for b in range(B):
+        if nv[b] < 2 or not fin_c[b]:
+            got = {k: int(c) for k, c in enumerate(counts[b]) if c}
+            fails[b] = EllipsoidFit.failed(prior, f"need >= {min_rays_per_view} valid rays in >= 2 views (got "
+                                                  f"{got}) and a finite centre guess", int(ok[b].sum()), int(nv[b]))
+        elif n[b] < 12:
+            fails[b] = EllipsoidFit.failed(prior, f"too few rays ({n[b]})", int(n[b]), int(nv[b]))
+        elif not (np.isfinite(r0[b]) and r0[b] > 0):
+            fails[b] = EllipsoidFit.failed(prior, "the rays pass through the centre guess", int(n[b]), int(nv[b]))
+    go = np.array([b not in fails for b in range(B)], bool)
+    out = [fails.get(b) for b in range(B)]
+    if not go.any():
+        return out
+    ig = np.flatnonzero(go)
+    o, d, m, c0g, r0g = o[ig], d[ig], keep[ig].astype(float), c0s[ig], r0[ig]
+    x, conv = _solve_spheroids(o, d, m, c0g, r0g)
+    c = c0g + r0g[:, None] * x[:, 0:3]
+    a = r0g[:, None] * np.exp(x[:, [3, 3, 4]])
+    # tangency_residuals with R = I (metric), every bubble at once
+    with np.errstate(all="ignore"):
+        Dd = 1.0 / a ** 2
+        vb = o - c[:, None, :]
+        dD = d * Dd[:, None, :]
+        k = (dD * vb).sum(2) / (dD * d).sum(2)
+        wb = vb - k[..., None] * d
+        Dw = wb * Dd[:, None, :]
+        delta = np.sqrt(np.maximum((Dw * wb).sum(2), 0.0))
+        res = (delta - 1.0) * delta / np.sqrt((Dw * Dw).sum(2))
+        nk = m.sum(1)
+        rms = np.sqrt(np.where(m > 0, res * res, 0.0).sum(1) / nk)
+        behind = np.where(m > 0, k >= 0, False).sum(1) / nk           # t = -k <= 0
+    vol = 4.0 / 3.0 * np.pi * np.prod(a, axis=1)
+    size = np.cbrt(np.prod(a, axis=1))
+    px = np.where(np.isfinite(pixel_m[ig]), pixel_m[ig], 0.0)
+    for j, b in enumerate(ig):
+        nb, nvb = int(n[b]), int(nv[b])
+        if not conv[j]:
+            out[b] = EllipsoidFit.failed(prior, "the spheroid fit did not converge (batched Levenberg-Marquardt, "
+                                                "100 steps)", nb, nvb)
+            continue
+        aj = a[j]
+        if not (np.all(np.isfinite(aj)) and np.all(aj > 0) and np.all(np.isfinite(c[j]))):
+            out[b] = EllipsoidFit.failed(prior, "non-finite ellipsoid", nb, nvb)
+            continue
+        tol = max(0.1 * size[j], 1.0 * px[j])
+        if not np.isfinite(rms[j]) or rms[j] > tol or aj.max() > 20 * aj.min():
+            out[b] = EllipsoidFit.failed(
+                prior, f"the rays do not bound a common ellipsoid (rms {rms[j]:.3g} m for a size {size[j]:.3g} m):"
+                       " a wrong match or a merged silhouette, or a shape the vertical spheroid cannot represent "
+                       "(prior 'none')", nb, nvb)
+            continue
+        if behind[j] > 0.1:
+            out[b] = EllipsoidFit.failed(prior, "the ellipsoid lies behind the ray origins", nb, nvb)
+            continue
+        sig = float(edge_sigma_m) if edge_sigma_m is not None else max(float(rms[j]), 0.1 * px[j],
+                                                                       1e-4 * float(size[j]))
+        v = float(vol[j])
+        out[b] = EllipsoidFit(c[j].copy(), aj.copy(), np.eye(3), v, equivalent_diameter(v), float(rms[j]), nb,
+                              True, np.nan, prior, "ok", sig, np.nan, nvb, v)
+    return out
+
+
 def ellipsoid_from_silhouettes(rig, views, centre_guess_m, *, prior: str = "vertical-axis", samples: int = 48,
                                edge_offset_px: float = 0.5, edge_sigma_m: float | None = None,
                                ambiguity: bool = True) -> EllipsoidFit:
@@ -451,6 +670,8 @@ def ellipsoids_from_silhouettes(rig, bubbles, *, prior: str = "vertical-axis", s
     ONE `rig.backproject` call per camera for all of them (back-projection cost is mostly per call)."""
     if prior not in PRIORS:
         raise InputError(f"prior must be one of {PRIORS}, got {prior!r}")
+    if prior == "vertical-axis" and not ambiguity:
+        return _silhouette_spheroids(rig, bubbles, samples, edge_offset_px, edge_sigma_m)
     per = []                                  # per bubble: [(cam, samples (n,2))]
     by_cam: dict[str, list] = {}
     for views, _ in bubbles:
@@ -488,4 +709,66 @@ def ellipsoids_from_silhouettes(rig, bubbles, *, prior: str = "vertical-axis", s
         out.append(ellipsoid_from_rays(np.vstack(O), np.vstack(D), np.concatenate(VI), c0, prior=prior,
                                        pixel_m=float(np.median(scale)) if scale else None,
                                        edge_sigma_m=edge_sigma_m, ambiguity=ambiguity))
+    return out
+
+
+def _silhouette_spheroids(rig, bubbles, samples, edge_offset_px, edge_sigma_m):
+    """`ellipsoids_from_silhouettes` with the vertical-axis prior and no ambiguity measure (the pipeline's
+    cone method), every step batched over the frame's bubbles: contour sampling (`contour_samples_batch`),
+    the sub-pixel edges of each image in one call, one back-projection per camera, one Levenberg-Marquardt
+    over all spheroids (`_solve_spheroids`)."""
+    B = len(bubbles)
+    if B == 0:
+        return []
+    V = max(len(views) for views, _ in bubbles)
+    flat = [(b, k, v) for b, (views, _) in enumerate(bubbles) for k, v in enumerate(views)]
+    X, N, valid = _contour_frames([v[1] for _, _, v in flat], samples)
+    E = _offset_edge(X, N, edge_offset_px)
+    # sub-pixel edges: one call per (image, threshold)
+    groups: dict = {}
+    for q, (_, _, v) in enumerate(flat):
+        if len(v) >= 4 and valid[q]:
+            if v[3] is None:
+                raise InputError("contour_samples: a sub-pixel edge from `image` needs the `threshold` that "
+                                 "made the contour")
+            groups.setdefault((id(v[2]), float(v[3])), (v[2], []))[1].append(q)
+    for (_, thr), (img, qs) in groups.items():
+        qs = np.asarray(qs)
+        Es = _subpixel_edge(np.asarray(img), thr, X[qs].reshape(-1, 2), N[qs].reshape(-1, 2),
+                            E[qs].reshape(-1, 2))
+        E[qs] = Es.reshape(len(qs), samples, 2)
+    O = np.full((B, V, samples, 3), np.nan)
+    D = np.full((B, V, samples, 3), np.nan)
+    ok = np.zeros((B, V, samples), bool)
+    by_cam: dict = {}
+    for q, (b, k, v) in enumerate(flat):
+        if valid[q]:
+            by_cam.setdefault(v[0], []).append(q)
+    for cam, qs in by_cam.items():
+        qs = np.asarray(qs)
+        o, d = rig.backproject(cam, E[qs].reshape(-1, 2))
+        bi = np.array([flat[q][0] for q in qs])
+        ki = np.array([flat[q][1] for q in qs])
+        O[bi, ki] = o.reshape(len(qs), samples, 3)
+        D[bi, ki] = d.reshape(len(qs), samples, 3)
+        ok[bi, ki] = True
+    nviews = np.zeros(B, int)
+    np.add.at(nviews, [b for q, (b, _, _) in enumerate(flat) if valid[q]], 1)
+    c0 = np.array([np.asarray(c, float).reshape(3) for _, c in bubbles])
+    # metres per pixel of each view at the centre guess: mean ray distance / mean sample radius (px)
+    Ev = np.full((B, V, samples, 2), np.nan)
+    for q, (b, k, _) in enumerate(flat):
+        Ev[b, k] = E[q]
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        w = c0[:, None, None, :] - O
+        perp = np.linalg.norm(w - (w * D).sum(3)[..., None] * D, axis=3)
+        rad = np.linalg.norm(Ev - Ev.mean(2, keepdims=True), axis=3).mean(2)
+        sc = np.nanmean(perp, axis=2) / np.maximum(rad, 1e-9)          # (B, V); NaN: no view / no finite ray
+        pix = np.nanmedian(sc, axis=1)                                 # all-NaN rows: no scale (NaN)
+    out = _spheroid_fits_batch(O, D, ok, c0, pix, edge_sigma_m=edge_sigma_m)
+    for b in range(B):
+        if nviews[b] < 2:
+            out[b] = EllipsoidFit.failed("vertical-axis", "need contours in >= 2 views", int(ok[b].sum()),
+                                         int(nviews[b]))
     return out
