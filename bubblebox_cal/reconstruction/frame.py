@@ -56,9 +56,10 @@ def corridor_distance_m(rig, cam: str) -> float:
     return float(-T[:3, 3] @ T[:3, 2])
 
 
-def _stereo_size(rig, a, det_a, rays_a, b, det_b, rays_b, x):
-    """Size of one bubble from its two silhouettes at centre `x` (rig, m) -> (semi-axes (3,), volume with the
-    prior, volume without the prior, vertical-extent ratio, horizontal-extent ratio).
+def _stereo_sizes(rig, a, b, items):
+    """Size of bubbles from their two silhouettes: `items` = [(rays of view `a`'s filled silhouette, rays of
+    view `b`'s, centre x (rig, m))] -> per item (semi-axes (3,), volume with the prior, volume without the
+    prior, vertical-extent ratio, horizontal-extent ratio).
 
     With the prior (vertical symmetry axis, horizontal cross-section with its axes across the two views): each
     view gives one horizontal semi-axis h and the vertical one; V = 4/3 pi h_a h_b mean(v_a, v_b).
@@ -66,14 +67,21 @@ def _stereo_size(rig, a, det_a, rays_a, b, det_b, rays_b, x):
     cones; its horizontal cross-section is the largest ellipse in the parallelogram the two silhouette strips
     (half-widths h_a, h_b, crossing at the angle theta between the views) form: area pi h_a h_b / sin(theta).
     The two coincide at 90 deg; the gap (the two-view ambiguity) grows as 1/sin(theta) at small baselines."""
-    ha, va, ua = shape.silhouette_axes(rig, a, det_a.pixels, x, rays_a)
-    hb, vb, ub = shape.silhouette_axes(rig, b, det_b.pixels, x, rays_b)
-    v = 0.5 * (va + vb)
-    sin_t = max(float(np.linalg.norm(np.cross(ua, ub))), 1e-3)
-    vol = shape.ellipsoid_volume(ha, hb, v)
-    r = max(va, vb) / max(min(va, vb), 1e-12)
-    rh = max(ha, hb) / max(min(ha, hb), 1e-12)
-    return np.array([ha, hb, v]), vol, vol / sin_t, r, rh
+    if not items:
+        return []
+    H, Vv, U = shape.silhouette_axes_batch(rig, [(a, ra, x) for ra, _, x in items]
+                                           + [(b, rb, x) for _, rb, x in items])
+    n = len(items)
+    out = []
+    for q in range(n):
+        ha, va, ua, hb, vb, ub = H[q], Vv[q], U[q], H[n + q], Vv[n + q], U[n + q]
+        v = 0.5 * (va + vb)
+        sin_t = max(float(np.linalg.norm(np.cross(ua, ub))), 1e-3)
+        vol = shape.ellipsoid_volume(ha, hb, v)
+        r = max(va, vb) / max(min(va, vb), 1e-12)
+        rh = max(ha, hb) / max(min(ha, hb), 1e-12)
+        out.append((np.array([ha, hb, v]), vol, vol / sin_t, r, rh))
+    return out
 
 
 def _mono_obs(rig, cam, det, scale, distance_m):
@@ -92,19 +100,26 @@ def _chord_midpoint(poly, det, step_px=0.5):
     P = poly[np.all(np.isfinite(poly), 1)]
     if len(P) < 2:
         return None, 0.0
-    seg = np.diff(P, axis=0)
-    n = np.maximum(np.ceil(np.linalg.norm(seg, axis=1) / step_px).astype(int), 1)
-    pts = np.concatenate([P[k] + np.linspace(0, 1, n[k], endpoint=False)[:, None] * seg[k] for k in range(len(seg))])
     x0, y0 = det.pixels.min(0)
     x1, y1 = det.pixels.max(0)
+    lo, hi = P.min(0), P.max(0)   # the samples lie in the vertices' box: most polylines miss the silhouette
+    if lo[0] > x1 + 0.5 or hi[0] < x0 - 0.5 or lo[1] > y1 + 0.5 or hi[1] < y0 - 0.5:
+        return None, 0.0
+    seg = np.diff(P, axis=0)
+    n = np.maximum(np.ceil(np.linalg.norm(seg, axis=1) / step_px).astype(int), 1)
+    # every segment sampled at linspace(0, 1, n_k, endpoint=False), all segments at once
+    k = np.repeat(np.arange(len(seg)), n)
+    j = np.arange(k.size) - np.repeat(np.cumsum(n) - n, n)
+    pts = P[k] + (j * (1.0 / n[k]))[:, None] * seg[k]
     pts = pts[(pts[:, 0] >= x0 - 0.5) & (pts[:, 0] <= x1 + 0.5) & (pts[:, 1] >= y0 - 0.5) & (pts[:, 1] <= y1 + 0.5)]
     if len(pts) == 0:
         return None, 0.0
-    W = int(x1 - x0 + 1)
-    inside = set(((det.pixels[:, 1] - y0) * W + (det.pixels[:, 0] - x0)).astype(int).tolist())
+    x0, y0, x1, y1 = int(x0), int(y0), int(x1), int(y1)
+    grid = np.zeros((y1 - y0 + 1, x1 - x0 + 1), bool)
+    grid[det.pixels[:, 1].astype(int) - y0, det.pixels[:, 0].astype(int) - x0] = True
     q = np.rint(pts).astype(int)
-    key = (q[:, 1] - int(y0)) * W + (q[:, 0] - int(x0))
-    ok = np.array([k in inside for k in key.tolist()]) & (q[:, 0] >= x0) & (q[:, 0] <= x1)
+    ok = (q[:, 0] >= x0) & (q[:, 0] <= x1) & (q[:, 1] >= y0) & (q[:, 1] <= y1)
+    ok[ok] = grid[q[ok, 1] - y0, q[ok, 0] - x0]
     if ok.sum() < 2:
         return None, 0.0
     inn = pts[ok]
@@ -158,16 +173,18 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
     merged = {c: [merged_silhouette(d) for d in dets[c]] for c in cams}
     ca = np.array([d.centre_px for d in dets[a]]).reshape(-1, 2)
     cb = np.array([d.centre_px for d in dets[b]]).reshape(-1, 2)
-    ray_cache = {}
+    # the filled silhouettes' pixel rays: one back-projection per camera (a CachedRig fills the tiles not yet
+    # cached in one call), sliced per detection
+    all_rays, starts = {}, {}
+    for c in cams:
+        n_px = [len(d.pixels) for d in dets[c]]
+        starts[c] = np.r_[0, np.cumsum(n_px)].astype(int)
+        all_rays[c] = (rig.backproject(c, np.concatenate([d.pixels for d in dets[c]])) if dets[c]
+                       else (np.empty((0, 3)), np.empty((0, 3))))
 
     def rays(c, k):
-        if (c, k) not in ray_cache:
-            ray_cache[(c, k)] = rig.backproject(c, dets[c][k].pixels)
-        return ray_cache[(c, k)]
-
-    for c in cams:   # one batch per camera: a CachedRig fills the tiles not yet cached in one call
-        if dets[c]:
-            rig.backproject(c, np.concatenate([d.pixels for d in dets[c]]))
+        i0, i1 = starts[c][k], starts[c][k + 1]
+        return all_rays[c][0][i0:i1], all_rays[c][1][i0:i1]
 
     depths = EPIPOLAR_DEPTHS_M
     polys = (matching.epipolar_polylines(rig, a, ca, b, depths) if len(ca) else np.zeros((0, len(depths), 2)))
@@ -182,18 +199,20 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
         oa, da = rig.backproject(a, ca[idx[:, 0]])
         ob, db = rig.backproject(b, cb[idx[:, 1]])
         X, gap, ok = triangulate_midpoint(oa, da, ob, db)
-        for (i, j), x, g, k in zip(idx, X, gap, ok):
-            if not k or g > max_ray_gap_m:
-                gate[i, j] = False
-                continue
-            axes, vol, vol_np, r, rh = _stereo_size(rig, a, dets[a][i], rays(a, i), b, dets[b][j], rays(b, j), x)
+        keep = ok & (gap <= max_ray_gap_m)
+        for i, j in idx[~keep]:
+            gate[i, j] = False
+        kept = np.flatnonzero(keep)
+        sizes = _stereo_sizes(rig, a, b, [(rays(a, idx[q, 0]), rays(b, idx[q, 1]), X[q]) for q in kept])
+        for q, (axes, vol, vol_np, r, rh) in zip(kept, sizes):
+            i, j = idx[q]
             # a silhouette of two bubbles merged in one view fails the extent ratios and is not measured as one
             if not np.isfinite(r * rh * vol) or r > max_size_ratio or rh > max_size_ratio:
                 gate[i, j] = False
                 continue
             epi = float(cost[i, j])
             cost[i, j] += 20.0 * (r - 1.0)
-            cand[(i, j)] = (x, axes, vol, vol_np, epi, float(g))
+            cand[(i, j)] = (X[q], axes, vol, vol_np, epi, float(gap[q]))
     pairs = matching.assign(cost, gate)
     obs = []
     used = {a: set(), b: set()}

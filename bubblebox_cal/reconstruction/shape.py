@@ -46,6 +46,44 @@ def silhouette_axes(rig, cam: str, pixels: np.ndarray, centre_m: np.ndarray, ray
     return 2 * float(np.sqrt(np.var(ph))), 2 * float(np.sqrt(np.var(pv))), h
 
 
+def silhouette_axes_batch(rig, items):
+    """`silhouette_axes` of several silhouettes at once: `items` = [(cam, (origins (M,3), dirs (M,3)) of the
+    filled silhouette's pixel rays, centre (3,))] -> (horizontal semi-axes (n,), vertical semi-axes (n,),
+    horizontal unit axes (n, 3)); NaN where fewer than 3 rays meet the plane."""
+    n = len(items)
+    if n == 0:
+        return np.empty(0), np.empty(0), np.empty((0, 3))
+    M = np.array([len(r[0]) for _, r, _ in items])
+    o = np.concatenate([r[0] for _, r, _ in items]).reshape(-1, 3)
+    d = np.concatenate([r[1] for _, r, _ in items]).reshape(-1, 3)
+    cen = np.array([np.asarray(c, float).reshape(3) for _, _, c in items])
+    pos = np.array([rig.rig_from_camera[c][:3, 3] for c, _, _ in items])
+    view = cen - pos
+    view /= np.linalg.norm(view, axis=1, keepdims=True)
+    h = np.cross(UP, view)
+    h /= np.linalg.norm(h, axis=1, keepdims=True)
+    vert = np.cross(view, h)
+    seg = np.repeat(np.arange(n), M)
+    vw, cw = view[seg], cen[seg]
+    with np.errstate(all="ignore"):
+        t = ((cw - o) * vw).sum(1) / (d * vw).sum(1)
+        P = o + t[:, None] * d - cw
+    ok = np.all(np.isfinite(P), 1)
+    P, seg = P[ok], seg[ok]
+    cnt = np.bincount(seg, minlength=n)
+    ph, pv = (P * h[seg]).sum(1), (P * vert[seg]).sum(1)
+    c = np.maximum(cnt, 1)
+
+    def sd(x):
+        m = np.bincount(seg, x, minlength=n) / c
+        return np.sqrt(np.bincount(seg, (x - m[seg]) ** 2, minlength=n) / c)
+
+    bad = cnt < 3
+    ah, av = 2 * sd(ph), 2 * sd(pv)
+    ah[bad], av[bad] = np.nan, np.nan
+    return ah, av, h
+
+
 def ellipsoid_volume(a, b, c) -> float:
     return float(4.0 / 3.0 * np.pi * a * b * c)
 
