@@ -45,6 +45,7 @@ def link(per_frame, options) -> Linked:
     tracks = [tr for k, tr in enumerate(tracks) if k not in merged]
     if not mono_mode:
         stereo_tracks = [tr for tr in tracks if len(tr.obs) >= options.min_track_frames]
+        pos = _Positions(stereo_tracks)
         for c in options.cams:
             mono = []
             for f, t, obs in per_frame:
@@ -53,14 +54,14 @@ def link(per_frame, options) -> Linked:
                     if o.monocular and o.camera == c:
                         if o.merged:
                             out.merged_single_view += 1   # two bubbles in one silhouette, unresolved: not a bubble
-                        elif _near_stereo_track(f, o, stereo_tracks):
+                        elif _near_stereo_track(f, o, stereo_tracks, pos):
                             out.single_view_absorbed += 1    # an overlapping view of a tracked 3D bubble
                         else:
                             keep.append(o)
                 mono.append((f, t, keep))
             mtr = tracking.track(mono, prior_rise_m_s=prior, rise_spread_m_s=spread, max_gap=options.max_gap)
             tracks += [tr for tr in mtr if len(tr.obs) >= options.min_monocular_frames
-                       and not _shadows_stereo(tr, stereo_tracks)]
+                       and not _shadows_stereo(tr, stereo_tracks, pos)]
     out.tracks = [tr for tr in tracks if len(tr.obs) >= (options.min_monocular_frames if tr.obs[0].monocular
                                                          else options.min_track_frames)]
     return out
@@ -92,12 +93,13 @@ def bubble_rows(tracks, options) -> list[dict]:
     return rows
 
 
-def _shadows_stereo(mono, stereo_tracks) -> bool:
+def _shadows_stereo(mono, stereo_tracks, pos=None) -> bool:
     """True when most rays of a single-view track pass through a stereo track at the same frames: the
     silhouette is a stereo bubble overlapping another in that view, not a separate bubble."""
+    pos = pos if pos is not None else _Positions(stereo_tracks)
     hits = 0
     for f, o in zip(mono.frames, mono.obs):
-        if _near_stereo_track(f, o, stereo_tracks):
+        if _near_stereo_track(f, o, stereo_tracks, pos):
             hits += 1
     return hits > 0.5 * len(mono.obs)
 
@@ -105,20 +107,52 @@ def _shadows_stereo(mono, stereo_tracks) -> bool:
 def _track_position(st, f, max_extrapolate: int = 2):
     """A stereo track's centre at frame f (linear inter-/extrapolation of its positioned observations), or
     None when f is more than `max_extrapolate` frames outside it."""
-    if f < st.frames[0] - max_extrapolate or f > st.frames[-1] + max_extrapolate:
-        return None
-    fr = np.array([g for g, o in zip(st.frames, st.obs) if o.positioned], float)
-    X = np.array([o.centre_m for o in st.obs if o.positioned])
-    if len(fr) == 0:
-        return None
-    if len(fr) == 1:
-        return X[0]
-    if f < fr[0] or f > fr[-1]:   # the mean velocity of the 8 nearest observations (averages the zig-zag)
-        k = slice(0, 8) if f < fr[0] else slice(-8, None)
-        v = np.polyfit(fr[k], X[k], 1)[0]
-        ref = 0 if f < fr[0] else -1
-        return X[ref] + v * (f - fr[ref])
-    return np.array([np.interp(f, fr, X[:, k]) for k in range(3)])
+    X = _Positions([st]).many(0, np.array([f], float), max_extrapolate)[0]
+    return None if np.isnan(X[0]) else X
+
+
+class _Positions:
+    """Tracks' centres at given frames (`_track_position`, vectorised over frames), each track's positioned
+    observations and end velocities computed once (tracks must not change while it is used)."""
+
+    def __init__(self, tracks):
+        self.tracks = tracks
+        self._data = {}
+        self.first = np.array([tr.frames[0] for tr in tracks], float)
+        self.last = np.array([tr.frames[-1] for tr in tracks], float)
+
+    def _of(self, k):
+        d = self._data.get(k)
+        if d is None:
+            st = self.tracks[k]
+            fr = np.array([g for g, o in zip(st.frames, st.obs) if o.positioned], float)
+            X = np.array([o.centre_m for o in st.obs if o.positioned]).reshape(-1, 3)
+            # the mean velocity of the 8 nearest observations at either end (averages the zig-zag)
+            v0 = np.polyfit(fr[:8], X[:8], 1)[0] if len(fr) >= 2 else None
+            v1 = np.polyfit(fr[-8:], X[-8:], 1)[0] if len(fr) >= 2 else None
+            d = self._data[k] = (fr, X, v0, v1)
+        return d
+
+    def many(self, k, f, max_extrapolate: int = 2) -> np.ndarray:
+        """Centres (n, 3) of track k at frames f (n,); NaN rows where `_track_position` gives None."""
+        f = np.asarray(f, float)
+        out = np.full((len(f), 3), np.nan)
+        near = (f >= self.first[k] - max_extrapolate) & (f <= self.last[k] + max_extrapolate)
+        if not near.any():
+            return out
+        fr, X, v0, v1 = self._of(k)
+        if len(fr) == 0:
+            return out
+        if len(fr) == 1:
+            out[near] = X[0]
+            return out
+        lo, hi = near & (f < fr[0]), near & (f > fr[-1])
+        mid = near & ~lo & ~hi
+        out[lo] = X[0] + v0 * (f[lo] - fr[0])[:, None]
+        out[hi] = X[-1] + v1 * (f[hi] - fr[-1])[:, None]
+        if mid.any():
+            out[mid] = np.stack([np.interp(f[mid], fr, X[:, c]) for c in range(3)], axis=1)
+        return out
 
 
 def _trim_ends(tr, *, max_dz_m: float = 0.002, max_trim: int = 3) -> int:
@@ -149,27 +183,35 @@ def _merged_tracks(tracks) -> set:
     another, at least as long, track (interpolated, or extrapolated up to 3 frames: a blob that splits into two
     tracks) lies inside their (median) ellipsoid's largest semi-axis."""
     out = set()
+    pos = _Positions(tracks)
+    n_obs = np.array([len(tr.obs) for tr in tracks])
     for i, a in enumerate(tracks):
         r = float(np.max(np.median([o.semi_axes_m for o in a.obs], axis=0)))
-        hits = 0
-        for f, o in zip(a.frames, a.obs):
-            for j, b in enumerate(tracks):
-                if j == i or j in out or len(b.obs) < len(a.obs):
-                    continue
-                X = _track_position(b, f, max_extrapolate=3)
-                if X is not None and np.linalg.norm(X - o.centre_m) < r:
-                    hits += 1
-                    break
-        if hits > 0.5 * len(a.obs):
+        fa = np.asarray(a.frames, float)
+        ca = np.array([o.centre_m for o in a.obs]).reshape(-1, 3)
+        # only tracks at least as long whose frames (+- 3) overlap a's can be near it
+        cand = np.flatnonzero((n_obs >= len(a.obs)) & (pos.first - 3 <= fa[-1]) & (pos.last + 3 >= fa[0]))
+        hit = np.zeros(len(fa), bool)
+        for j in cand:
+            if j == i or j in out:
+                continue
+            with np.errstate(invalid="ignore"):
+                hit |= np.linalg.norm(pos.many(j, fa, 3) - ca, axis=1) < r
+        if hit.sum() > 0.5 * len(a.obs):
             out.add(i)
     return out
 
 
-def _near_stereo_track(f, o, stereo_tracks) -> bool:
+def _near_stereo_track(f, o, stereo_tracks, pos=None) -> bool:
+    """True when the single-view observation `o`'s ray passes a stereo track's centre at frame f within 1.5
+    times its largest semi-axis. `pos`: the tracks' `_Positions` when called many times."""
+    pos = pos if pos is not None else _Positions(stereo_tracks)
+    if not len(stereo_tracks):
+        return False
     r = 1.5 * float(np.max(o.semi_axes_m))
-    for st in stereo_tracks:
-        X = _track_position(st, f)
-        if X is not None and _ray_point_distance(*o.ray, X) < r:
+    for k in np.flatnonzero((pos.first - 2 <= f) & (pos.last + 2 >= f)):
+        X = pos.many(k, np.array([f], float))[0]
+        if not np.isnan(X[0]) and _ray_point_distance(*o.ray, X) < r:
             return True
     return False
 
