@@ -25,10 +25,14 @@ def _bbox(det) -> tuple:
 def monocular_centre(rig, cam: str, px: np.ndarray) -> np.ndarray:
     """Single-view position: the point of the pixel's ray nearest the corridor axis (rig z axis)."""
     o, d = rig.backproject(cam, px.reshape(1, 2))
-    o, d = o[0], d[0]
-    dh = d[:2]
-    s = -float(o[:2] @ dh) / max(float(dh @ dh), 1e-12)
-    return o + max(s, 0.0) * d
+    return _nearest_to_axis(o, d)[0]
+
+
+def _nearest_to_axis(o, d):
+    """Points (N,3) of rays (o + s d, s >= 0) nearest the corridor axis (rig z axis)."""
+    dh = d[:, :2]
+    s = -(o[:, :2] * dh).sum(1) / np.maximum((dh * dh).sum(1), 1e-12)
+    return o + np.maximum(s, 0.0)[:, None] * d
 
 
 def mono_scale_m_per_px(rig, cam: str, distance_m: float) -> float:
@@ -274,18 +278,21 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
                     used[c1].add(i)
                 used[c2].add(j)
                 n_overlap += len(placed)
+    # leftover silhouettes: single-view observations, all of a camera's at once
     for c in cams:
-        for k, d in enumerate(dets[c]):
-            if k in used[c]:
-                continue
-            x = monocular_centre(rig, c, d.centre_px)
-            h, v, _ = shape.silhouette_axes(rig, c, d.pixels, x, rays(c, k))
+        left = [k for k in range(len(dets[c])) if k not in used[c]]
+        if not left:
+            continue
+        o, dr = rig.backproject(c, np.array([dets[c][k].centre_px for k in left]).reshape(-1, 2))
+        X = _nearest_to_axis(o, dr)
+        H, Vv, _ = shape.silhouette_axes_batch(rig, [(c, rays(c, k), x) for k, x in zip(left, X)])
+        for q, k in enumerate(left):
+            h, v = H[q], Vv[q]
             if not np.isfinite(h * v):
                 continue
-            o, dr = rig.backproject(c, d.centre_px.reshape(1, 2))
             vol = shape.ellipsoid_volume(h, h, v)
-            obs.append(Observation(centre_m=x, semi_axes_m=np.array([h, h, v]), volume_m3=vol,
-                                   volume_noprior_m3=vol, monocular=True, camera=c, ray=(o[0], dr[0]),
+            obs.append(Observation(centre_m=X[q], semi_axes_m=np.array([h, h, v]), volume_m3=vol,
+                                   volume_noprior_m3=vol, monocular=True, camera=c, ray=(o[q], dr[q]),
                                    merged=merged[c][k], positioned=False))
     return {"bubbles": obs, "detections": {c: len(dets[c]) for c in cams}, "edge": n_edge, "overlap": n_overlap}
 

@@ -557,14 +557,14 @@ def _spheroid_rj(o, d, m, x, c0, r0):
     return (delta - 1.0) * m, J
 
 
-def _solve_spheroids(o, d, m, c0, r0, *, tol: float = 1e-10, max_iter: int = 100):
+def _solve_spheroids(o, d, m, c0, r0, *, tol: float = 1e-8, max_iter: int = 100, lam0: float = 1e-3):
     """Levenberg-Marquardt (Marquardt's diagonal scaling, the 5x5 normal equations of every bubble solved
     together) of the vertical-spheroid tangency problem from the sphere of radius r0 at c0 -> (x (B, 5),
     converged (B,)). Converges to the minimum scipy's MINPACK LM finds (same residuals, same analytic
     Jacobian), to a tighter step tolerance; a bubble that needs more than `max_iter` steps is not converged."""
     B = len(o)
     x = np.zeros((B, 5))
-    lam = np.full(B, 1e-3)
+    lam = np.full(B, lam0)
     done = np.zeros(B, bool)
     r, J = _spheroid_rj(o, d, m, x, c0, r0)
     cost = (r * r).sum(1)
@@ -573,8 +573,10 @@ def _solve_spheroids(o, d, m, c0, r0, *, tol: float = 1e-10, max_iter: int = 100
         act = ~done
         if not act.any():
             break
-        A = np.einsum("bni,bnj->bij", J[act], J[act])
-        g = np.einsum("bni,bn->bi", J[act], r[act])
+        Ja = J[act]
+        JT = Ja.transpose(0, 2, 1)
+        A = JT @ Ja
+        g = (JT @ r[act][..., None])[..., 0]
         dg = np.maximum(np.einsum("bii->bi", A), 1e-30)
         Ad = A + (lam[act, None] * dg)[:, :, None] * eye
         try:
