@@ -1,24 +1,32 @@
 """Reconstruction throughput: stereo pairs per second of the pipeline on simulator images (flat-port Bubble
-Box, 1024 x 1024, ~5 bubbles per pair) on ONE core, and the share of each stage.
+Box, 1024 x 1024, 120 fps) on ONE core, at the density of the paper's scenes (~20 bubbles in view) and at 5,
+CPU clock (time.process_time) beside wall clock, and the share of each stage.
 
-    .venv/bin/python benchmarks/bench_reconstruction.py --bubbles 5 --frames 20
+    .venv/bin/python benchmarks/bench_reconstruction.py --bubbles 5,20 --frames 20 [--profile 25]
 
-One core: OMP / OpenBLAS / MKL threads 1, cv2.setNumThreads(1) and the process pinned to one CPU. Images are
-decoded before timing (on the box they arrive as arrays from the cameras); the PNG decode cost is printed
-apart. Figures:
-  * pairs/s of `pipeline.reconstruct_frame` (per-pair work) and of the whole `pipeline.reconstruct` over the
-    pre-decoded sequence (adds tracking and the per-bubble rows), no instrumentation;
-  * stage shares from a second, instrumented run: light timing wrappers around the pipeline's stage
-    functions (module attributes, so the pipeline's API is untouched), exclusive time per stage:
+One core: OMP / OpenBLAS / MKL threads 1 (environment and threadpoolctl), cv2.setNumThreads(1). Images are
+decoded before timing (on the box they arrive as arrays from the cameras). Per size method (cone = the
+default, moments) and bubble count:
+  * frame work: `pipeline.reconstruct_frame` per pair, warm `CachedRig` (the plume's ray tiles filled);
+  * whole run, warm: `pipeline.reconstruct` over the pre-decoded sequence with that warm `CachedRig` (adds
+    tracking, rows, summary): the steady state of a long sequence;
+  * whole run, cold: `pipeline.reconstruct` given the plain bundle rig, as `reconstruct` runs on a fresh
+    sequence (its `CachedRig` fills the ray tiles the bubbles touch during the run: a fixed cost per sequence
+    that a 20-frame sequence cannot amortise);
+  fastest of `--repeat` passes; CPU-clock pairs/s first, wall clock in brackets.
+Stage shares come from a separate instrumented run: light timing wrappers around the pipeline's stage
+functions (module attributes, the pipeline's API is untouched), exclusive time per stage:
       detection      detection.detect
       matching       matching.* (refractive epipolar curves and assignment)
       triangulation  triangulate_midpoint + back-projections of the centres made by the pipeline itself
-      size           shape.* + back-projection of silhouette pixels/contour samples (the `rays` helper)
+      size           shape.* + back-projection of silhouette pixels/contour samples
       monocular      monocular_centre
       tracking       tracking.*
-      other          the rest of reconstruct (glue, rows, summary)
-    and, across stages, the share spent in the camera model (rig.backproject / rig.project: lens + port).
-Stage functions the pipeline does not have (it is being reworked) are simply not wrapped.
+      other          the rest of reconstruct (glue, track post-processing, rows, summary)
+and, across stages, the share spent in the camera model (rig.backproject / rig.project: lens + port).
+`--profile N` prints cProfile's top N entries (internal time) of one warm whole run of the last case.
+The script uses only the pipeline's public functions, so it also runs against an older tree
+(PYTHONPATH=/other/tree) for a before / after on the same machine.
 """
 import os
 
@@ -26,7 +34,9 @@ for _k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXP
     os.environ[_k] = "1"
 
 import argparse  # noqa: E402
+import cProfile  # noqa: E402
 import inspect  # noqa: E402
+import pstats  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
@@ -35,6 +45,7 @@ from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
 
 from bubblebox_cal.reconstruction import pipeline  # noqa: E402
 from bubblebox_cal.simulation.bubbles import random_bubbles, simulate_sequence  # noqa: E402
@@ -149,159 +160,119 @@ def pin_one_core():
         return None
 
 
-def reference_detect(img, *, min_area_px=12, threshold=None, dark_level=26.0):
-    """detection.detect as it was before this benchmark (git 9a5fca8): np.median, numpy threshold, a zeroed
-    full-size mask allocated per contour. Same output (tests/cal/reconstruction/test_reconstruction_speed.py)."""
-    Detection = pipeline.detection.Detection
-    bg = float(np.median(img[::4, ::4]))
-    thr = threshold if threshold is not None else 0.5 * (bg + dark_level)
-    mask = (img < thr).astype(np.uint8)
-    H, W = img.shape
-    out = []
-    for c in cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)[0]:
-        if len(c) < 5:
-            continue
-        filled = np.zeros_like(mask)
-        x, y, w, h = cv2.boundingRect(c)
-        cv2.drawContours(filled[y:y + h, x:x + w], [c - [x, y]], -1, 1, thickness=cv2.FILLED)
-        vv, uu = np.nonzero(filled[y:y + h, x:x + w])
-        if vv.size < min_area_px:
-            continue
-        px = np.c_[uu + x, vv + y].astype(float)
-        out.append(Detection(px.mean(0), float(vv.size), cv2.fitEllipse(c), c.reshape(-1, 2), px,
-                             bool(x <= 0 or y <= 0 or x + w >= W or y + h >= H)))
-    return out
+def _best(fn, repeat):
+    """(best CPU s, best wall s) of `repeat` calls of fn()."""
+    cpu = wall = np.inf
+    for _ in range(repeat):
+        c0, w0 = time.process_time(), time.perf_counter()
+        fn()
+        cpu, wall = min(cpu, time.process_time() - c0), min(wall, time.perf_counter() - w0)
+    return cpu, wall
 
 
-class Variant:
-    """A pipeline configuration: which rig object, which detect function and which pipeline keywords (e.g.
-    the size method) for reconstruct_frame and reconstruct."""
+def run_case(rig, n_bubbles, n_frames, seed, repeat, profile):
+    from bubblebox_cal.geometry.ray_cache import CachedRig
 
-    def __init__(self, label, rig, detect, **kw):
-        self.label, self.rig, self.detect, self.kw = label, rig, detect, kw
-
-    def __enter__(self):
-        self._old = pipeline.detection.detect
-        pipeline.detection.detect = self.detect
-        return self
-
-    def __exit__(self, *exc):
-        pipeline.detection.detect = self._old
-
-
-def measure(variants, session, images, cams, repeat):
-    """Interleaved timing (variants alternate frame by frame, so load changes on a shared machine hit them
-    alike); per frame the fastest of `repeat` passes. Returns {label: dict}."""
-    n = len(images)
-    per = {v.label: np.full((repeat, n), np.inf) for v in variants}
-    full = {v.label: np.inf for v in variants}
-    cold = {}
-    for v in variants:   # first pass: CachedRig fills its tiles here
-        with v:
+    cams = ("cam0", "cam1")
+    with tempfile.TemporaryDirectory() as d:
+        seq = Path(d) / "seq"
+        simulate_sequence(rig, seq, random_bubbles(n_bubbles, seed=seed, frames=n_frames, fps=120.0),
+                          frames=n_frames, fps=120.0)
+        session = open_session(seq)
+        frames = session.synchronized_frames(cams)
+        cache = {(c, f): session.read_image(c, f, 0) for f in frames for c in cams}
+    session.read_image = lambda c, f, i=0: cache[(c, f)]   # pre-decoded: time the pipeline only
+    images = [{c: cache[(c, f)] for c in cams} for f in frames]
+    n = len(frames)
+    n_det = np.mean([len(pipeline.detection.detect(im[c])) for im in images for c in cams])
+    out = {"n": n, "detections": n_det}
+    for method in ("cone", "moments"):
+        warm = CachedRig(rig, subpixel="bilinear")
+        res = pipeline.reconstruct(warm, session, cams=cams, shape_method=method)   # fills the tiles
+        cpu_f = np.full(n, np.inf)
+        wall_f = np.full(n, np.inf)
+        for _ in range(repeat):
+            for k, im in enumerate(images):
+                c0, w0 = time.process_time(), time.perf_counter()
+                pipeline.reconstruct_frame(warm, im, cams, shape_method=method)
+                cpu_f[k] = min(cpu_f[k], time.process_time() - c0)
+                wall_f[k] = min(wall_f[k], time.perf_counter() - w0)
+        full_warm = _best(lambda: pipeline.reconstruct(warm, session, cams=cams, shape_method=method), repeat)
+        full_cold = _best(lambda: pipeline.reconstruct(rig, session, cams=cams, shape_method=method), repeat)
+        timer = instrument(warm)
+        try:
             t0 = time.perf_counter()
-            for im in images:
-                pipeline.reconstruct_frame(v.rig, im, cams, **v.kw)
-            cold[v.label] = n / (time.perf_counter() - t0)
-    for r in range(repeat):
-        for k, im in enumerate(images):
-            for v in variants:
-                with v:
-                    t0 = time.perf_counter()
-                    pipeline.reconstruct_frame(v.rig, im, cams, **v.kw)
-                    per[v.label][r, k] = time.perf_counter() - t0
-        for v in variants:
-            with v:
-                t0 = time.perf_counter()
-                res = pipeline.reconstruct(v.rig, session, cams=cams, **v.kw)
-                full[v.label] = min(full[v.label], time.perf_counter() - t0)
-    out = {}
-    for v in variants:
-        with v:
-            timer = instrument(v.rig)
-            try:
-                t0 = time.perf_counter()
-                pipeline.reconstruct(v.rig, session, cams=cams, **v.kw)
-                total = time.perf_counter() - t0
-            finally:
-                timer.restore()
-        out[v.label] = {"frame": n / per[v.label].min(0).sum(), "full": n / full[v.label], "cold": cold[v.label],
-                        "timer": timer, "total": total, "tracks": len(res["rows"])}
+            pipeline.reconstruct(warm, session, cams=cams, shape_method=method)
+            total = time.perf_counter() - t0
+        finally:
+            timer.restore()
+        out[method] = {"frame": (n / cpu_f.sum(), n / wall_f.sum()), "warm": tuple(n / t for t in full_warm),
+                       "cold": tuple(n / t for t in full_cold), "timer": timer, "total": total,
+                       "bubbles": len(res["rows"])}
+    if profile:
+        warm = CachedRig(rig, subpixel="bilinear")
+        pipeline.reconstruct(warm, session, cams=cams)
+        pr = cProfile.Profile()
+        pr.enable()
+        pipeline.reconstruct(warm, session, cams=cams)
+        pr.disable()
+        out["profile"] = pr
     return out
 
 
-def report(label, n, m):
-    fr, full, cold, timer, total = m["frame"], m["full"], m["cold"], m["timer"], m["total"]
-    print(f"{label}:")
-    print(f"  reconstruct_frame {fr:6.1f} pairs/s ({1e3 / fr:5.1f} ms/pair); whole reconstruct {full:6.1f} "
-          f"pairs/s ({1e3 / full:5.1f} ms/pair); first pass {cold:5.1f} pairs/s")
-    print(f"  120 Hz = 8.3 ms/pair: {120 / fr:.1f}x short" if fr < 120 else "  keeps up with 120 Hz")
-    staged = 0.0
-    parts = []
-    for stage in ("detection", "matching", "triangulation", "size", "monocular", "tracking"):
-        v = timer.excl.get(stage, 0.0)
-        staged += v
-        parts.append(f"{stage} {v / total:.1%}")
-    parts.append(f"other {(total - staged) / total:.1%}")
-    print(f"  stages (instrumented run, {1e3 * total / n:.1f} ms/pair): " + ", ".join(parts))
-    print(f"  across stages, {CAMERA_MODEL}: {timer.model / total:.1%} ({timer.model_calls / n:.0f} calls/pair)")
+def report(n_bubbles, m):
+    n = m["n"]
+    print(f"\n{n_bubbles} bubbles: {n} stereo pairs 1024x1024 at 120 fps, {m['detections']:.1f} detections per "
+          f"image")
+    for method in ("cone", "moments"):
+        r = m[method]
+        f, w, c = r["frame"], r["warm"], r["cold"]
+        print(f"  --shape {method}{' (default)' if method == 'cone' else ''}: {r['bubbles']} bubbles found")
+        print(f"    pairs/s CPU (wall): frame work {f[0]:6.1f} ({f[1]:6.1f}); whole run warm {w[0]:6.1f} ({w[1]:6.1f});"
+              f" whole run cold {c[0]:6.1f} ({c[1]:6.1f})")
+        print(f"    frame work {1e3 / f[0]:.1f} ms CPU/pair: " + ("keeps up with 120 Hz" if f[0] >= 120 else
+                                                                  f"{120 / f[0]:.2f}x short of 120 Hz")
+              + f"; whole run warm {1e3 / w[0]:.1f} ms/pair: " + ("keeps up" if w[0] >= 120 else
+                                                                   f"{120 / w[0]:.2f}x short"))
+        timer, total = r["timer"], r["total"]
+        staged = 0.0
+        parts = []
+        for stage in ("detection", "matching", "triangulation", "size", "monocular", "tracking"):
+            v = timer.excl.get(stage, 0.0)
+            staged += v
+            parts.append(f"{stage} {v / total:.1%}")
+        parts.append(f"other {(total - staged) / total:.1%}")
+        print(f"    stages (instrumented warm run, {1e3 * total / n:.1f} ms/pair wall): " + ", ".join(parts))
+        print(f"    across stages, {CAMERA_MODEL}: {timer.model / total:.1%} ({timer.model_calls / n:.0f} calls/pair)")
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--bubbles", type=int, default=5)
+    ap.add_argument("--bubbles", default="5,20", help="comma-separated bubble counts (default 5,20)")
     ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--seed", type=int, default=4)
-    ap.add_argument("--repeat", type=int, default=3, help="timed passes over the frames (fastest per frame)")
+    ap.add_argument("--repeat", type=int, default=3, help="timed passes (fastest kept)")
+    ap.add_argument("--profile", type=int, default=0, help="print cProfile's top N entries of the last case")
     ap.add_argument("--pin", action="store_true",
                     help="pin the process to one CPU (on a shared machine this can make it slower, not fairer)")
     a = ap.parse_args()
     cv2.setNumThreads(1)
     cpu = pin_one_core() if a.pin else "not pinned"
     rig = load_rig("bubblebox-flatport").rig("water")
-    cams = ("cam0", "cam1")
-    from bubblebox_cal.geometry.ray_cache import CachedRig
-
-    with tempfile.TemporaryDirectory() as d:
-        seq = Path(d) / "seq"
-        simulate_sequence(rig, seq, random_bubbles(a.bubbles, seed=a.seed, frames=a.frames), frames=a.frames)
-        session = open_session(seq)
-        frames = session.synchronized_frames(cams)
-        t0 = time.perf_counter()
-        cache = {(c, f): session.read_image(c, f, 0) for f in frames for c in cams}
-        t_decode = (time.perf_counter() - t0) / len(frames)
-        session.read_image = lambda c, f, i=0: cache[(c, f)]   # pre-decoded: time the pipeline only
-        images = [{c: cache[(c, f)] for c in cams} for f in frames]
-        n_det = np.mean([sum(len(pipeline.detection.detect(im[c])) for c in cams) / 2 for im in images])
-        pipeline.reconstruct_frame(rig, images[0], cams)   # warm-up (imports)
-        new_detect = pipeline.detection.detect
-        variants = [Variant("before: detection as in 9a5fca8, Rig", rig, reference_detect),
-                    Variant("detection (this branch), Rig", rig, new_detect),
-                    Variant("detection (this branch), CachedRig (whole-pixel rays cached per 32 px tile)",
-                            CachedRig(rig), new_detect),
-                    Variant("CachedRig, sub-pixel rays bilinear, --shape moments",
-                            CachedRig(rig, subpixel="bilinear"), new_detect, shape_method="moments"),
-                    Variant("CachedRig, sub-pixel rays bilinear, --shape cone (what reconstruct uses by default)",
-                            CachedRig(rig, subpixel="bilinear"), new_detect)]
-        m = measure(variants, session, images, cams, a.repeat)
-        imgs = [im[c] for im in images for c in cams]
-        t_det = {f.__name__: np.inf for f in (reference_detect, new_detect)}
-        for _ in range(a.repeat):
-            for im in imgs:
-                for f in (reference_detect, new_detect):
-                    t0 = time.perf_counter()
-                    f(im)
-                    t_det[f.__name__] = min(t_det[f.__name__], time.perf_counter() - t0)
-    n = len(frames)
-    print(f"{n} stereo pairs 1024x1024, {a.bubbles} bubbles ({n_det:.1f} detections per image), one thread "
-          f"(CPU {cpu}); PNG decode {1e3 * t_decode:.1f} ms/pair (excluded: images pre-decoded); "
-          f"load average {os.getloadavg()[0]:.1f}")
-    print(f"detection, fastest image: {1e3 * t_det['detect']:.2f} ms now, {1e3 * t_det['reference_detect']:.2f} ms "
-          f"before ({t_det['reference_detect'] / t_det['detect']:.1f}x)")
-    for v in variants:
-        report(v.label, n, m[v.label])
-    b, c = m[variants[0].label], m[variants[-1].label]
-    print(f"after / before (reconstruct_frame): {c['frame'] / b['frame']:.2f}x; "
-          f"whole reconstruct: {c['full'] / b['full']:.2f}x")
+    counts = [int(x) for x in a.bubbles.split(",")]
+    with threadpool_limits(1):
+        pipeline.reconstruct_frame(rig, {c: np.full((1024, 1024), 230, np.uint8) for c in ("cam0", "cam1")},
+                                   ("cam0", "cam1"))   # warm-up (imports)
+        results = {nb: run_case(rig, nb, a.frames, a.seed, a.repeat, a.profile and nb == counts[-1])
+                   for nb in counts}
+    print(f"one thread (threadpoolctl + OMP/OpenBLAS/MKL=1, cv2 1 thread; CPU {cpu}); "
+          f"load average {os.getloadavg()[0]:.1f}; pipeline from {Path(pipeline.__file__).parent.parent.parent}")
+    for nb in counts:
+        report(nb, results[nb])
+    last = results[counts[-1]]
+    if "profile" in last:
+        print(f"\ncProfile, one warm whole run, {counts[-1]} bubbles, --shape cone (top {a.profile}, internal time):")
+        pstats.Stats(last["profile"], stream=sys.stdout).sort_stats("tottime").print_stats(a.profile)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,10 @@ def refract(d: np.ndarray, normal: np.ndarray, n1, n2) -> tuple[np.ndarray, np.n
     non-finite input.
     """
     d = np.asarray(d, float).reshape(-1, 3)
-    m = np.broadcast_to(np.asarray(normal, float), d.shape)
+    normal = np.asarray(normal, float)
+    if normal.shape == (3,) and np.ndim(n1) == 0 and np.ndim(n2) == 0:
+        return _refract_plane(d, normal, float(n1) / float(n2))
+    m = np.broadcast_to(normal, d.shape)
     cos_i = np.einsum("ij,ij->i", d, m)
     m = np.where(cos_i[:, None] < 0, -m, m)
     cos_i = np.abs(cos_i)
@@ -28,6 +31,24 @@ def refract(d: np.ndarray, normal: np.ndarray, n1, n2) -> tuple[np.ndarray, np.n
         t = mu_col * d + (np.sqrt(k) - mu * cos_i)[:, None] * m
     valid &= np.all(np.isfinite(t), axis=1)
     t[~valid] = np.nan
+    return t, valid
+
+
+def _refract_plane(d, n, mu):
+    """`refract` at one plane (normal (3,), scalar index ratio): t = mu d + (sqrt(k) - mu |cos|) sign(cos) n,
+    in whole-column operations (a flat port's hot path)."""
+    with np.errstate(invalid="ignore"):
+        cos_i = d @ n
+        a = np.abs(cos_i)
+        k = 1.0 - mu * mu * (1.0 - a * a)
+        coef = np.sqrt(k) - mu * a
+        coef = np.where(cos_i < 0, -coef, coef)
+        t = mu * d
+        t += coef[:, None] * n
+        # all three components finite <=> their sum is (no overflow: |t| <= 1 + 2 mu); NaN k fails k >= 0
+        valid = (k >= 0) & np.isfinite(t[:, 0] + t[:, 1] + t[:, 2])
+    if not valid.all():
+        t[~valid] = np.nan
     return t, valid
 
 

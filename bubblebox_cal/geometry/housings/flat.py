@@ -143,9 +143,9 @@ class FlatPort:
         directions in the outer medium (N,3), valid (N,)). Invalid: ray misses the port (n·d <= 0), total
         internal reflection, non-finite input."""
         d = np.asarray(dirs, float).reshape(-1, 3)
-        d = d / np.linalg.norm(d, axis=1, keepdims=True)
-        n = self.normal
         with np.errstate(invalid="ignore", divide="ignore"):
+            d = d / np.sqrt(np.einsum("ij,ij->i", d, d))[:, None]
+            n = self.normal
             c = d @ n
             valid = c > 0
             x = d * (self.distance / c)[:, None]
@@ -153,12 +153,13 @@ class FlatPort:
             for t, idx in self.layers:
                 d, ok = refract(d, n, n_prev, idx)
                 valid &= ok
-                x = x + d * (t / (d @ n))[:, None]
+                x += d * (t / (d @ n))[:, None]
                 n_prev = idx
             d, ok = refract(d, n, n_prev, self.outer_index)
-            valid &= ok & np.all(np.isfinite(x), axis=1)
-        x[~valid] = np.nan
-        d[~valid] = np.nan
+            valid &= ok & np.isfinite(x[:, 0] + x[:, 1] + x[:, 2])   # all finite <=> the sum is (|x| < 1e300)
+        if not valid.all():
+            x[~valid] = np.nan
+            d[~valid] = np.nan
         return x, d, valid
 
     # -- forward projection (1-D Newton in the plane of refraction)

@@ -266,10 +266,12 @@ class LensModel(FrozenLens):
         """
         P = np.asarray(points, float).reshape(-1, 3)
         z = P[:, 2]
+        need_j = want_jacobian or wrt_params
+        if not need_j and not self.has_distortion:
+            return self._project_pinhole(P, check_image) + (None,)
         with np.errstate(divide="ignore", invalid="ignore"):
             valid = z > 0
             xy = P[:, :2] / z[:, None]
-        need_j = want_jacobian or wrt_params
         xd, J, Jd = _distort(self, xy, want_jacobian=need_j, want_dist_jacobian=wrt_params)
         valid &= self.valid_normalized(xy, J)
         px = self._to_pixels(xd)
@@ -373,6 +375,27 @@ class LensModel(FrozenLens):
             raise LensModelError(f"{source}: {e}") from None
 
     # -- internals
+    def _project_pinhole(self, P, check_image):
+        """`project` without distortion, in few whole-array operations (same arithmetic: bit-identical)."""
+        fx, fy, cx, cy = self.intrinsics()
+        z = P[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            u = P[:, 0] / z         # column by column: numpy is slow on (N, 2) x (2,) broadcasts
+            u *= fx
+            u += cx
+            v = P[:, 1] / z
+            v *= fy
+            v += cy
+            px = np.stack([u, v], axis=1)
+            valid = z > 0
+            if check_image:
+                valid &= (u >= -0.5) & (u <= self.width - 0.5) & (v >= -0.5) & (v <= self.height - 0.5)
+            else:
+                valid &= np.isfinite(px).all(1)
+        if not valid.all():
+            px[~valid] = np.nan
+        return px, valid
+
     def _to_pixels(self, xd: np.ndarray) -> np.ndarray:
         fx, fy, cx, cy = self.intrinsics()
         return np.stack([fx * xd[:, 0] + cx, fy * xd[:, 1] + cy], axis=1)
