@@ -42,9 +42,12 @@ class Camera:
         if self.housing is None:
             return self.lens.project(P, check_image=check_image)
         dirs, ok = self.housing.solve_in(P)
-        px, valid = self.lens.project(np.where(ok[:, None], dirs, np.nan), check_image=check_image)
+        if not ok.all():
+            dirs = np.where(ok[:, None], dirs, np.nan)
+        px, valid = self.lens.project(dirs, check_image=check_image)
         valid &= ok
-        px[~valid] = np.nan
+        if not valid.all():
+            px[~valid] = np.nan
         return px, valid
 
     @property

@@ -244,7 +244,16 @@ class FlatPort:
         """Points in the outer medium (N,3, camera frame, m) -> (unit directions from the projection centre
         (N,3), valid (N,)). Invalid (NaN, False): the point is not beyond the last surface (inside the port or
         behind the camera), unreachable (total internal reflection), or non-finite."""
-        return self._solve(points)[:2]
+        P = np.asarray(points, float).reshape(-1, 3)
+        block = 1 << 15
+        if P.shape[0] <= block:
+            return self._solve(P)[:2]
+        # blocks that stay in cache (~2x faster than whole-array passes at 1e6 points), written in place
+        dirs = np.empty((P.shape[0], 3))
+        valid = np.empty(P.shape[0], bool)
+        for i in range(0, P.shape[0], block):
+            dirs[i:i + block], valid[i:i + block] = self._solve(P[i:i + block])[:2]
+        return dirs, valid
 
     def _solve(self, points, block: int = 1 << 15):
         P = np.asarray(points, float).reshape(-1, 3)
@@ -259,10 +268,12 @@ class FlatPort:
         with np.errstate(invalid="ignore"):
             c = np.sqrt(n0 * n0 - w * w * rho)
             valid = beyond & conv & (c > 0)  # NaN anywhere upstream makes one of these False
-            dirs = c[:, None] * self.normal + w[:, None] * perp
+            dirs = c[:, None] * self.normal
+            dirs += w[:, None] * perp
             if n0 != 1.0:
                 dirs /= n0
-        dirs[~valid] = np.nan
+        if not valid.all():
+            dirs[~valid] = np.nan
         return dirs, valid, P, w, z, perp, rho, h_out
 
     def solve_in_jacobian(self, points: np.ndarray):
