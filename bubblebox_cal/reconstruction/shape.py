@@ -600,6 +600,17 @@ def _solve_spheroids(o, d, m, c0, r0, *, tol: float = 1e-8, max_iter: int = 100,
     return x, conv
 
 
+def _row_nanmedian(A):
+    """np.nanmedian(A, axis=1) of a 2-D array without its masked-array path; NaN for all-NaN rows."""
+    S = np.sort(A, axis=1)                                  # NaN sort last
+    n = np.sum(~np.isnan(A), axis=1)
+    i = np.arange(len(A))
+    lo, hi = np.maximum((n - 1) // 2, 0), np.maximum(n // 2, 0)
+    with np.errstate(invalid="ignore"):
+        m = 0.5 * (S[i, np.minimum(lo, A.shape[1] - 1)] + S[i, np.minimum(hi, A.shape[1] - 1)])
+    return np.where(n > 0, m, np.nan)
+
+
 def _spheroid_fits_batch(o, d, ok, c0, pixel_m, *, edge_sigma_m=None, min_rays_per_view: int = 6):
     """The vertical-spheroid fit (`ellipsoid_from_rays`, prior "vertical-axis", no ambiguity measure) of B
     bubbles at once: rays o, d (B, V, S, 3) of V views with S samples each, valid mask ok (B, V, S),
@@ -619,9 +630,7 @@ def _spheroid_fits_batch(o, d, ok, c0, pixel_m, *, edge_sigma_m=None, min_rays_p
     c0s = np.where(fin_c[:, None], c0, 0.0)
     w = c0s[:, None, :] - o
     perp = np.linalg.norm(w - (w * d).sum(2)[..., None] * d, axis=2)
-    with np.errstate(all="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)                # all-NaN rows: no size guess (NaN)
-        r0 = np.nanmedian(np.where(keep, perp, np.nan), axis=1)
+    r0 = _row_nanmedian(np.where(keep, perp, np.nan))
     fails = {}
     for b in range(B):
         if nv[b] < 2 or not fin_c[b]:
@@ -784,28 +793,27 @@ def _silhouette_spheroids(rig, bubbles, samples, edge_offset_px, edge_sigma_m):
     for q, (b, k, v) in enumerate(flat):
         if valid[q]:
             by_cam.setdefault(v[0], []).append(q)
+    fb = np.array([b for b, _, _ in flat], int)
+    fk = np.array([k for _, k, _ in flat], int)
     for cam, qs in by_cam.items():
         qs = np.asarray(qs)
         o, d = rig.backproject(cam, E[qs].reshape(-1, 2))
-        bi = np.array([flat[q][0] for q in qs])
-        ki = np.array([flat[q][1] for q in qs])
+        bi, ki = fb[qs], fk[qs]
         O[bi, ki] = o.reshape(len(qs), samples, 3)
         D[bi, ki] = d.reshape(len(qs), samples, 3)
         ok[bi, ki] = True
-    nviews = np.zeros(B, int)
-    np.add.at(nviews, [b for q, (b, _, _) in enumerate(flat) if valid[q]], 1)
+    nviews = np.bincount(fb[valid], minlength=B)
     c0 = np.array([np.asarray(c, float).reshape(3) for _, c in bubbles])
     # metres per pixel of each view at the centre guess: mean ray distance / mean sample radius (px)
     Ev = np.full((B, V, samples, 2), np.nan)
-    for q, (b, k, _) in enumerate(flat):
-        Ev[b, k] = E[q]
+    Ev[fb, fk] = E
     with np.errstate(all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         w = c0[:, None, None, :] - O
         perp = np.linalg.norm(w - (w * D).sum(3)[..., None] * D, axis=3)
         rad = np.linalg.norm(Ev - Ev.mean(2, keepdims=True), axis=3).mean(2)
         sc = np.nanmean(perp, axis=2) / np.maximum(rad, 1e-9)          # (B, V); NaN: no view / no finite ray
-        pix = np.nanmedian(sc, axis=1)                                 # all-NaN rows: no scale (NaN)
+    pix = _row_nanmedian(sc)                                           # all-NaN rows: no scale (NaN)
     out = _spheroid_fits_batch(O, D, ok, c0, pix, edge_sigma_m=edge_sigma_m)
     for b in range(B):
         if nviews[b] < 2:
