@@ -402,3 +402,26 @@ def test_random_stacks_round_trip():
         assert np.array_equal(ok2, ok)
         worst = max(worst, np.linalg.norm(dirs[ok] - d[ok], axis=1).max(initial=0))
     assert worst < 1e-12
+
+
+def test_refract_at_one_plane_obeys_snell_like_the_general_law():
+    """A constant normal with scalar indices takes the one-plane path: Snell's law (tangential component
+    scaled by n1/n2, same side), total internal reflection and non-finite input flagged, either normal sign,
+    and the same rays as the general per-row law."""
+    rng = np.random.default_rng(6)
+    n = unit(np.array([0.05, -0.03, 1.0]))
+    d = unit(rng.normal(size=(2000, 3)))
+    d[:3] = [np.nan, 0, 1], [np.inf, 0, 1], [0, 0, -1]
+    for n1, n2 in ((1.0, 1.49), (1.49, 1.0), (1.333, 1.49)):
+        for normal in (n, -n):
+            t, ok = refract(d, normal, n1, n2)
+            tg, okg = refract(d, np.broadcast_to(normal, d.shape).copy(), n1, n2)
+            assert np.array_equal(ok, okg) and not ok[:2].any() and ok[2]
+            np.testing.assert_allclose(t[ok], tg[ok], atol=1e-15)
+            assert np.all(np.isnan(t[~ok]))
+            m = np.broadcast_to(normal, d.shape)
+            assert np.allclose(np.cross(t[ok], m[ok]) * n2, np.cross(d[ok], m[ok]) * n1, atol=1e-14)
+            side = np.sign(d[ok] @ normal)
+            assert np.all((t[ok] @ normal) * side > 0)
+            sin_i = np.linalg.norm(np.cross(d[3:], n), axis=1)
+            assert np.array_equal(ok[3:], sin_i * n1 / n2 <= 1)

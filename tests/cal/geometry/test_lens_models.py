@@ -322,3 +322,28 @@ def test_valid_image_fraction_flags_distortion_folding_inside_the_image():
     inside = np.hypot(gx - 640, gy - 480) < r_max_px
     assert m.valid_image_fraction() == pytest.approx(inside.mean(), abs=2 / inside.size)
     assert m.valid_image_fraction() < 0.9
+
+
+@pytest.mark.parametrize("check_image", [True, False])
+def test_pinhole_projection_equals_the_general_path(check_image):
+    """PINHOLE / SIMPLE_PINHOLE project in a few whole-column operations; the general path (OPENCV with zero
+    distortion) and a hand-written pinhole agree, including the points it must refuse: behind the camera,
+    on the z = 0 plane, non-finite, off the imager."""
+    rng = np.random.default_rng(11)
+    P = np.c_[rng.uniform(-1.5, 1.5, (3000, 2)), rng.uniform(-0.5, 3.0, 3000)]
+    P[:4] = [np.nan, 0, 1], [0, 0, 0], [1, 1, -1], [np.inf, 0, 1]
+    for name, params, general in (("PINHOLE", [1400.0, 1390.0, 959.5, 599.5], [1400.0, 1390.0, 959.5, 599.5]),
+                                  ("SIMPLE_PINHOLE", [1400.0, 959.5, 599.5], [1400.0, 1400.0, 959.5, 599.5])):
+        m = LensModel(name, params, 1920, 1200)
+        g = LensModel("OPENCV", general + [0.0] * 4, 1920, 1200)
+        px, ok = m.project(P, check_image=check_image)
+        pg, okg = g.project(P, check_image=check_image)
+        assert np.array_equal(ok, okg) and not ok[:4].any()
+        np.testing.assert_array_equal(px, pg)
+        fx, fy, cx, cy = general
+        z = P[ok, 2]
+        np.testing.assert_allclose(px[ok], np.c_[fx * P[ok, 0] / z + cx, fy * P[ok, 1] / z + cy], atol=1e-9)
+        assert np.all(np.isnan(px[~ok]))
+        if check_image:
+            assert np.all((px[ok] >= -0.5) & (px[ok] <= [1919.5, 1199.5]))
+        assert ok.sum() > 500 and (~ok).sum() > 300

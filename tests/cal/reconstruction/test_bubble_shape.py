@@ -389,3 +389,56 @@ def test_a_silhouette_of_two_merged_bubbles_is_refused(rigs):
         for prior in shape.PRIORS:
             f = shape.ellipsoid_from_silhouettes(rig, [cont["cam0"][0], v1], X[0], prior=prior)
             assert not f.success and np.isnan(f.volume_m3), (prior, f.volume_m3 / A["volume_m3"])
+
+
+# --------------------------------------------------------------------------- the batched fit (pipeline path)
+
+def test_batched_spheroids_equal_the_per_bubble_least_squares_fits(rigs):
+    """The pipeline's cone fit (vertical spheroid, no ambiguity measure: every bubble of a frame in one numpy
+    Levenberg-Marquardt) finds the minimum scipy's MINPACK LM finds bubble by bubble, and both meet the
+    simulator's truth; a bubble with one usable view fails with a message, not a number."""
+    rig = rigs[90].rig
+    sts = [_truth(0.003, [0.0, 0.0, 0.0], 1.2), _truth(0.005, [0.03, -0.02, 0.04], 1.4),
+           _truth(0.004, [-0.02, 0.03, -0.05], 1.0)]
+    items = [_views(rigs[90], st) for st in sts]
+    one_view = ([items[0][0][0], (items[0][0][1][0], np.zeros((2, 2)))], items[0][1])   # degenerate 2nd view
+    batch = shape.ellipsoids_from_silhouettes(rig, items + [one_view], ambiguity=False)
+    for (v, X), f, st in zip(items, batch, sts):
+        g = shape.ellipsoid_from_silhouettes(rig, v, X, ambiguity=True)    # per bubble, scipy least_squares
+        assert f.success and g.success, (f.message, g.message)
+        np.testing.assert_allclose(f.semi_axes_m, g.semi_axes_m, rtol=2e-5)
+        np.testing.assert_allclose(f.centre_m, g.centre_m, atol=1e-8)
+        assert f.rms_m == pytest.approx(g.rms_m, rel=1e-3) and f.n_rays == g.n_rays and f.n_views == 2
+        assert abs(_vol_err(f, st)) < 0.03
+    assert not batch[-1].success and np.isnan(batch[-1].volume_m3) and "2 views" in batch[-1].message
+
+
+def test_contour_samples_batch_equals_one_by_one():
+    m = np.zeros((90, 120), np.uint8)
+    cv2.circle(m, (30, 40), 17, 1, -1)
+    cv2.ellipse(m, (85, 45), (22, 9), 30, 0, 360, 1, -1)
+    cs = [c.reshape(-1, 2) for c in cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)[0]]
+    cs.append(np.array([[3, 3], [4, 4]]))                                   # too short: refused
+    for off in (0.5, 0.0, "pixel-centre"):
+        E, N, ok = shape.contour_samples_batch(cs, 48, edge_offset_px=off)
+        assert ok.tolist() == [True, True, False] and np.all(np.isnan(E[2]))
+        for c, e, n in zip(cs[:2], E, N):
+            e1, n1 = shape.contour_samples(c, 48, edge_offset_px=off)
+            np.testing.assert_allclose(e, e1, atol=1e-9)
+            np.testing.assert_allclose(n, n1, atol=1e-9)
+
+
+def test_silhouette_axes_batch_equals_one_by_one(rigs):
+    rig = rigs[90].rig
+    items = []
+    for st in (_truth(0.003, [0.0, 0.0, 0.0], 1.2), _truth(0.005, [0.03, -0.02, 0.04], 1.4)):
+        for cam in ("cam0", "cam1"):
+            img = simulator.render(rig, cam, [st])
+            vv, uu = np.nonzero(img < 0.5 * (np.median(img) + RIM_LEVEL))
+            px = np.c_[uu, vv].astype(float)
+            items.append((cam, px, st["centre_m"]))
+    H, V, U = shape.silhouette_axes_batch(rig, [(c, rig.backproject(c, px), x) for c, px, x in items])
+    for (c, px, x), h, v, u in zip(items, H, V, U):
+        h1, v1, u1 = shape.silhouette_axes(rig, c, px, x)
+        assert h == pytest.approx(h1, rel=1e-12) and v == pytest.approx(v1, rel=1e-12)
+        np.testing.assert_allclose(u, u1, atol=1e-15)
