@@ -47,7 +47,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
-from bubblebox_cal.reconstruction import pipeline  # noqa: E402
+from bubblebox_cal.reconstruction import detection, pipeline  # noqa: E402
 from bubblebox_cal.simulation.bubbles import random_bubbles, simulate_sequence  # noqa: E402
 from bubblebox_cal.simulation.rig_file import load_rig  # noqa: E402
 from bubblebox_core.session import open_session  # noqa: E402
@@ -184,7 +184,7 @@ def run_case(rig, n_bubbles, n_frames, seed, repeat, profile):
     session.read_image = lambda c, f, i=0: cache[(c, f)]   # pre-decoded: time the pipeline only
     images = [{c: cache[(c, f)] for c in cams} for f in frames]
     n = len(frames)
-    n_det = np.mean([len(pipeline.detection.detect(im[c])) for im in images for c in cams])
+    n_det = np.mean([len(detection.detect(im[c])) for im in images for c in cams])
     out = {"n": n, "detections": n_det}
     for method in ("cone", "moments"):
         warm = CachedRig(rig, subpixel="bilinear")
