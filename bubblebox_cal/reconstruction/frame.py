@@ -256,23 +256,31 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
                 m, L = _chord_midpoint(P[k], dets[c2][j])
                 if m is not None:
                     hits.setdefault(j, []).append((i, m, L))
-        for j, lst in hits.items():
-            if len(lst) < (1 if merged[c2][j] else 2):
+        tries = [(j, i, m) for j, lst in hits.items() if len(lst) >= (1 if merged[c2][j] else 2)
+                 for i, m, _ in lst]
+        if not tries:
+            continue
+        # every try of this pass at once: two back-projections, one triangulation, one batch of moments
+        o1, d1 = rig.backproject(c1, np.array([dets[c1][i].centre_px for _, i, _ in tries]).reshape(-1, 2))
+        o2, d2 = rig.backproject(c2, np.array([m for _, _, m in tries]).reshape(-1, 2))
+        X, g, ok = triangulate_midpoint(o1, d1, o2, d2)
+        ok = ok & (g <= max_ray_gap_m)
+        H, Vv, _ = shape.silhouette_axes_batch(rig, [(c1, rays(c1, tries[q][1]), X[q]) for q in np.flatnonzero(ok)])
+        size = dict(zip(np.flatnonzero(ok).tolist(), zip(H, Vv)))
+        placed_by = {}
+        for q, (j, i, _) in enumerate(tries):
+            if q not in size:
                 continue
-            placed = []
-            for i, m, L in lst:
-                o1, d1 = rig.backproject(c1, dets[c1][i].centre_px.reshape(1, 2))
-                o2, d2 = rig.backproject(c2, m.reshape(1, 2))
-                X, g, ok = triangulate_midpoint(o1, d1, o2, d2)
-                if not ok[0] or g[0] > max_ray_gap_m:
-                    continue
-                h, v, _ = shape.silhouette_axes(rig, c1, dets[c1][i].pixels, X[0], rays(c1, i))
-                if not np.isfinite(h * v):
-                    continue
-                vol = shape.ellipsoid_volume(h, h, v)
-                placed.append((i, Observation(centre_m=X[0], semi_axes_m=np.array([h, h, v]), volume_m3=vol,
-                                              volume_noprior_m3=vol, overlap=True, sized=False)))
-            if len(placed) >= (1 if merged[c2][j] else 2):
+            h, v = size[q]
+            if not np.isfinite(h * v):
+                continue
+            vol = shape.ellipsoid_volume(h, h, v)
+            placed_by.setdefault(j, []).append((i, Observation(centre_m=X[q], semi_axes_m=np.array([h, h, v]),
+                                                               volume_m3=vol, volume_noprior_m3=vol, overlap=True,
+                                                               sized=False)))
+        for j in hits:
+            placed = placed_by.get(j, [])
+            if placed and len(placed) >= (1 if merged[c2][j] else 2):
                 for i, o in placed:
                     obs.append(o)
                     used[c1].add(i)
