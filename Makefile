@@ -46,6 +46,7 @@ demo: setup
 	$(VENV)/bin/bubblebox-cal demo --out demo-output
 
 bench: setup
+	$(PY) -m pip install -q -e '.[bench]'
 	$(PY) benchmarks/run_all.py
 
 clean:
