@@ -86,21 +86,27 @@ def bare_pinhole(P, f, c):
     return np.stack([f[0] * P[:, 0] / z + c[0], f[1] * P[:, 1] / z + c[1]], axis=1)
 
 
-def openptv_side_by_side(n, repeat, rng):
-    """Our untilted flat-port camera and the same camera in OpenPTV (see the module doc)."""
+def openptv_side_by_side(n, repeat, rng, k=(0.0, 0.0)):
+    """Our untilted flat-port camera and the same camera in OpenPTV (see the module doc); `k`: radial
+    distortion k1, k2 (normalised, OpenCV's; OpenPTV's Brown model holds k1 / c^2, k2 / c^4 in mm), undone by
+    OpenPTV's `distorted_to_flat` before its ray tracing and by our `LensModel.unproject` in ours."""
     try:
         from optv.calibration import Calibration
         from optv.imgcoord import image_coordinates
         from optv.orientation import single_cam_point_positions
         from optv.parameters import ControlParams, VolumeParams
-        from optv.transforms import convert_arr_metric_to_pixel, convert_arr_pixel_to_metric
+        from optv.transforms import convert_arr_metric_to_pixel, convert_arr_pixel_to_metric, distorted_to_flat
     except ImportError:
         print("OpenPTV side by side skipped: pip install optv (the `bench` extra)")
         return None
     W, H, F, D, T = 1920, 1200, 1400.0, 0.0253, 0.010
-    cam = Camera(LensModel("PINHOLE", [F, F, W / 2, H / 2], W, H), FlatPort([0, 0, 1.0], D, [(T, 1.49)], 1.333))
+    lens = (LensModel("PINHOLE", [F, F, W / 2, H / 2], W, H) if not any(k) else
+            LensModel("OPENCV", [F, F, W / 2, H / 2, k[0], k[1], 0.0, 0.0], W, H))
+    cam = Camera(lens, FlatPort([0, 0, 1.0], D, [(T, 1.49)], 1.333))
     pix, L = 0.01, 1000.0                      # OpenPTV in mm: 10 um pixels, camera 1 m above the origin
-    cal = Calibration(pos=np.array([0, 0, L]), angs=np.zeros(3), prim_point=np.array([0, 0, F * pix]),
+    cc = F * pix
+    cal = Calibration(pos=np.array([0, 0, L]), angs=np.zeros(3), prim_point=np.array([0, 0, cc]),
+                      rad_dist=np.array([k[0] / cc ** 2, k[1] / cc ** 4, 0.0]),
                       glass=np.array([0, 0, L - (D + T) * 1e3]))
     cpar = ControlParams(1, image_size=(W, H), pixel_size=(pix, pix), cam_side_n=1.0, wall_ns=[1.49],
                          wall_thicks=[T * 1e3], object_side_n=1.333)
@@ -119,6 +125,8 @@ def openptv_side_by_side(n, repeat, rng):
 
     def optv_back():
         met = convert_arr_pixel_to_metric(px, cpar)
+        if any(k):
+            met = distorted_to_flat(met, cal)
         return single_cam_point_positions(met[:, None, :].copy(), cpar, [cal], vpar)[0]
 
     def optv_proj():
@@ -134,7 +142,7 @@ def openptv_side_by_side(n, repeat, rng):
     Xo = r["ours_back"][2]
     Xo_w = np.c_[Xo[:, 0], -Xo[:, 1], L / 1e3 - Xo[:, 2]] * 1e3
     return {
-        "n_points": n,
+        "n_points": n, "radial_k1_k2": list(k),
         "ours_backproject_cpu_s": r["ours_back"][0], "ours_backproject_wall_s": r["ours_back"][1],
         "optv_ray_tracing_cpu_s": r["optv_back"][0], "optv_ray_tracing_wall_s": r["optv_back"][1],
         "ours_project_cpu_s": r["ours_proj"][0], "optv_project_cpu_s": r["optv_proj"][0],
@@ -188,12 +196,14 @@ def main(argv=None):
         "numeric_max_error_px": float(np.nanmax(np.abs(px_ref - px_true))),
         "machine": f"{platform.processor() or platform.machine()}, numpy {np.__version__}",
     }
-    ptv = openptv_side_by_side(min(a.n, 200_000), a.repeat, np.random.default_rng(1))
-    if ptv:
-        res["openptv"] = ptv
+    ptvs = [openptv_side_by_side(min(a.n, 200_000), a.repeat, np.random.default_rng(1), k)
+            for k in ((0.0, 0.0), (-0.1, 0.02))]
+    ptvs = [p for p in ptvs if p]
+    if ptvs:
+        res["openptv"] = ptvs
     res["targets_met"] = bool(res["pinhole_over_bare"] <= 2 and res["flat_over_bare"] <= 8
                               and res["numeric_over_flat"] >= 20 and res["flat_max_error_px"] <= 1e-9
-                              and (not ptv or ptv["backproject_optv_over_ours"] >= 1))
+                              and all(p["backproject_optv_over_ours"] >= 1 for p in ptvs))
     if a.json:
         print(json.dumps(res, indent=2))
         return 0
@@ -206,8 +216,11 @@ def main(argv=None):
     print(f"  flat-port back-projection {ms('back')}")
     print(f"  numeric 2-D Gauss-Newton  {ms('ref')}  = {res['numeric_over_flat']:.1f}x flat port (target >= 20)"
           f"  max error {res['numeric_max_error_px']:.1e} px")
-    if ptv:
-        print(f"OpenPTV side by side ({ptv['n_points']} pixels, untilted port, CPU clock):")
+    for ptv in ptvs:
+        lens_txt = ("pinhole" if not any(ptv["radial_k1_k2"]) else
+                    "radial distortion k1 %g, k2 %g (ours: OPENCV; OpenPTV: Brown + distorted_to_flat)"
+                    % tuple(ptv["radial_k1_k2"]))
+        print(f"OpenPTV side by side ({ptv['n_points']} pixels, untilted port, {lens_txt}, CPU clock):")
         print(f"  back-projection: ours {ptv['ours_backproject_cpu_s'] * 1e3:.1f} ms, OpenPTV C ray tracing "
               f"{ptv['optv_ray_tracing_cpu_s'] * 1e3:.1f} ms = {ptv['backproject_optv_over_ours']:.2f}x ours "
               f"(target >= 1); points differ by {ptv['ours_vs_optv_point_max_mm']:.1e} mm")
