@@ -192,8 +192,7 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
 
     depths = EPIPOLAR_DEPTHS_M
     polys = (matching.epipolar_polylines(rig, a, ca, b, depths) if len(ca) else np.zeros((0, len(depths), 2)))
-    cost = (np.stack([matching.polyline_distance(p, cb) for p in polys]) if len(ca) and len(cb)
-            else np.zeros((len(ca), len(cb))))
+    cost = matching.polyline_distances(polys, cb) if len(ca) and len(cb) else np.zeros((len(ca), len(cb)))
     gate = cost <= gate_px
     gate &= ~np.array(merged[a], bool).reshape(-1, 1) & ~np.array(merged[b], bool).reshape(1, -1)
     # candidate pairs: triangulate, measure both silhouettes, refuse inconsistent sizes

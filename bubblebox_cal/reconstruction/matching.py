@@ -30,12 +30,33 @@ def polyline_distance(poly: np.ndarray, q: np.ndarray) -> np.ndarray:
     return np.linalg.norm(q[:, None, :] - closest, axis=2).min(1)
 
 
+def polyline_distances(polys: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """`polyline_distance` of points q (M,2) to each of the polylines polys (N, D, 2) at once -> (N, M)."""
+    polys = np.asarray(polys, float).reshape(len(polys), -1, 2)
+    q = np.asarray(q, float).reshape(-1, 2)
+    if polys.shape[1] < 2 or len(q) == 0:
+        return np.full((len(polys), len(q)), np.inf)
+    a, b = polys[:, :-1], polys[:, 1:]                                   # (N, S, 2)
+    ok = np.all(np.isfinite(a), 2) & np.all(np.isfinite(b), 2)
+    ab = b - a
+    L2 = np.maximum(ab[..., 0] * ab[..., 0] + ab[..., 1] * ab[..., 1], 1e-12)
+    with np.errstate(invalid="ignore"):
+        wx = q[None, :, None, 0] - a[:, None, :, 0]                       # (N, M, S)
+        wy = q[None, :, None, 1] - a[:, None, :, 1]
+        t = np.clip((wx * ab[:, None, :, 0] + wy * ab[:, None, :, 1]) / L2[:, None, :], 0, 1)
+        dx = wx - t * ab[:, None, :, 0]
+        dy = wy - t * ab[:, None, :, 1]
+        dist = np.sqrt(dx * dx + dy * dy)
+    dist = np.where(ok[:, None, :], dist, np.inf)
+    return dist.min(2)
+
+
 def epipolar_costs(rig, cam_a, centres_a, cam_b, centres_b, depths_m) -> np.ndarray:
     """(Na, Nb) distances (px) of `cam_b` centres to the epipolar polylines of `cam_a` centres."""
     if len(centres_a) == 0 or len(centres_b) == 0:
         return np.zeros((len(centres_a), len(centres_b)))
     polys = epipolar_polylines(rig, cam_a, centres_a, cam_b, depths_m)
-    return np.stack([polyline_distance(p, np.asarray(centres_b, float)) for p in polys])
+    return polyline_distances(polys, centres_b)
 
 
 def assign(cost: np.ndarray, gate: np.ndarray) -> list[tuple[int, int]]:

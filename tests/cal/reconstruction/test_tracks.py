@@ -41,3 +41,4 @@ def test_merged_tracks_flags_the_shorter_track_inside_a_longer_one():
     beside = _track(2, list(range(5, 25)), x0 + [0.009, 0.0, 0.0], radius=0.003)
     later = _track(3, list(range(60, 80)), x0 + [0.001, 0.0, 0.0], radius=0.003)   # same place, other time
     assert tracks._merged_tracks([long, inside, beside, later]) == {1}
+
