@@ -231,7 +231,7 @@ class LensModel(FrozenLens):
         """True where normalized coordinates lie in the one-to-one part of the model (no image check)."""
         xy = np.asarray(xy, float).reshape(-1, 2)
         with np.errstate(invalid="ignore", over="ignore"):
-            ok = np.all(np.isfinite(xy), axis=1)
+            ok = _finite2(xy)
             r2 = xy[:, 0] ** 2 + xy[:, 1] ** 2
             if self.is_fisheye:
                 th = np.arctan(np.sqrt(r2))
@@ -277,7 +277,7 @@ class LensModel(FrozenLens):
         px = self._to_pixels(xd)
         if check_image:
             valid &= self.in_image(px)
-        valid &= np.all(np.isfinite(px), axis=1)
+        valid &= _finite2(px)
         px[~valid] = np.nan
         Jp = None
         if want_jacobian:
@@ -451,10 +451,20 @@ def _image_size(width, height, name) -> tuple[int, int]:
     return out[0], out[1]
 
 
+def _finite2(a: np.ndarray) -> np.ndarray:
+    """Rows of an (N, 2) array with both entries finite (column-wise: numpy's axis=1 reductions over two
+    columns cost more than the arithmetic they check)."""
+    return np.isfinite(a[:, 0]) & np.isfinite(a[:, 1])
+
+
+def _abs_sum2(a: np.ndarray) -> np.ndarray:
+    return np.abs(a[:, 0]) + np.abs(a[:, 1])
+
+
 def _unit_dirs(xy: np.ndarray, valid: np.ndarray) -> np.ndarray:
     v = np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1)
     with np.errstate(invalid="ignore"):
-        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        v /= np.sqrt(xy[:, 0] * xy[:, 0] + xy[:, 1] * xy[:, 1] + 1.0)[:, None]
     v[~valid] = np.nan
     return v
 
@@ -638,7 +648,7 @@ def _undistort(m: LensModel, xd: np.ndarray, iterations: int = 50):
     The radial part is inverted by safeguarded 1-D Newton inside the one-to-one radius; tangential terms
     are then removed by 2-D Newton with the analytic Jacobian, started from the radial solution.
     """
-    ok_in = np.all(np.isfinite(xd), axis=1)
+    ok_in = _finite2(xd)
     if not m.has_distortion:
         xy = xd.copy()
         xy[~ok_in] = np.nan
@@ -671,7 +681,7 @@ def _undistort(m: LensModel, xd: np.ndarray, iterations: int = 50):
                 xy = np.where(ok[:, None], xy, np.where((rd > 0)[:, None], start, xd))
             else:
                 xy = np.where(ok[:, None], xy, xd)
-            act = np.nonzero(np.all(np.isfinite(xy), axis=1))[0]  # points still iterating
+            act = np.nonzero(_finite2(xy))[0]  # points still iterating
             for _ in range(iterations):
                 if act.size == 0:
                     break
@@ -699,13 +709,14 @@ def _undistort(m: LensModel, xd: np.ndarray, iterations: int = 50):
                 xy[act] = xa
                 # done when the step is at rounding level (near the fold the Jacobian is ill-conditioned
                 # and steps plateau at ~1e-15) or the residual already is
-                moving = ((np.abs(step).sum(axis=1) > 10 * _STEP_TOL * (1 + np.abs(xa).sum(axis=1)))
-                          & (np.abs(res).sum(axis=1) > _STEP_TOL * (1 + np.abs(xd[act]).sum(axis=1))))
-                act = act[moving & ~stuck & np.all(np.isfinite(step), axis=1)]
+                moving = ((_abs_sum2(step) > 10 * _STEP_TOL * (1 + _abs_sum2(xa)))
+                          & (_abs_sum2(res) > _STEP_TOL * (1 + _abs_sum2(xd[act]))))
+                act = act[moving & ~stuck & _finite2(step)]
             ok = ok_in.copy()
         f, _, _ = _distort(m, xy, want_jacobian=False)
-        ok &= np.all(np.isfinite(xy), axis=1)
-        ok &= np.max(np.abs(f - xd), axis=1) <= _RESID_TOL * (1 + rd)
+        ok &= _finite2(xy)
+        e = np.abs(f - xd)
+        ok &= np.maximum(e[:, 0], e[:, 1]) <= _RESID_TOL * (1 + rd)
         ok &= m.valid_normalized(xy)
     xy[~ok] = np.nan
     return xy, ok
