@@ -64,14 +64,19 @@ def silhouette_axes_batch(rig, items):
     h /= np.linalg.norm(h, axis=1, keepdims=True)
     vert = np.cross(view, h)
     seg = np.repeat(np.arange(n), M)
-    vw, cw = view[seg], cen[seg]
+    # column by column with per-silhouette scalars gathered per row ((N, 3) reductions cost more than this):
+    # P = o + t d - c on the plane (P - c).view = 0, then P.h and P.vert
+    ox, oy, oz, dx, dy, dz = o[:, 0], o[:, 1], o[:, 2], d[:, 0], d[:, 1], d[:, 2]
+    vx, vy, vz = (view[seg, k] for k in range(3))
     with np.errstate(all="ignore"):
-        t = ((cw - o) * vw).sum(1) / (d * vw).sum(1)
-        P = o + t[:, None] * d - cw
-    ok = np.all(np.isfinite(P), 1)
-    P, seg = P[ok], seg[ok]
+        t = ((cen * view).sum(1)[seg] - (ox * vx + oy * vy + oz * vz)) / (dx * vx + dy * vy + dz * vz)
+        hx, hy, hz = (h[seg, k] for k in range(3))
+        ph = ox * hx + oy * hy + oz * hz + t * (dx * hx + dy * hy + dz * hz) - (cen * h).sum(1)[seg]
+        wx, wy, wz = (vert[seg, k] for k in range(3))
+        pv = ox * wx + oy * wy + oz * wz + t * (dx * wx + dy * wy + dz * wz) - (cen * vert).sum(1)[seg]
+    ok = np.isfinite(ph) & np.isfinite(pv)
+    ph, pv, seg = ph[ok], pv[ok], seg[ok]
     cnt = np.bincount(seg, minlength=n)
-    ph, pv = (P * h[seg]).sum(1), (P * vert[seg]).sum(1)
     c = np.maximum(cnt, 1)
 
     def sd(x):
