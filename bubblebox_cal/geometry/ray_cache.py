@@ -217,8 +217,8 @@ class CachedRig:
         t = self._table(name)
         with np.errstate(invalid="ignore"):
             r = np.rint(px)
-            whole = (np.all(r == px, axis=1) & (r[:, 0] >= 0) & (r[:, 0] < t.w) & (r[:, 1] >= 0)
-                     & (r[:, 1] < t.h))
+            whole = ((r[:, 0] == px[:, 0]) & (r[:, 1] == px[:, 1]) & (r[:, 0] >= 0) & (r[:, 0] < t.w)
+                     & (r[:, 1] >= 0) & (r[:, 1] < t.h))
         o = np.empty((len(px), 3))
         d = np.empty((len(px), 3))
         if whole.any():
@@ -253,8 +253,9 @@ class CachedRig:
         w = np.concatenate([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv])[:, None]
         O = (w * co).reshape(4, n, 3).sum(0)
         D = (w * cd).reshape(4, n, 3).sum(0)
-        D /= np.linalg.norm(D, axis=1, keepdims=True)
-        ok = np.all(np.isfinite(O), 1) & np.all(np.isfinite(D), 1)
+        D /= np.sqrt(D[:, 0] * D[:, 0] + D[:, 1] * D[:, 1] + D[:, 2] * D[:, 2])[:, None]
+        # all six finite <=> their sum is (rays: metres and unit vectors, no overflow)
+        ok = np.isfinite(O[:, 0] + O[:, 1] + O[:, 2] + D[:, 0] + D[:, 1] + D[:, 2])
         o[k[ok]], d[k[ok]] = O[ok], D[ok]
         served = np.zeros(len(px), bool)
         served[k[ok]] = True
