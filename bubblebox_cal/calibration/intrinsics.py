@@ -204,15 +204,17 @@ def calibrate_intrinsics(observations: dict, board: Board, image_size, *, backen
                              uncertainty_distance_m)
         alt_probs = diagnostics.lens_model_problems(alt.lens, alt.uncertainty)
         codes = {c for c, _ in probs}
-        # an impossible model (folding, absurd coefficients) always goes; one only too uncertain goes when the
-        # smaller one is better determined and fits as well (RMS within the ~1/sqrt(2N) spread of an RMS of N
-        # residuals, and 5 %)
+        # the smaller model replaces it only when it fits as well (RMS within the ~1/sqrt(2N) spread of an RMS of
+        # N residuals, and 5 %): an impossible model (folding, absurd coefficients) then always goes, one only
+        # too uncertain when the smaller one is better determined. A smaller model that fits worse is no cure (a
+        # pinhole for a distorted lens whose fit folds just inside the image corners): the model stays, with the
+        # degenerate-model WARN of the findings
         n = sum(int(v.sum()) for v in res.inlier.values())
         fits = alt.rms_px <= res.rms_px * (1.0 + max(0.05, 3.0 / math.sqrt(2.0 * max(n, 1))))
         u_big = (res.uncertainty or {}).get("max_px", math.inf)
         u_small = (alt.uncertainty or {}).get("max_px", math.inf)
-        better = bool(codes & {"fold", "coefficients"}) or (
-            fits and (len(alt_probs) < len(probs) or u_small < 0.8 * u_big))
+        better = fits and (bool(codes & {"fold", "coefficients"}) or len(alt_probs) < len(probs)
+                           or u_small < 0.8 * u_big)
         if not better:
             break
         refusals.append({"model": res.model, "reasons": [p for _, p in probs], "rms_px": res.rms_px,

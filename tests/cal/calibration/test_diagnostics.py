@@ -136,3 +136,28 @@ def test_principal_point_refusal_explains_the_decentring_trade_off():
     msg = str(e.value)
     assert "lens[cam0].cx" in msg and "decentring" in msg and "intrinsics" in msg and "--estimate-intrinsics" in msg
     assert "target_pose" not in msg
+
+
+def test_a_smaller_model_that_fits_worse_does_not_replace_a_distorted_lens():
+    """A real OPENCV lens (k1 -0.1) seen without corners near the image corners: the fitted OPENCV model's
+    extrapolation folds just inside the corners, but a PINHOLE fits clearly worse than the noise allows (the
+    lens is distorted): the model stays, with a degenerate-model WARN, and the focal length stays near truth."""
+    from ti_synth import random_poses
+
+    from bubblebox_cal.calibration.intrinsics import calibrate_intrinsics
+    from bubblebox_cal.calibration.targets import parse_target
+    from bubblebox_cal.geometry.lenses import LensModel
+
+    board = parse_target("checkerboard:9x6:0.03")
+    lens = LensModel("OPENCV", [900, 905, 640, 480, -0.1, 0.02, 1e-4, -2e-4], 1280, 960)
+    rng = np.random.default_rng(3)
+    obs = {}
+    for f, T in enumerate(random_poses(board, 25, rng)):
+        P = board.corner_points() @ T[:3, :3].T + T[:3, 3]
+        px, ok = lens.project(P)
+        obs[f] = (np.flatnonzero(ok), px[ok] + rng.normal(0, 0.3, (ok.sum(), 2)))
+    r = calibrate_intrinsics(obs, board, (1280, 960), backend="opencv", model="OPENCV", source="synthetic",
+                             uncertainty_distance_m=None)
+    assert r.model == "OPENCV" and r.model_refusals == []
+    assert abs(r.lens.params[0] / 900 - 1) < 3e-3
+    assert any(f.code == "degenerate-model" for f in r.findings)

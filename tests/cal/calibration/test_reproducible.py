@@ -27,7 +27,7 @@ def test_intrinsics_repeat_bit_for_bit_and_leave_opencv_threads_as_they_were():
     obs = _observations(board, lens)
     threads = cv2.getNumThreads()
     runs = [calibrate_intrinsics(obs, board, (1280, 960), backend="opencv", model="FULL_OPENCV", source="synthetic",
-                                 uncertainty_distance_m=None) for _ in range(6)]
+                                 uncertainty_distance_m=None, keep_model=True) for _ in range(6)]
     assert cv2.getNumThreads() == threads
     for r in runs[1:]:
         assert np.array_equal(r.lens.params, runs[0].lens.params)
