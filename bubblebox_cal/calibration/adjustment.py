@@ -6,9 +6,20 @@ Frames: the rig frame is the frame of the reference camera (`fixed_pose_camera`,
 unless its pose is estimated too. Each frame index `f` has one target pose `rig_from_target[f]` shared by every
 camera that saw the target in that frame (synchronized images). Poses are parametrized as rotation vector (rad)
 + translation (m); housings through their own `param_names` / `apply_update` (a delta from the start values).
+A flat interface can be shared by several cameras (`Estimate.shared_interfaces`): one plane in the rig frame
+(normal, distance from the rig origin, the layer thicknesses), seen by each tied camera through its own pose.
 
-The Jacobian is sparse (each residual depends on one camera's blocks and one target pose); it is evaluated by
-finite differences grouped through `jac_sparsity` (a handful of residual evaluations per iteration).
+The Jacobian is sparse (each residual depends on one camera's blocks and one target pose) and analytic
+(`local_jacobian`: the lens's and housing's exact derivatives, chained through the poses and the solver's own
+coordinates in `solver_jacobian`); `jacobian` (central differences) exists only to test it.
+
+Domains. A trial step that leaves a parameter's domain (a negative thickness or distance, a negative focal
+length) is never an exception: the residual vector there is a large, finite penalty that grows with the
+violation (`_out_of_domain_residuals`), so the trust-region solver rejects the step and shortens it. A point
+whose projection fails costs, per coordinate, max(INVALID_RESIDUAL_PX, 2 x the largest valid residual at the
+start of the solve) (`_fill_invalid`, fixed for the solve): every state where projections fail costs more than
+the start would with them valid, and the solver only accepts cost decreases, so it can never prefer a state
+where (all, or more) projections fail — as it did with a fixed 100 px when the start's residuals exceeded it.
 """
 from __future__ import annotations
 
@@ -23,9 +34,13 @@ from threadpoolctl import threadpool_limits
 
 from bubblebox_cal.geometry import poses
 from bubblebox_cal.geometry.camera import Camera
+from bubblebox_cal.geometry.housings.flat import FlatPort, tangent_basis
 from bubblebox_core.errors import InputError
+from bubblebox_core.residuals import rms_px as _rms_px
 
-INVALID_RESIDUAL_PX = 100.0
+INVALID_RESIDUAL_PX = 100.0          # least cost (px per coordinate) of a failed projection (see `_fill_invalid`)
+DOMAIN_PENALTY_PX = 1.0e6            # residual scale of a parameter vector outside its domain
+FOCAL_NAMES = ("f", "fx", "fy")      # lens parameters that must stay > 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,6 +72,9 @@ class Estimate:
     housing: Mapping[str, Sequence[str]] = dataclasses.field(default_factory=dict)
     camera_poses: Sequence[str] = ()
     target_poses: bool = True
+    # flat interfaces shared by several cameras: {group name: (cameras, free parameter names)}; the cameras'
+    # own housings give the layers/indices (they must agree) and the first camera's housing the start plane
+    shared_interfaces: Mapping[str, tuple[Sequence[str], Sequence[str]]] = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass
@@ -88,6 +106,12 @@ class AdjustmentResult:
     cost: float
     nfev: int
     status: str
+    values: list[float] = dataclasses.field(default_factory=list)   # absolute estimates (parameter order)
+    starts: list[float] = dataclasses.field(default_factory=list)   # absolute start values (parameter order)
+    loss: str = "linear"
+    f_scale_px: float = 1.0
+    robust_cost: float = float("nan")   # the solver's robust cost (sum of loss(r^2)/2 scaled), at the solution
+    n_rejected_steps: int = 0           # trial steps outside a parameter's domain, turned back
 
     def std_of(self, block_prefix: str) -> dict[str, float]:
         return {n: float(s) for n, s in zip(self.parameter_names, self.std) if n.startswith(block_prefix)}
@@ -124,7 +148,78 @@ class Adjustment:
         unknown = [v.camera for v in views if v.camera not in self.cameras0]
         if unknown:
             raise InputError(f"views reference unknown cameras {sorted(set(unknown))}")
+        self._setup_interfaces()
         self._build_layout()
+        self.n_rejected_steps = 0
+
+    # -- flat interfaces shared by several cameras
+    def _setup_interfaces(self):
+        """Start plane of each shared interface in the rig frame, from its first camera's housing."""
+        self.interfaces = {}
+        self.tied = {}
+        for key, (cams, free) in dict(self.estimate.shared_interfaces).items():
+            cams = list(cams)
+            if len(cams) < 2:
+                raise InputError(f"shared interface {key}: tie two or more cameras, got {cams}")
+            for c in cams:
+                if c not in self.cameras0:
+                    raise InputError(f"shared interface {key}: no camera {c!r} (cameras: {self.names})")
+                if c in self.tied:
+                    raise InputError(f"camera {c} is tied to two interfaces ({self.tied[c]} and {key})")
+                if c in (self.estimate.housing or {}) and self.estimate.housing.get(c):
+                    raise InputError(f"camera {c}: its housing is tied ({key}); estimate interface[{key}].* "
+                                     f"instead of housing[{c}].*")
+            hs = [self.cameras0[c].housing for c in cams]
+            bad = [c for c, h in zip(cams, hs) if not isinstance(h, FlatPort)]
+            if bad:
+                raise InputError(f"shared interface {key}: cameras {bad} have no flat port "
+                                 f"({[getattr(self.cameras0[c].housing, 'kind', None) for c in bad]}); only flat "
+                                 "interfaces can be shared")
+            h0 = hs[0]
+            for c, h in zip(cams[1:], hs[1:]):
+                same = (len(h.layers) == len(h0.layers) and abs(h.outer_index - h0.outer_index) < 1e-9
+                        and abs(h.inner_index - h0.inner_index) < 1e-9
+                        and all(abs(a[1] - b[1]) < 1e-9 for a, b in zip(h.layers, h0.layers)))
+                if not same:
+                    raise InputError(f"shared interface {key}: the housings of {cams[0]} ({h0.describe()}) and "
+                                     f"{c} ({h.describe()}) are not the same interface (layer count and indices "
+                                     "must agree); give them the same layer stack or do not tie them")
+            pnames = h0.param_names
+            bad = [n for n in free if n not in pnames]
+            if bad:
+                raise InputError(f"interface[{key}] has no parameters {bad}; it has {list(pnames)}")
+            T = self.rig_from_camera0[cams[0]]
+            n_rig = T[:3, :3] @ h0.normal
+            d_rig = h0.distance + float(n_rig @ T[:3, 3])
+            self.interfaces[key] = {"cameras": cams, "normal": n_rig, "distance": d_rig,
+                                    "thickness": np.array([t for t, _ in h0.layers]), "template": h0,
+                                    "free": tuple(free)}
+            for c in cams:
+                self.tied[c] = key
+
+    def interface_at(self, x, key) -> tuple[np.ndarray, float, np.ndarray]:
+        """(unit normal in the rig frame, distance of the first surface from the rig origin (m), thicknesses)."""
+        it = self.interfaces[key]
+        n, d, th = it["normal"], it["distance"], it["thickness"].copy()
+        b = self._interface_block.get(key)
+        if b is not None:
+            delta = dict(zip(b.names, x[b.start:b.stop]))
+            t1, t2 = tangent_basis(n)
+            w = delta.get("normal_a", 0.0) * t1 + delta.get("normal_b", 0.0) * t2
+            a = float(np.linalg.norm(w))
+            if a > 0:
+                n = np.cos(a) * n + np.sin(a) * w / a
+                n = n / np.linalg.norm(n)
+            d = d + delta.get("distance", 0.0)
+            for i in range(th.size):
+                th[i] += delta.get(f"thickness_{i}", 0.0)
+        return n, d, th
+
+    def _tied_housing(self, key, n_rig, d_rig, th, T):
+        h0 = self.interfaces[key]["template"]
+        n_c = T[:3, :3].T @ n_rig
+        return FlatPort(n_c / np.linalg.norm(n_c), d_rig - float(n_rig @ T[:3, 3]),
+                        [(t, idx) for t, (_, idx) in zip(th, h0.layers)], h0.outer_index, h0.inner_index)
 
     # -- parameter layout
     def _build_layout(self):
@@ -156,6 +251,11 @@ class Adjustment:
                 r, t = poses.rt_from_matrix(self.rig_from_camera0[c])
                 x0 += list(r) + list(t)
                 k += 6
+        for key, it in self.interfaces.items():
+            if it["free"]:
+                blocks.append(Block("interface", key, tuple(it["free"]), k))
+                x0 += [0.0] * len(it["free"])
+                k += len(it["free"])
         if self.estimate.target_poses:
             for f in self.frames:
                 blocks.append(Block("target_pose", f, ("rx", "ry", "rz", "tx", "ty", "tz"), k))
@@ -169,10 +269,16 @@ class Adjustment:
         self._housing_block = {b.key: b for b in blocks if b.kind == "housing"}
         self._pose_block = {b.key: b for b in blocks if b.kind == "camera_pose"}
         self._target_block = {b.key: b for b in blocks if b.kind == "target_pose"}
+        self._interface_block = {b.key: b for b in blocks if b.kind == "interface"}
 
     # -- model from a parameter vector
-    def cameras_at(self, x) -> dict[str, Camera]:
+    def cameras_at(self, x, cam_poses=None) -> dict[str, Camera]:
+        """The cameras at `x`; raises HousingError / LensModelError where `x` is outside a domain (the solver's
+        residuals turn that into a rejected step)."""
         out = {}
+        planes = {key: self.interface_at(x, key) for key in self.interfaces}
+        if planes:
+            cam_poses = cam_poses or self.camera_poses_at(x)
         for c in self.names:
             cam = self.cameras0[c]
             lens, housing = cam.lens, cam.housing
@@ -188,6 +294,8 @@ class Adjustment:
                 for n, v in zip(b.names, x[b.start:b.stop]):
                     delta[housing.param_names.index(n)] = v
                 housing = housing.apply_update(delta)
+            if c in self.tied:
+                housing = self._tied_housing(self.tied[c], *planes[self.tied[c]], cam_poses[c])
             out[c] = Camera(lens, housing)
         return out
 
@@ -218,8 +326,8 @@ class Adjustment:
 
     # -- residuals
     def _camera_residuals(self, x, cams=None, cam_poses=None, target_rt=None):
-        cams = cams or self.cameras_at(x)
         cam_poses = cam_poses or self.camera_poses_at(x)
+        cams = cams or self.cameras_at(x, cam_poses)
         R, t = target_rt if target_rt is not None else self._target_rt(x)
         out = {}
         for c, o in self.obs.items():
@@ -233,12 +341,54 @@ class Adjustment:
             out[c] = r
         return out
 
+    def n_residuals(self) -> int:
+        return sum(2 * len(o["frame_idx"]) for o in self.obs.values())
+
+    def domain_violation(self, x) -> float:
+        """0 inside every parameter's domain, else > 0 and growing with the distance outside it (focal lengths
+        > 0, flat-port distances > 0 and thicknesses >= 0, as start + delta)."""
+        v = 0.0
+        for c, b in self._lens_block.items():
+            for i, (n, val) in enumerate(zip(b.names, x[b.start:b.stop])):
+                if n in FOCAL_NAMES and not val > 0:
+                    v += 1.0 + abs(float(val)) / max(abs(float(self.x0[b.start + i])), 1e-12)
+        for c, b in self._housing_block.items():
+            h = self.cameras0[c].housing
+            if isinstance(h, FlatPort):
+                for n, dv in zip(b.names, x[b.start:b.stop]):
+                    if n == "distance" and not h.distance + dv > 0:
+                        v += 1.0 + abs(h.distance + dv) / h.distance
+                    elif n.startswith("thickness_"):
+                        t0 = h.layers[int(n.split("_")[1])][0]
+                        if t0 + dv < 0:
+                            v += 1.0 + abs(t0 + dv) / max(t0, 1e-6)
+        for key, b in self._interface_block.items():
+            _, d, th = self.interface_at(x, key)
+            if np.any(th < 0):
+                v += 1.0 + float(-th[th < 0].sum()) / max(float(self.interfaces[key]["thickness"].max()), 1e-6)
+        return v
+
+    def _out_of_domain_residuals(self, violation: float) -> np.ndarray:
+        """Large, finite, growing with the violation: a cost no in-domain state can exceed (the solver rejects
+        the step and shortens it)."""
+        return np.full(self.n_residuals(), DOMAIN_PENALTY_PX * (1.0 + violation))
+
     def residual_vector(self, x) -> np.ndarray:
-        parts = []
-        for r in self._camera_residuals(x).values():
-            r = np.where(np.isnan(r), INVALID_RESIDUAL_PX, r)
-            parts.append(r.reshape(-1))
-        return np.concatenate(parts) if parts else np.zeros(0)
+        """Residuals (px) for the solver: failed projections filled by `_fill_invalid`, a state outside a
+        parameter's domain by `_out_of_domain_residuals` (never an exception)."""
+        from bubblebox_cal.geometry.housings.base import HousingError
+        from bubblebox_cal.geometry.lenses.models import LensModelError
+
+        v = self.domain_violation(x)
+        if v == 0.0:
+            try:
+                per_cam = self._camera_residuals(x)
+            except (HousingError, LensModelError, FloatingPointError):
+                v = 1.0
+        if v > 0.0:
+            self.n_rejected_steps += 1
+            return self._out_of_domain_residuals(v)
+        return _fill_invalid(list(per_cam.values()), getattr(self, "_fill", INVALID_RESIDUAL_PX))
 
     def sparsity(self) -> sp.csr_matrix:
         rows, cols = [], []
@@ -246,7 +396,8 @@ class Adjustment:
         for c, o in self.obs.items():
             m = len(o["frame_idx"])
             res_rows = r0 + np.arange(2 * m)
-            for b in (self._lens_block.get(c), self._housing_block.get(c), self._pose_block.get(c)):
+            for b in (self._lens_block.get(c), self._housing_block.get(c), self._pose_block.get(c),
+                      self._interface_block.get(self.tied.get(c))):
                 if b is None:
                     continue
                 rr, cc = np.meshgrid(res_rows, np.arange(b.start, b.stop), indexing="ij")
@@ -266,7 +417,15 @@ class Adjustment:
     # -- solve
     def solve(self, *, loss: str = "soft_l1", f_scale_px: float = 1.0, max_nfev: int | None = None,
               verbose: int = 0) -> AdjustmentResult:
-        n_res = sum(2 * len(o["frame_idx"]) for o in self.obs.values())
+        self.loss, self.f_scale_px = loss, f_scale_px
+        self._fill = INVALID_RESIDUAL_PX
+        try:
+            r0 = np.concatenate([r.reshape(-1) for r in self._camera_residuals(self.x0).values()])
+            if np.isfinite(r0).any():
+                self._fill = max(INVALID_RESIDUAL_PX, 2.0 * float(np.max(np.abs(r0[np.isfinite(r0)]))))
+        except (ValueError, FloatingPointError):  # an invalid start surfaces below with its own message
+            pass
+        n_res = self.n_residuals()
         if n_res < self.x0.size:
             raise InputError(f"{n_res} residuals cannot determine {self.x0.size} parameters: too few views")
         if self.x0.size == 0:
@@ -287,14 +446,12 @@ class Adjustment:
         allr = np.concatenate([r for r in per_cam.values()]) if per_cam else np.zeros((0, 2))
         ok = np.all(np.isfinite(allr), axis=1)
         n_invalid = int((~ok).sum())
-        rms = float(np.sqrt(np.mean(np.sum(allr[ok] ** 2, axis=1)))) if ok.any() else float("nan")
+        rms = _rms_px(allr)   # the project's one RMS definition: plain least squares, robust loss or not
         view_rms = {}
         for c, o in self.obs.items():
             r0 = 0
             for (cam, f, n) in o["view"]:
-                rv = per_cam[c][r0:r0 + n]
-                good = np.all(np.isfinite(rv), axis=1)
-                view_rms[(cam, f)] = float(np.sqrt(np.mean(np.sum(rv[good] ** 2, axis=1)))) if good.any() else np.nan
+                view_rms[(cam, f)] = _rms_px(per_cam[c][r0:r0 + n])
                 r0 += n
         cov, std, deficient = self._covariance(x, ok, allr)
         return AdjustmentResult(
@@ -303,7 +460,27 @@ class Adjustment:
             n_invalid=n_invalid, parameter_names=self.parameter_names, x=x, std=std, covariance=cov,
             rank_deficient=deficient, cost=float(res.cost) if res is not None else 0.0,
             nfev=int(res.nfev) if res is not None else 0,
-            status=res.message if res is not None else "nothing to estimate")
+            status=res.message if res is not None else "nothing to estimate",
+            values=self.absolute_values(x), starts=self.absolute_values(self.x0),
+            loss=getattr(self, "loss", "linear"), f_scale_px=getattr(self, "f_scale_px", 1.0),
+            robust_cost=float(res.cost) if res is not None else 0.0, n_rejected_steps=self.n_rejected_steps)
+
+    def absolute_values(self, x) -> list[float]:
+        """Every parameter's absolute value at `x` (parameter order): lens parameters and poses as they are;
+        housing distances / thicknesses / dome centres in metres; a flat port's `normal_a`, `normal_b` as the
+        normal's tilt (rad) towards +x and +y of its frame (camera, or rig for a shared interface): the
+        rotation vector taking +z onto the normal, so n ~ (normal_a, normal_b, 1) for small tilts."""
+        cams = self.cameras_at(x)
+        out = []
+        for b in self.blocks:
+            if b.kind in ("lens", "camera_pose", "target_pose"):
+                out += [float(v) for v in x[b.start:b.stop]]
+            elif b.kind == "housing":
+                out += [housing_value(cams[b.key].housing, n) for n in b.names]
+            else:
+                n, d, th = self.interface_at(x, b.key)
+                out += [_plane_value(n, d, th, name) for name in b.names]
+        return out
 
     def _covariance(self, x, ok, allr):
         """Covariance s^2 (J^T J)^-1 at the optimum, s^2 the residual variance; flags undetermined parameters."""
@@ -363,9 +540,10 @@ class Adjustment:
         Uses Camera.project_jacobians (analytic lens and housing derivatives); rows of invalid projections are
         zero (they carry no information). With `solver_housing` the housing columns are instead derivatives with
         respect to the solver's housing deltas (chained through the housing's `update_jacobian`)."""
-        cams = self.cameras_at(x)
         cam_poses = self.camera_poses_at(x)
+        cams = self.cameras_at(x, cam_poses)
         R, t = self._target_rt(x)
+        planes = {key: self.interface_at(x, key) for key in self.interfaces}
         rows, cols, vals = [], [], []
         r0 = 0
         for c, o in self.obs.items():
@@ -408,8 +586,23 @@ class Adjustment:
                 else:
                     put(b.start, Jpar[:, :, [nl + i for i in idx]])
             b = self._pose_block.get(c)
+            key = self.tied.get(c)
+            if key is not None:  # the housing follows the shared plane and this camera's pose
+                nl = len(cams[c].lens.param_names)
+                Jh = Jpar[:, :, nl:nl + len(cams[c].housing.param_names)]
+                n_rig, _, _ = planes[key]
+                Bk = np.stack(tangent_basis(cams[c].housing.normal))  # (2, 3) local angle axes
+                bi = self._interface_block.get(key)
+                if bi is not None:
+                    M = self._interface_chain(x, key, bi, T, Bk, solver_housing)
+                    put(bi.start, np.einsum("nik,kj->nij", Jh, M))
             if b is not None:
                 D = np.concatenate([np.einsum("nij,njk->nik", JpRcT, _skew(Y - T[:3, 3])), -JpRcT], axis=2)
+                if key is not None:
+                    P = np.zeros((Jh.shape[2], 6))
+                    P[:2, :3] = Bk @ Rc.T @ _skew(n_rig[None])[0]   # n_c = Rc^T exp(-[w]) n_rig
+                    P[2, 3:] = -n_rig                                # distance_c = d_rig - n_rig . t_c
+                    D = D + np.einsum("nik,kj->nij", Jh, P)
                 put(b.start, D)
             if self.estimate.target_poses:
                 starts = np.array([self._target_block[f].start for f in self.frames])[fi]
@@ -438,6 +631,58 @@ class Adjustment:
                 vals_all.append(diff[rr] / (2 * hj))
         return sp.csr_matrix((np.concatenate(vals_all), (np.concatenate(rows_all), np.concatenate(cols_all))),
                              shape=(S.shape[0], n))
+
+
+    def _interface_chain(self, x, key, b, T, Bk, solver_housing):
+        """d (camera's local housing parameters) / d (the interface block's parameters), (K, len(b.names))."""
+        it = self.interfaces[key]
+        n_rig, d_rig, th = self.interface_at(x, key)
+        if solver_housing:  # the solver holds a delta (exponential map) from the start normal
+            delta = dict(zip(b.names, x[b.start:b.stop]))
+            w = np.array([delta.get("normal_a", 0.0), delta.get("normal_b", 0.0)])
+            start = FlatPort(it["normal"], max(it["distance"], 1e-9), [], 1.0)
+            U = start.update_jacobian(np.array([w[0], w[1], 0.0]))[:2, :2]
+            Dn = np.stack(tangent_basis(n_rig), axis=1) @ U     # d n_rig / d (a, b)   (3, 2)
+        else:
+            Dn = np.stack(tangent_basis(n_rig), axis=1)
+        K = 3 + th.size
+        full = np.zeros((K, 3 + th.size))
+        full[:2, :2] = Bk @ T[:3, :3].T @ Dn
+        full[2, :2] = -T[:3, 3] @ Dn
+        full[2, 2] = 1.0
+        full[3:, 3:] = np.eye(th.size)
+        order = ["normal_a", "normal_b", "distance"] + [f"thickness_{i}" for i in range(th.size)]
+        return full[:, [order.index(n) for n in b.names]]
+
+
+def housing_value(h, name: str) -> float:
+    """Absolute value of housing parameter `name` (see `Adjustment.absolute_values`)."""
+    if isinstance(h, FlatPort):
+        return _plane_value(h.normal, h.distance, np.array([t for t, _ in h.layers]), name)
+    if name.startswith("centre_"):
+        return float(np.asarray(h.centre)["xyz".index(name[-1])])
+    raise InputError(f"housing {h.kind} has no parameter {name!r}")
+
+
+def _plane_value(n, d, th, name: str) -> float:
+    if name in ("normal_a", "normal_b"):
+        n = np.asarray(n, float)
+        s = float(np.hypot(n[0], n[1]))
+        theta = float(np.arctan2(s, n[2]))
+        u = n[:2] / s if s > 0 else np.zeros(2)
+        return float(theta * u[0 if name == "normal_a" else 1])
+    if name == "distance":
+        return float(d)
+    return float(th[int(name.split("_")[1])])
+
+
+def _fill_invalid(parts, fill: float) -> np.ndarray:
+    """Flatten per-camera residuals, a failed projection costing `fill` px per coordinate (see the module
+    docstring for the rule that sets it once per solve)."""
+    if not parts:
+        return np.zeros(0)
+    allr = np.concatenate(parts)
+    return np.where(np.isfinite(allr), allr, fill).reshape(-1)
 
 
 def _left_jacobian(r: np.ndarray) -> np.ndarray:
