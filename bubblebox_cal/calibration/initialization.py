@@ -1,7 +1,10 @@
 """Starting values that need no guesses beyond the housing type and nominal sizes.
 
-1. Per view, a perspective pose `camera_from_target` by PnP on the lens model alone, with the focal length
-   scaled by the outer index for flat ports (paraxially a flat port magnifies by n_water / n_air).
+1. Per view, a pose `camera_from_target` through the actual housing: every pixel is back-projected through the
+   lens and the housing (its starting dimensions) to a ray in the outer medium; a central PnP from the rays'
+   nearest common point (the housing's virtual viewpoint) starts a generalized PnP on the rays (object-space
+   point-to-ray distances, `ray_pose`). No paraxial assumption: a port far from the lens, a thick tank wall or a
+   decentred dome start as well as a thin port at the lens. Without a housing it is OpenCV's PnP.
 2. Per view, that pose refined through the full refractive model (6 parameters, cameras fixed).
 3. Rig poses `rig_from_camera` from the frames both cameras saw (rotation mean, median translation).
 """
@@ -41,12 +44,16 @@ def perspective_pose(camera: Camera, view: View) -> np.ndarray:
     if len(view.pixels) < 6:
         raise InitializationError(f"view {view.camera}/{view.frame}: {len(view.pixels)} points; PnP needs >= 6")
     lens = camera.lens
+    if camera.housing is not None:
+        o, d, ok = camera.backproject_valid(view.pixels)
+        if ok.sum() < 6:
+            raise InitializationError(f"view {view.camera}/{view.frame}: {int(ok.sum())} pixels can be traced "
+                                      "through the housing; PnP needs >= 6 (check the housing's dimensions)")
+        T = ray_pose(o[ok], d[ok], view.object_points[ok])
+        if T is None:
+            raise InitializationError(f"view {view.camera}/{view.frame}: no pose fits the rays through the housing")
+        return T
     K = lens.camera_matrix()
-    h = camera.housing
-    if h is not None:
-        K = K.copy()
-        K[0, 0] *= h.paraxial_magnification()
-        K[1, 1] *= h.paraxial_magnification()
     # undistort with the lens alone, then PnP on normalized coordinates
     dirs, ok = lens.unproject(view.pixels)
     if ok.sum() < 6:
@@ -65,6 +72,56 @@ def perspective_pose(camera: Camera, view: View) -> np.ndarray:
     if T[2, 3] <= 0:
         raise InitializationError(f"view {view.camera}/{view.frame}: target found behind the camera")
     return T
+
+
+def ray_pose(origins: np.ndarray, dirs: np.ndarray, X: np.ndarray) -> np.ndarray | None:
+    """Generalized PnP: `camera_from_target` (4x4) with the target points `X` (n,3) on the rays
+    (origins, unit dirs, camera frame, m). Start: PnP from the rays' least-squares common point; then
+    Gauss-Newton (scipy, soft-L1) on the point-to-ray distances. None when no pose puts the points in front."""
+    import cv2
+    from scipy.optimize import least_squares
+
+    d = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]            # projectors off each ray
+    A, b = P.sum(axis=0), np.einsum("nij,nj->i", P, origins)
+    c = np.linalg.lstsq(A, b, rcond=None)[0]                        # virtual viewpoint
+    fwd = d[:, 2] > 0.05
+    if fwd.sum() < 6:
+        return None
+    xy = (d[fwd, :2] / d[fwd, 2:]).reshape(-1, 1, 2)
+    Xf = np.ascontiguousarray(X[fwd], dtype=np.float64)
+    planar = np.ptp(X[:, 2]) < 1e-9
+    cands = []
+    try:
+        if planar:
+            n, rv, tv, _ = cv2.solvePnPGeneric(Xf, xy, np.eye(3), None, flags=cv2.SOLVEPNP_IPPE)
+            cands += list(zip(rv, tv))
+        else:
+            okp, r1, t1 = cv2.solvePnP(Xf, xy, np.eye(3), None, flags=cv2.SOLVEPNP_SQPNP)
+            if okp:
+                cands.append((r1, t1))
+    except cv2.error:
+        pass
+    if not cands:
+        return None
+
+    def resid(p):
+        R = Rotation.from_rotvec(p[:3]).as_matrix()
+        Y = X @ R.T + p[3:] - origins
+        return np.einsum("nij,nj->ni", P, Y).ravel()
+
+    best = None
+    scale = float(np.median(np.linalg.norm(X - X.mean(axis=0), axis=1))) or 1.0
+    for rv, tv in cands:
+        p0 = np.r_[np.ravel(rv), np.ravel(tv) + c]
+        r = least_squares(resid, p0, method="trf", loss="soft_l1", f_scale=1e-3 * scale, x_scale="jac")
+        T = poses.matrix_from_rt(r.x[:3], r.x[3:])
+        Y = poses.transform(T, X) - origins
+        if np.median(np.einsum("ni,ni->n", Y, d)) <= 0:
+            continue  # behind the rays
+        if best is None or r.cost < best[0]:
+            best = (r.cost, T)
+    return None if best is None else best[1]
 
 
 def refine_view_poses(cameras: Mapping[str, Camera], views: Sequence[View],
