@@ -12,6 +12,7 @@ import numpy as np
 
 from bubblebox_cal.calibration.adjustment import Adjustment, AdjustmentResult, Estimate, View
 from bubblebox_cal.calibration.initialization import initial_poses
+from bubblebox_cal.calibration.parameters import fix_advice, select, split_spec
 from bubblebox_cal.calibration.reproducible import opencv_single_thread
 from bubblebox_cal.geometry import poses
 from bubblebox_cal.geometry.camera import Camera
@@ -22,6 +23,14 @@ from bubblebox_core.errors import InputError
 
 MIN_VIEWS = 4
 MIN_TILT_DEG = 10.0
+
+# A parameter is reported as poorly determined (a warning suggesting --fix) when its standard deviation exceeds
+# the fraction of its value or the physical scale below (whichever applies; docs/calibration.md has the table).
+SIGMA_FRACTION = 0.10          # lengths (distance, thickness) and focal lengths: 10 % of the value
+SIGMA_LENGTH_M = 0.010         # lengths without a scale of their own (dome centre, camera translation, a
+                               # distance or thickness below 10 mm): 10 mm
+SIGMA_ANGLE_RAD = np.radians(2.0)   # port normal angles and camera rotations
+SIGMA_PP_FRACTION = 0.05       # principal point: 5 % of the image size
 
 
 class DegenerateInputError(InputError):
@@ -40,20 +49,33 @@ class CalibrationReport:
     trust: str | None = None
 
     def to_json(self) -> dict:
+        """result.json: `parameters[name].value` the absolute estimate (SI; angles rad), `.start` where it
+        started, `.std` its standard deviation; `rms_px` the plain RMS at the solution
+        (`bubblebox_core.residuals.rms_px`), the robust loss's own figures under `robust_loss`."""
+        from bubblebox_core.residuals import RMS_DEFINITION
+
         r = self.result
-        params = {n: {"value": float(v), "std": float(s)} for n, v, s in zip(r.parameter_names, r.x, r.std)
-                  if not n.startswith("target_pose")}
+        values = r.values or [float(v) for v in r.x]
+        starts = r.starts or [float("nan")] * len(values)
+        params = {n: {"value": float(v), "start": float(s0), "std": float(s)}
+                  for n, v, s0, s in zip(r.parameter_names, values, starts, r.std) if not n.startswith("target_pose")}
+        n_pts = sum(int(np.all(np.isfinite(x), axis=1).sum()) for x in r.residuals.values())
         doc = {
             "kind": self.kind,
             "rms_px": r.rms_px,
+            "rms_definition": RMS_DEFINITION,
+            "robust_loss": {"loss": r.loss, "f_scale_px": r.f_scale_px, "cost": r.robust_cost,
+                            "rms_equivalent_px": float(np.sqrt(2.0 * r.robust_cost / max(n_pts, 1)))},
             "n_invalid_projections": r.n_invalid,
             "parameters": params,
             "cameras": {k: c.to_dict() for k, c in r.cameras.items()},
             "rig_from_camera": {k: T.tolist() for k, T in r.rig_from_camera.items()},
+            "rig_from_target": {str(f): T.tolist() for f, T in r.rig_from_target.items()},
             "view_rms_px": {f"{c}/{f}": v for (c, f), v in r.view_rms.items()},
             "rank_deficient": r.rank_deficient,
             "warnings": self.warnings,
-            "solver": {"status": r.status, "nfev": r.nfev, "cost": r.cost},
+            "solver": {"status": r.status, "nfev": r.nfev, "cost": r.cost,
+                       "rejected_out_of_domain_steps": r.n_rejected_steps},
         }
         if self.perspective is not None:
             doc["perspective_comparison"] = self.perspective
@@ -106,8 +128,46 @@ def _tilt_check(cft: Mapping[tuple[str, int], np.ndarray], views: Sequence[View]
 def _check_determined(result: AdjustmentResult):
     bad = [n for n in result.rank_deficient if not n.startswith("target_pose")]
     if bad:
-        raise DegenerateInputError(f"the views do not determine {', '.join(bad)}; add views with more tilt, "
-                                   "distance range and image coverage, or hold these parameters fixed")
+        raise DegenerateInputError(f"the views do not determine {', '.join(bad)}: hold them fixed "
+                                   f"({fix_advice(bad)}), or add views with more tilt, distance range and image "
+                                   "coverage")
+
+
+def sigma_warnings(result: AdjustmentResult) -> list[str]:
+    """One warning per parameter whose standard deviation exceeds its documented scale (see SIGMA_*), with the
+    `--fix` that would hold it."""
+    out = []
+    widths = {k: (c.width, c.height) for k, c in result.cameras.items()}
+    values = result.values or list(result.x)
+    for n, v, s in zip(result.parameter_names, values, result.std):
+        if n.startswith("target_pose") or not np.isfinite(s):
+            continue
+        kind, rest = n.split("[", 1)
+        key, p = rest.split("].", 1)
+        limit, what = None, ""
+        if kind in ("housing", "interface"):
+            if p in ("normal_a", "normal_b"):
+                limit, what = SIGMA_ANGLE_RAD, f"{np.degrees(SIGMA_ANGLE_RAD):.0f}°"
+            elif p == "distance" or p.startswith("thickness_"):
+                limit = SIGMA_FRACTION * abs(v) if abs(v) > SIGMA_LENGTH_M else SIGMA_LENGTH_M
+                what = f"{SIGMA_FRACTION:.0%} of the value" if abs(v) > SIGMA_LENGTH_M else \
+                    f"{SIGMA_LENGTH_M * 1e3:.0f} mm"
+            elif p.startswith("centre_"):
+                limit, what = SIGMA_LENGTH_M, f"{SIGMA_LENGTH_M * 1e3:.0f} mm"
+        elif kind == "lens" and key in widths:
+            if p in ("f", "fx", "fy"):
+                limit, what = SIGMA_FRACTION * abs(v), f"{SIGMA_FRACTION:.0%} of the value"
+            elif p in ("cx", "cy"):
+                limit = SIGMA_PP_FRACTION * widths[key][0 if p == "cx" else 1]
+                what = f"{SIGMA_PP_FRACTION:.0%} of the image size"
+        elif kind == "camera_pose":
+            limit, what = ((SIGMA_ANGLE_RAD, f"{np.degrees(SIGMA_ANGLE_RAD):.0f}°") if p.startswith("r")
+                           else (SIGMA_LENGTH_M, f"{SIGMA_LENGTH_M * 1e3:.0f} mm"))
+        if limit is not None and s > limit:
+            out.append(f"{n} = {v:.6g} ± {s:.3g} is poorly determined by these views (σ above {what}): measure "
+                       f"it and hold it ({fix_advice([n if kind != 'camera_pose' else f'camera_pose[{key}]'])}), "
+                       "or add views that constrain it")
+    return out
 
 
 def _unsync_check(result: AdjustmentResult, views: Sequence[View], independent_rms, warnings: list[str]):
@@ -140,8 +200,17 @@ def _perspective_fit(cameras: Mapping[str, Camera], views: Sequence[View], rig_f
     those intrinsics fixed over the synchronized views. Planar targets only (z = 0 in the target frame)."""
     import cv2
 
-    if any(np.ptp(v.object_points[:, 2]) > 1e-9 or abs(v.object_points[0, 2]) > 1e-9 for v in views):
-        return {"rms_px": None, "error": "perspective comparison needs a planar target"}
+    planar = not any(np.ptp(v.object_points[:, 2]) > 1e-9 or abs(v.object_points[0, 2]) > 1e-9 for v in views)
+    if not planar and estimate_camera_poses:
+        return {"rms_px": None, "error": "the perspective stereo comparison needs a planar target"}
+    try:
+        return _perspective_fit_cv(cameras, views, estimate_camera_poses)
+    except cv2.error as e:
+        return {"rms_px": None, "error": f"OpenCV could not fit a perspective model: {str(e).strip()[:200]}"}
+
+
+def _perspective_fit_cv(cameras, views, estimate_camera_poses) -> dict:
+    import cv2
     flags = cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_USE_INTRINSIC_GUESS
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     out, Ks = {"model": "FULL_OPENCV (cv2.calibrateCamera, CALIB_RATIONAL_MODEL)", "per_camera_rms_px": {}}, {}
@@ -203,8 +272,10 @@ def _trust(refr_rms: float, persp: dict | None, n_residuals: int) -> str | None:
 
 
 def calibrate_housing(camera: Camera, views: Sequence[View], *, housing_params: Sequence[str] | None = None,
-                      lens_params: Sequence[str] = (), compare_perspective: bool = True) -> CalibrationReport:
-    """Housing parameters of one camera from underwater views, in-air intrinsics given (or `lens_params` too)."""
+                      lens_params: Sequence[str] = (), compare_perspective: bool = True, estimate=None, fix=(),
+                      loss: str = "soft_l1") -> CalibrationReport:
+    """Housing parameters of one camera from underwater views, in-air intrinsics given (or `lens_params` too).
+    `estimate` / `fix` (names as in `parameters`, e.g. "housing,lens[cam0].fx") replace the two lists."""
     if camera.housing is None:
         raise InputError("the camera has no housing to calibrate; give the nominal port (flat or dome)")
     name = views[0].camera if views else "cam0"
@@ -213,13 +284,18 @@ def calibrate_housing(camera: Camera, views: Sequence[View], *, housing_params: 
     _check_views(views, [name])
     hp = tuple(housing_params or camera.housing.default_free_params)
     cams = {name: camera}
+    if estimate is not None or fix:
+        est, _ = select(cams, estimate if estimate is not None else "housing", fix, reference=name)
+    else:
+        est = Estimate(lens={name: lens_params}, housing={name: hp})
     warnings: list[str] = []
     st = initial_poses(cams, views)
     views = _usable(st, warnings)
     _tilt_check(st.camera_from_target, views, warnings)
-    adj = Adjustment(cams, views, st.rig_from_camera, st.rig_from_target, Estimate(lens={name: lens_params}, housing={name: hp}))
-    res = adj.solve()
+    adj = Adjustment(cams, views, st.rig_from_camera, st.rig_from_target, est)
+    res = adj.solve(loss=loss)
     _check_determined(res)
+    warnings += sigma_warnings(res)
     persp = _perspective_fit(cams, views, res.rig_from_camera, res.rig_from_target, ()) if compare_perspective else None
     return CalibrationReport("housing", res, persp, warnings, trust=_trust(res.rms_px, persp, sum(len(v.pixels) for v in views)),
                              observed=_observed(views))
@@ -229,9 +305,12 @@ def calibrate_stereo(cameras: Mapping[str, Camera], views: Sequence[View], *, re
                      housing_params: Mapping[str, Sequence[str]] | None = None,
                      lens_params: Mapping[str, Sequence[str]] | None = None,
                      compare_perspective: bool = True, n_samples: int = 200,
-                     seed: int = 0, log=None) -> CalibrationReport:
+                     seed: int = 0, log=None, estimate=None, fix=(), ties: Sequence[Sequence[str]] = (),
+                     loss: str = "soft_l1") -> CalibrationReport:
     """`rig_from_camera` of every camera (the first is the rig frame) from synchronized views of one target.
-    `log(text)`, if given, is told each phase as it starts (progress for a person waiting)."""
+    `log(text)`, if given, is told each phase as it starts (progress for a person waiting). `estimate` / `fix`
+    (names as in `parameters`) replace the other selections; `ties` are groups of cameras sharing one flat
+    interface (estimated once, in the rig frame)."""
     say = log or (lambda text: None)
     names = list(cameras)
     if len(names) < 2:
@@ -248,49 +327,61 @@ def calibrate_stereo(cameras: Mapping[str, Camera], views: Sequence[View], *, re
             if c.housing is not None:
                 hp[k] = tuple((housing_params or {}).get(k) or
                               c.housing.default_free_params)
-    est = Estimate(lens=dict(lens_params or {}), housing=hp, camera_poses=names[1:])
+    if estimate is not None or fix or ties:
+        default = "pose" + (",housing" if refine_housings else "")
+        est, _ = select(cameras, estimate if estimate is not None else default, fix, reference=names[0],
+                        ties=ties)
+    else:
+        est = Estimate(lens=dict(lens_params or {}), housing=hp, camera_poses=names[1:])
     adj = Adjustment(cameras, views, st.rig_from_camera, st.rig_from_target, est)
     say(f"bundle adjustment over {len(views)} views")
-    res = adj.solve()
+    res = adj.solve(loss=loss)
     _check_determined(res)
+    warnings += sigma_warnings(res)
     _unsync_check(res, views, st.independent_rms, warnings)
     if compare_perspective:
         say("perspective-only fit on the same data")
     persp = _perspective_fit(cameras, views, res.rig_from_camera, res.rig_from_target, names[1:]) if compare_perspective else None
     rep = CalibrationReport("stereo", res, persp, warnings, trust=_trust(res.rms_px, persp, sum(len(v.pixels) for v in views)),
                             observed=_observed(views))
-    centre = rig_corridor_centre(res.cameras, res.rig_from_camera)
+    try:
+        centre = rig_corridor_centre(res.cameras, res.rig_from_camera)
+    except ValueError as e:  # parallel principal rays: there is no corridor centre, the calibration stands
+        centre = None
+        rep.warnings.append(f"no corridor centre ({e}); the triangulation uncertainty there is not reported")
     rep.corridor_centre_rig = centre
-    if n_samples > 0:
+    if n_samples > 0 and centre is not None:
         say(f"triangulation uncertainty at the corridor centre ({n_samples} samples)")
         rep.triangulation_std_m = triangulation_std(adj, res, centre, n_samples=n_samples, seed=seed)
     return rep
 
 
-def solve_correspondences(cameras: Mapping[str, Camera], views: Sequence[View], estimate: Sequence[str]):
-    """Adjust what `estimate` names ('intrinsics', 'housing', 'pose') from correspondences (any 3D target)."""
-    allowed = {"intrinsics", "housing", "pose"}
-    bad = set(estimate) - allowed
-    if bad:
-        raise InputError(f"--estimate takes {sorted(allowed)}, got {sorted(bad)}")
+def solve_correspondences(cameras: Mapping[str, Camera], views: Sequence[View], estimate, fix=(), *,
+                          ties: Sequence[Sequence[str]] = (), loss: str = "soft_l1",
+                          compare_perspective: str = "auto") -> CalibrationReport:
+    """Adjust what `estimate` names minus `fix` (groups, names and wildcards as in result.json, see
+    `calibration.parameters`) from correspondences (any 3D target). `ties`: groups of cameras sharing one
+    flat interface. `compare_perspective`: "auto" (when a housing parameter is poorly determined: can the data
+    tell refraction from a perspective model at all?), "always" or "never"."""
     names = [k for k in cameras if any(v.camera == k for v in views)]
     if not names:
         raise InputError("no image refers to a camera in the file")
+    cams = {k: cameras[k] for k in names}
+    est, _ = select(cams, split_spec(estimate), fix, reference=names[0], ties=ties)
     warnings: list[str] = []
-    st = initial_poses({k: cameras[k] for k in names}, views, reference=names[0])
+    st = initial_poses(cams, views, reference=names[0])
     views = _usable(st, warnings)
-    lens = {k: cameras[k].lens.param_names for k in names} if "intrinsics" in estimate else {}
-    hp = {}
-    if "housing" in estimate:
-        for k in names:
-            h = cameras[k].housing
-            if h is not None:
-                hp[k] = h.default_free_params
-    est = Estimate(lens=lens, housing=hp, camera_poses=names[1:] if "pose" in estimate else ())
-    adj = Adjustment({k: cameras[k] for k in names}, views, st.rig_from_camera, st.rig_from_target, est)
-    res = adj.solve()
+    adj = Adjustment(cams, views, st.rig_from_camera, st.rig_from_target, est)
+    res = adj.solve(loss=loss)
     _check_determined(res)
-    return CalibrationReport("solve", res, None, warnings, observed=_observed(views))
+    sw = sigma_warnings(res)
+    warnings += sw
+    persp = None
+    weak_housing = any(w.startswith(("housing[", "interface[")) for w in sw)
+    if compare_perspective == "always" or (compare_perspective == "auto" and weak_housing):
+        persp = _perspective_fit(cams, views, res.rig_from_camera, res.rig_from_target, est.camera_poses)
+    trust = _trust(res.rms_px, persp, sum(len(v.pixels) for v in views)) if persp else None
+    return CalibrationReport("solve", res, persp, warnings, observed=_observed(views), trust=trust)
 
 
 def rig_corridor_centre(cameras: Mapping[str, Camera], rig_from_camera: Mapping[str, np.ndarray]) -> np.ndarray:

@@ -1,14 +1,17 @@
 """`bubblebox-cal housing SESSION --target SPEC --intrinsics CAM --port flat|dome --out DIR`."""
 from __future__ import annotations
 
+from bubblebox_cal.cli.selection import add_selection_arguments, parameter_lines
 from bubblebox_core.arg_types import nonneg_float, number_in, positive_float
 from bubblebox_core.cli import emit
 
 HELP = "calibrate a camera's housing (flat-port normal + distance, or dome centre) from underwater views"
 DESCRIPTION = """Housing calibration (the calibmar workflow): the in-air lens is given (--intrinsics, a camera file),
 the housing is estimated from underwater views of the board through the full refractive model. Starting values:
-the housing in the --intrinsics file if it has one of the --port kind, else the nominal sizes below. Glass
-thickness and indices are held fixed. Writes cam0.yaml (calibmar), cam0.camera.json, result.json, residuals PNG.
+the housing in the --intrinsics file if it has one of the --port kind, else the nominal sizes below. What is
+estimated: --estimate minus --fix, groups or result.json names (default `housing`: flat normal + distance, or
+the dome centre; e.g. `--estimate housing,housing[cam0].thickness_0 --fix housing[cam0].distance` for a tank
+wall). Indices are always held fixed. Writes cam0.yaml (calibmar), cam0.camera.json, result.json, residuals PNG.
 Also fits the best perspective model to the same detections and says which to trust."""
 
 
@@ -23,7 +26,9 @@ def add_arguments(p):
     p.add_argument("--glass-index", type=number_in(float, 1, 3), default=1.49, help="glass refractive index (1.49)")
     p.add_argument("--water-index", type=number_in(float, 1, 2), default=1.333, help="water refractive index (1.333)")
     p.add_argument("--dome-radius", type=positive_float, default=0.05, help="dome: inner radius, m (0.05)")
-    p.add_argument("--estimate-intrinsics", action="store_true", help="estimate the lens jointly")
+    p.add_argument("--estimate-intrinsics", action="store_true", help="estimate the lens jointly (= adding "
+                   "`intrinsics` to --estimate)")
+    add_selection_arguments(p, default="housing", ties=False)
     p.add_argument("--out", required=True, help="output folder")
 
 
@@ -52,7 +57,8 @@ def run(args) -> int:
     names, views = views_from_session(args.session, board, progress=not args.json)
     name = args.camera or names[0]
     views = [v for v in views if v.camera == name]
-    rep = calibrate_housing(cam, views, lens_params=cam.lens.param_names if args.estimate_intrinsics else ())
+    estimate = args.estimate + (",intrinsics" if args.estimate_intrinsics else "")
+    rep = calibrate_housing(cam, views, estimate=estimate, fix=args.fix, loss=args.loss)
     from bubblebox_core.html_report import file_input
 
     inputs = [file_input(s, "session") for s in args.session]
@@ -60,8 +66,7 @@ def run(args) -> int:
                                                         file_input(args.intrinsics, "intrinsics")])
     h = rep.result.cameras[name].housing
     lines = [f"housing ({args.port}) of {name}: RMS {doc['rms_px']:.3f} px over {len(views)} views -> {args.out}"]
-    for n, p in doc["parameters"].items():
-        lines.append(f"  {n:36s} {p['value']: .6g} ± {p['std']:.2g}")
+    lines += parameter_lines(doc)
     if args.port == "flat":
         lines.append(f"  normal {np.round(h.normal, 6).tolist()}, distance {h.distance * 1e3:.3f} mm")
     else:

@@ -1,6 +1,7 @@
 """`bubblebox-cal stereo SESSION --target SPEC --cameras CAM0,CAM1 --out DIR`."""
 from __future__ import annotations
 
+from bubblebox_cal.cli.selection import add_selection_arguments, ties_of
 from bubblebox_core.arg_types import nonneg_int
 from bubblebox_core.cli import emit
 from bubblebox_core.errors import InputError
@@ -17,7 +18,9 @@ def add_arguments(p):
     p.add_argument("session", nargs="+", help="session folder, or two folders LEFT_DIR RIGHT_DIR")
     p.add_argument("--target", required=True, help="board spec")
     p.add_argument("--cameras", required=True, help="comma-separated camera files, in session camera order")
-    p.add_argument("--refine-housings", action="store_true", help="estimate the housings jointly")
+    p.add_argument("--refine-housings", action="store_true", help="estimate the housings jointly (= adding "
+                   "`housing` to --estimate)")
+    add_selection_arguments(p, default="pose")
     p.add_argument("--world-board", type=nonneg_int, metavar="VIEW", help="frame index of a reference board view in the "
                    "session (board hung plumb or laid level at the world origin): result.json gains the world "
                    "frame (world_from_rig, +z up), which `bundle import --rig result.json` carries into the bundle")
@@ -52,8 +55,10 @@ def run(args) -> int:
     names, views = views_from_session(args.session, board, progress=not args.json)
     if len(names) != len(cams):
         raise InputError(f"the session has cameras {names} but --cameras gives {len(cams)} files")
+    estimate = args.estimate + (",housing" if args.refine_housings else "")
     rep = calibrate_stereo(dict(zip(names, cams)), views, refine_housings=args.refine_housings,
-                           log=None if args.json else _phase_printer("stereo"))
+                           log=None if args.json else _phase_printer("stereo"), estimate=estimate, fix=args.fix,
+                           ties=ties_of(args), loss=args.loss)
     extra = None
     if args.world_board is not None:
         r = rep.result
@@ -67,7 +72,8 @@ def run(args) -> int:
     for k, T in rep.result.rig_from_camera.items():
         t = np.asarray(T)[:3, 3] * 1e3
         lines.append(f"  rig_from_{k}: t = [{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] mm")
-    lines.append(f"  triangulation std at the corridor centre: {rep.triangulation_std_m * 1e3:.4f} mm")
+    if rep.triangulation_std_m is not None:
+        lines.append(f"  triangulation std at the corridor centre: {rep.triangulation_std_m * 1e3:.4f} mm")
     if extra:
         w = extra["world"]
         lines.append(f"  world frame from board view {args.world_board} ({args.world_board_mount}): up in rig "
