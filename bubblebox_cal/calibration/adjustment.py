@@ -41,6 +41,8 @@ from bubblebox_core.residuals import rms_px as _rms_px
 INVALID_RESIDUAL_PX = 100.0          # least cost (px per coordinate) of a failed projection (see `_fill_invalid`)
 DOMAIN_PENALTY_PX = 1.0e6            # residual scale of a parameter vector outside its domain
 FOCAL_NAMES = ("f", "fx", "fy")      # lens parameters that must stay > 0
+DENSE_MAX_PARAMS = 120               # up to this many parameters the trust-region steps are exact (dense SVD):
+                                     # LSMR's inexact steps crawl along weak directions (a far port distance)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -435,9 +437,12 @@ class Adjustment:
             # one BLAS thread: LSMR's work is level-1 BLAS on vectors of 1e4-1e5 residuals, where threads only
             # add synchronization (3-4x the CPU time on a loaded 2-core machine, measured)
             with threadpool_limits(limits=1, user_api="blas"):
-                res = least_squares(self.residual_vector, self.x0, jac=self.solver_jacobian, method="trf",
-                                    loss=loss, f_scale=f_scale_px, x_scale="jac", max_nfev=max_nfev,
-                                    ftol=1e-9, xtol=1e-9, gtol=1e-9, tr_solver="lsmr", verbose=verbose)
+                small = self.x0.size <= DENSE_MAX_PARAMS
+                res = least_squares(self.residual_vector, self.x0,
+                                    jac=(lambda x: self.solver_jacobian(x).toarray()) if small else self.solver_jacobian,
+                                    method="trf", loss=loss, f_scale=f_scale_px, x_scale="jac", max_nfev=max_nfev,
+                                    ftol=1e-9, xtol=1e-9, gtol=1e-9, tr_solver="exact" if small else "lsmr",
+                                    verbose=verbose)
             x = res.x
         return self._result(x, res)
 

@@ -112,15 +112,22 @@ def ray_pose(origins: np.ndarray, dirs: np.ndarray, X: np.ndarray) -> np.ndarray
 
     best = None
     scale = float(np.median(np.linalg.norm(X - X.mean(axis=0), axis=1))) or 1.0
+    axis = d.mean(axis=0) / np.linalg.norm(d.mean(axis=0))
     for rv, tv in cands:
         p0 = np.r_[np.ravel(rv), np.ravel(tv) + c]
         r = least_squares(resid, p0, method="trf", loss="soft_l1", f_scale=1e-3 * scale, x_scale="jac")
         T = poses.matrix_from_rt(r.x[:3], r.x[3:])
-        Y = poses.transform(T, X) - origins
-        if np.median(np.einsum("ni,ni->n", Y, d)) <= 0:
-            continue  # behind the rays
-        if best is None or r.cost < best[0]:
-            best = (r.cost, T)
+        depth = np.einsum("ni,ni->n", poses.transform(T, X) - origins, d)
+        if np.median(depth) <= 0:
+            # the starting housing puts the surfaces beyond where the target's apparent size says it is: no
+            # pose fits; the target just beyond the last surface lets the adjustment correct the housing
+            T[:3, 3] += axis * (float(-depth.min()) + 0.1 * scale) / max(float(axis @ d.mean(axis=0)), 0.1)
+            depth = np.einsum("ni,ni->n", poses.transform(T, X) - origins, d)
+            if np.median(depth) <= 0:
+                continue
+        cost = float(np.sum(resid(np.r_[poses.rt_from_matrix(T)[0], T[:3, 3]]) ** 2))
+        if best is None or cost < best[0]:
+            best = (cost, T)
     return None if best is None else best[1]
 
 
@@ -215,3 +222,64 @@ def _mean_pose(Ts: Sequence[np.ndarray]) -> np.ndarray:
     T[:3, :3] = R
     T[:3, 3] = np.median(Ts[:, :3, 3], axis=0)
     return T
+
+
+SCAN_FACTORS = (0.25, 0.35, 0.5, 0.71, 1.0, 1.41, 2.0, 2.83, 4.0)
+SCAN_VIEWS = 4
+
+
+def scan_housing_lengths(cameras: Mapping[str, Camera], views: Sequence[View],
+                         free: Mapping[str, Sequence[str]]) -> tuple[dict, list[str]]:
+    """Starting flat-port distances / layer thicknesses that fit the views: each free length of each camera is
+    scanned over SCAN_FACTORS x its given value (0.25x-4x, so any start within 0.5x-2x of the truth brackets it),
+    each candidate scored by the median reprojection RMS of up to SCAN_VIEWS views posed through it
+    (`ray_pose`); the best is kept. Returns (cameras, lines saying what moved)."""
+    from bubblebox_cal.geometry.housings.flat import FlatPort
+    from bubblebox_core.residuals import rms_px
+
+    out, said = dict(cameras), []
+    for c, names in free.items():
+        cam = cameras[c]
+        h = cam.housing
+        vs = [v for v in views if v.camera == c][:SCAN_VIEWS]
+        lengths = [n for n in names if n == "distance" or n.startswith("thickness_")]
+        if not isinstance(h, FlatPort) or not vs or not lengths:
+            continue
+
+        def score(hh):
+            cc = Camera(cam.lens, hh)
+            errs = []
+            for v in vs:
+                o, d, ok = cc.backproject_valid(v.pixels)
+                T = ray_pose(o[ok], d[ok], v.object_points[ok]) if ok.sum() >= 6 else None
+                if T is None:
+                    errs.append(np.inf)
+                    continue
+                px, good = cc.project_valid(poses.transform(T, v.object_points), check_image=False)
+                e = rms_px(px - v.pixels)
+                errs.append(e if good.mean() > 0.9 and np.isfinite(e) else np.inf)
+            return float(np.median(errs))
+
+        best_h, best = h, score(h)
+        for n in lengths:
+            base = h.distance if n == "distance" else h.layers[int(n.split("_")[1])][0]
+            if base <= 0:
+                continue
+            for f in SCAN_FACTORS:
+                if f == 1.0:
+                    continue
+                if n == "distance":
+                    cand = FlatPort(best_h.normal, base * f, best_h.layers, best_h.outer_index, best_h.inner_index)
+                else:
+                    cand = FlatPort(best_h.normal, best_h.distance,
+                                    [(base * f if k == int(n.split("_")[1]) else t, idx)
+                                     for k, (t, idx) in enumerate(best_h.layers)],
+                                    best_h.outer_index, best_h.inner_index)
+                s = score(cand)
+                if s < 0.8 * best:
+                    best_h, best = cand, s
+        if best_h is not h:
+            out[c] = Camera(cam.lens, best_h)
+            said.append(f"camera {c}: the start {h.describe()} fits the views worse than {best_h.describe()} "
+                        f"({best:.3g} px median view RMS); the adjustment starts there")
+    return out, said

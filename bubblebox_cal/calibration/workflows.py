@@ -11,7 +11,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from bubblebox_cal.calibration.adjustment import Adjustment, AdjustmentResult, Estimate, View
-from bubblebox_cal.calibration.initialization import initial_poses
+from bubblebox_cal.calibration.initialization import initial_poses, scan_housing_lengths
 from bubblebox_cal.calibration.parameters import fix_advice, select, split_spec
 from bubblebox_cal.calibration.reproducible import opencv_single_thread
 from bubblebox_cal.geometry import poses
@@ -47,6 +47,7 @@ class CalibrationReport:
     observed: dict | None = None        # camera -> (M,2) observed pixels, in the order of result.residuals
     corridor_centre_rig: np.ndarray | None = None
     trust: str | None = None
+    notes: list[str] = dataclasses.field(default_factory=list)   # what the start did (not warnings)
 
     def to_json(self) -> dict:
         """result.json: `parameters[name].value` the absolute estimate (SI; angles rad), `.start` where it
@@ -74,6 +75,7 @@ class CalibrationReport:
             "view_rms_px": {f"{c}/{f}": v for (c, f), v in r.view_rms.items()},
             "rank_deficient": r.rank_deficient,
             "warnings": self.warnings,
+            "notes": self.notes,
             "solver": {"status": r.status, "nfev": r.nfev, "cost": r.cost,
                        "rejected_out_of_domain_steps": r.n_rejected_steps},
         }
@@ -85,6 +87,16 @@ class CalibrationReport:
             doc["triangulation_std_at_corridor_centre_m"] = self.triangulation_std_m
             doc["corridor_centre_rig_m"] = self.corridor_centre_rig.tolist()
         return doc
+
+
+def _scanned(cams: dict, views: Sequence[View], est: Estimate, notes: list[str]) -> dict:
+    """The cameras with their free flat-port lengths moved to the best of a scan (see `scan_housing_lengths`)."""
+    free = {c: n for c, n in (est.housing or {}).items() if n and c in cams}
+    if not free:
+        return cams
+    cams, said = scan_housing_lengths(cams, views, free)
+    notes += said
+    return cams
 
 
 def _observed(views: Sequence[View]) -> dict:
@@ -289,6 +301,8 @@ def calibrate_housing(camera: Camera, views: Sequence[View], *, housing_params: 
     else:
         est = Estimate(lens={name: lens_params}, housing={name: hp})
     warnings: list[str] = []
+    notes: list[str] = []
+    cams = _scanned(cams, views, est, notes)
     st = initial_poses(cams, views)
     views = _usable(st, warnings)
     _tilt_check(st.camera_from_target, views, warnings)
@@ -298,7 +312,7 @@ def calibrate_housing(camera: Camera, views: Sequence[View], *, housing_params: 
     warnings += sigma_warnings(res)
     persp = _perspective_fit(cams, views, res.rig_from_camera, res.rig_from_target, ()) if compare_perspective else None
     return CalibrationReport("housing", res, persp, warnings, trust=_trust(res.rms_px, persp, sum(len(v.pixels) for v in views)),
-                             observed=_observed(views))
+                             observed=_observed(views), notes=notes)
 
 
 def calibrate_stereo(cameras: Mapping[str, Camera], views: Sequence[View], *, refine_housings: bool = False,
@@ -317,10 +331,7 @@ def calibrate_stereo(cameras: Mapping[str, Camera], views: Sequence[View], *, re
         raise InputError("stereo calibration needs two or more cameras")
     _check_views(views, names)
     warnings: list[str] = []
-    say(f"initial poses from {len(views)} views")
-    st = initial_poses(cameras, views, reference=names[0])
-    views = _usable(st, warnings)
-    _tilt_check(st.camera_from_target, views, warnings)
+    notes: list[str] = []
     hp = {}
     if refine_housings:
         for k, c in cameras.items():
@@ -333,6 +344,11 @@ def calibrate_stereo(cameras: Mapping[str, Camera], views: Sequence[View], *, re
                         ties=ties)
     else:
         est = Estimate(lens=dict(lens_params or {}), housing=hp, camera_poses=names[1:])
+    cameras = _scanned(dict(cameras), views, est, notes)
+    say(f"initial poses from {len(views)} views")
+    st = initial_poses(cameras, views, reference=names[0])
+    views = _usable(st, warnings)
+    _tilt_check(st.camera_from_target, views, warnings)
     adj = Adjustment(cameras, views, st.rig_from_camera, st.rig_from_target, est)
     say(f"bundle adjustment over {len(views)} views")
     res = adj.solve(loss=loss)
@@ -343,7 +359,7 @@ def calibrate_stereo(cameras: Mapping[str, Camera], views: Sequence[View], *, re
         say("perspective-only fit on the same data")
     persp = _perspective_fit(cameras, views, res.rig_from_camera, res.rig_from_target, names[1:]) if compare_perspective else None
     rep = CalibrationReport("stereo", res, persp, warnings, trust=_trust(res.rms_px, persp, sum(len(v.pixels) for v in views)),
-                            observed=_observed(views))
+                            observed=_observed(views), notes=notes)
     try:
         centre = rig_corridor_centre(res.cameras, res.rig_from_camera)
     except ValueError as e:  # parallel principal rays: there is no corridor centre, the calibration stands
@@ -369,6 +385,8 @@ def solve_correspondences(cameras: Mapping[str, Camera], views: Sequence[View], 
     cams = {k: cameras[k] for k in names}
     est, _ = select(cams, split_spec(estimate), fix, reference=names[0], ties=ties)
     warnings: list[str] = []
+    notes: list[str] = []
+    cams = _scanned(cams, views, est, notes)
     st = initial_poses(cams, views, reference=names[0])
     views = _usable(st, warnings)
     adj = Adjustment(cams, views, st.rig_from_camera, st.rig_from_target, est)
@@ -381,7 +399,7 @@ def solve_correspondences(cameras: Mapping[str, Camera], views: Sequence[View], 
     if compare_perspective == "always" or (compare_perspective == "auto" and weak_housing):
         persp = _perspective_fit(cams, views, res.rig_from_camera, res.rig_from_target, est.camera_poses)
     trust = _trust(res.rms_px, persp, sum(len(v.pixels) for v in views)) if persp else None
-    return CalibrationReport("solve", res, persp, warnings, observed=_observed(views), trust=trust)
+    return CalibrationReport("solve", res, persp, warnings, observed=_observed(views), trust=trust, notes=notes)
 
 
 def rig_corridor_centre(cameras: Mapping[str, Camera], rig_from_camera: Mapping[str, np.ndarray]) -> np.ndarray:
