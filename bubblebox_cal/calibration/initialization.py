@@ -79,7 +79,6 @@ def ray_pose(origins: np.ndarray, dirs: np.ndarray, X: np.ndarray) -> np.ndarray
     (origins, unit dirs, camera frame, m). Start: PnP from the rays' least-squares common point; then
     Gauss-Newton (scipy, soft-L1) on the point-to-ray distances. None when no pose puts the points in front."""
     import cv2
-    from scipy.optimize import least_squares
 
     d = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
     P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]            # projectors off each ray
@@ -105,18 +104,37 @@ def ray_pose(origins: np.ndarray, dirs: np.ndarray, X: np.ndarray) -> np.ndarray
     if not cands:
         return None
 
-    def resid(p):
-        R = Rotation.from_rotvec(p[:3]).as_matrix()
-        Y = X @ R.T + p[3:] - origins
-        return np.einsum("nij,nj->ni", P, Y).ravel()
+    def refine(T):
+        """Gauss-Newton with soft-L1 weights on the point-to-ray distances (left rotation + translation)."""
+        R, t = T[:3, :3].copy(), T[:3, 3].copy()
+        f = 1e-3 * scale
+        for _ in range(30):
+            RX = X @ R.T
+            r = np.einsum("nij,nj->ni", P, RX + t - origins)                     # (n, 3)
+            w = 1.0 / np.sqrt(1.0 + np.sum(r * r, axis=1) / f**2)             # soft-L1 IRLS weights
+            J = np.concatenate([-np.einsum("nij,njk->nik", P, _skew3(RX)), P], axis=2)  # (n, 3, 6)
+            H = np.einsum("n,nji,njk->ik", w, J, J)
+            g = np.einsum("n,nji,nj->i", w, J, r)
+            step = -np.linalg.solve(H + 1e-12 * np.trace(H) * np.eye(6), g)
+            R = Rotation.from_rotvec(step[:3]).as_matrix() @ R
+            t = t + step[3:]
+            if np.linalg.norm(step[:3]) < 1e-9 and np.linalg.norm(step[3:]) < 1e-9 * scale:
+                break
+        out = np.eye(4)
+        out[:3, :3], out[:3, 3] = R, t
+        return out
+
+    def cost(T):
+        return float(np.sum(np.einsum("nij,nj->ni", P, poses.transform(T, X) - origins) ** 2))
 
     best = None
     scale = float(np.median(np.linalg.norm(X - X.mean(axis=0), axis=1))) or 1.0
     axis = d.mean(axis=0) / np.linalg.norm(d.mean(axis=0))
     for rv, tv in cands:
-        p0 = np.r_[np.ravel(rv), np.ravel(tv) + c]
-        r = least_squares(resid, p0, method="trf", loss="soft_l1", f_scale=1e-3 * scale, x_scale="jac")
-        T = poses.matrix_from_rt(r.x[:3], r.x[3:])
+        try:
+            T = refine(poses.matrix_from_rt(np.ravel(rv), np.ravel(tv) + c))
+        except np.linalg.LinAlgError:
+            continue
         depth = np.einsum("ni,ni->n", poses.transform(T, X) - origins, d)
         if np.median(depth) <= 0:
             # the starting housing puts the surfaces beyond where the target's apparent size says it is: no
@@ -125,9 +143,9 @@ def ray_pose(origins: np.ndarray, dirs: np.ndarray, X: np.ndarray) -> np.ndarray
             depth = np.einsum("ni,ni->n", poses.transform(T, X) - origins, d)
             if np.median(depth) <= 0:
                 continue
-        cost = float(np.sum(resid(np.r_[poses.rt_from_matrix(T)[0], T[:3, 3]]) ** 2))
-        if best is None or cost < best[0]:
-            best = (cost, T)
+        k = cost(T)
+        if best is None or k < best[0]:
+            best = (k, T)
     return None if best is None else best[1]
 
 
@@ -205,6 +223,14 @@ def initial_poses(cameras: Mapping[str, Camera], views: Sequence[View], referenc
                  independent_rms, views, dropped)
 
 
+def _skew3(v: np.ndarray) -> np.ndarray:
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
 def _frame_cost(cameras, rig_from_camera, vs, rig_from_target) -> float:
     cost = 0.0
     for v in vs:
@@ -224,14 +250,16 @@ def _mean_pose(Ts: Sequence[np.ndarray]) -> np.ndarray:
     return T
 
 
-SCAN_FACTORS = (0.25, 0.35, 0.5, 0.71, 1.0, 1.41, 2.0, 2.83, 4.0)
-SCAN_VIEWS = 4
+SCAN_FACTORS = (0.35, 0.5, 0.71, 1.41, 2.0, 2.83)
+SCAN_VIEWS = 3
+SCAN_GOOD_PX = 1.0   # a start whose views already fit this well through the ray pose is not scanned
 
 
 def scan_housing_lengths(cameras: Mapping[str, Camera], views: Sequence[View],
                          free: Mapping[str, Sequence[str]]) -> tuple[dict, list[str]]:
     """Starting flat-port distances / layer thicknesses that fit the views: each free length of each camera is
-    scanned over SCAN_FACTORS x its given value (0.25x-4x, so any start within 0.5x-2x of the truth brackets it),
+    scanned over SCAN_FACTORS x its given value (0.35x-2.8x, so any start within 0.5x-2x of the truth has a
+candidate within a factor 1.41 of it),
     each candidate scored by the median reprojection RMS of up to SCAN_VIEWS views posed through it
     (`ray_pose`); the best is kept. Returns (cameras, lines saying what moved)."""
     from bubblebox_cal.geometry.housings.flat import FlatPort
@@ -261,6 +289,8 @@ def scan_housing_lengths(cameras: Mapping[str, Camera], views: Sequence[View],
             return float(np.median(errs))
 
         best_h, best = h, score(h)
+        if best < SCAN_GOOD_PX:
+            continue
         for n in lengths:
             base = h.distance if n == "distance" else h.layers[int(n.split("_")[1])][0]
             if base <= 0:

@@ -12,7 +12,8 @@ Groups: `intrinsics` (every lens parameter), `focal` (f / fx, fy), `principal_po
 `pose` (every camera pose but the rig frame's). Target poses are always estimated.
 
 `--fix` removes parameters from what `--estimate` selected (`--estimate housing --fix housing[*].distance`).
-Naming one parameter explicitly in both, or a `--fix` that matches nothing estimable, is an input error.
+Naming one parameter explicitly in both, or a name or wildcard that matches nothing, is an input error (a group
+may be empty: `pose` with one camera).
 """
 from __future__ import annotations
 
@@ -123,7 +124,7 @@ def select(cameras: Mapping[str, Camera], estimate, fix=(), *, reference: str | 
     explicit: set[str] = set()
     for e in est_spec:
         got = _match(e, cat, cameras, reference, ties)
-        if not got:
+        if not got and e not in GROUPS:  # a group may be empty (`pose` with one camera)
             raise ParameterSpecError(f"{option} {e!r} names no estimable parameter; valid: {_valid_list(cat)}")
         if "*" not in e and e not in GROUPS and _NAME.match(e) and _NAME.match(e).group(3):
             explicit.add(e)
@@ -131,7 +132,7 @@ def select(cameras: Mapping[str, Camera], estimate, fix=(), *, reference: str | 
     fixed: set[str] = set()
     for f in fix_spec:
         got = _match(f, cat, cameras, reference, ties)
-        if not got:
+        if not got and f not in GROUPS:
             raise ParameterSpecError(f"--fix {f!r} names no parameter; valid: {_valid_list(cat)}")
         both = sorted(explicit & set(got)) or ([f] if f in est_spec else [])
         if both:
