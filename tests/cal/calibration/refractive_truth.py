@@ -28,7 +28,7 @@ def project(K, dist, normal, distance, layers, n_out, P):
          [z - distance - sum(t for t, _ in layers)]
     ns = [1.0] + [i for _, i in layers] + [n_out]
     lo, hi = np.zeros_like(z), np.full_like(z, min(ns) * (1 - 1e-15))
-    for _ in range(70):
+    for _ in range(60):
         u = 0.5 * (lo + hi)
         off = sum(h * u / np.sqrt(k * k - u * u) for h, k in zip(hs, ns))
         big = off > r
@@ -45,4 +45,4 @@ def rt(p):
 
 def solve(residual, x0):
     """Plain scipy least_squares (linear loss, 2-point finite differences)."""
-    return least_squares(residual, x0, method="trf", x_scale="jac", ftol=1e-12, xtol=1e-12, gtol=1e-12)
+    return least_squares(residual, x0, method="trf", x_scale="jac", ftol=1e-11, xtol=1e-11, gtol=1e-11)

@@ -242,11 +242,12 @@ def _parallel_independent(board, views, x0):
         n_rig = RT.unit_normal(p[0], p[1])
         cams = {"cam0": (np.eye(3), np.zeros(3)), "cam1": RT.rt(p[3:9]), "cam2": RT.rt(p[9:15])}
         out = []
-        for v in views:
-            R, t = cams[v.camera]
-            Rt, tt = RT.rt(p[15 + 6 * v.frame:21 + 6 * v.frame])
-            Xc = (v.object_points @ Rt.T + tt - t) @ R
-            out.append(RT.project(K, dist, R.T @ n_rig, p[2] - n_rig @ t, [], 1.333, Xc) - v.pixels)
+        for k, (R, t) in cams.items():   # one projection call per camera (same surface in its frame)
+            vs = [v for v in views if v.camera == k]
+            Xc = np.concatenate([(v.object_points @ RT.rt(p[15 + 6 * v.frame:21 + 6 * v.frame])[0].T
+                                  + p[18 + 6 * v.frame:21 + 6 * v.frame] - t) @ R for v in vs])
+            out.append(RT.project(K, dist, R.T @ n_rig, p[2] - n_rig @ t, [], 1.333, Xc)
+                       - np.concatenate([v.pixels for v in vs]))
         return np.concatenate(out).ravel()
     return RT.solve(res, x0).x
 
@@ -269,7 +270,8 @@ def test_parallel_cameras_under_one_shared_water_surface(parallel_scene, tmp_pat
     err_tied = max(np.linalg.norm(t_tied[k] - rig[k][:3, 3]) for k in PAR)
     err_sep = max(np.linalg.norm(sep.rig_from_camera[k][:3, 3] - rig[k][:3, 3]) for k in PAR)
     assert err_tied < 0.6e-3 and err_tied < err_sep, (err_tied, err_sep)
-    x0 = np.r_[0.0, 0.0, 0.25, poses.rt_from_matrix(rig["cam1"])[0], rig["cam1"][:3, 3],
+    # the independent solve starts at the truth (its optimum, not its basin, is what is compared)
+    x0 = np.r_[SURF_N, SURF_D, poses.rt_from_matrix(rig["cam1"])[0], rig["cam1"][:3, 3],
                poses.rt_from_matrix(rig["cam2"])[0], rig["cam2"][:3, 3],
                *[np.r_[poses.rt_from_matrix(targets[f])[0], targets[f][:3, 3]] for f in sorted(targets)]]
     ind = _parallel_independent(board, views, x0)
