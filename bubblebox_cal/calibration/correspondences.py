@@ -13,7 +13,13 @@
 `points` are in the target's own frame, metres (a 3D target made of several boards at known relative positions
 is one target); `pixels` in OpenCV's convention. Images of different cameras with the same `frame` were taken
 at the same instant (the target did not move between them). A camera is a path (relative to this file) to a
-camera file (`*.camera.json` or calibmar `calibration.yaml`) or an inline camera object: the starting values.
+camera file (any format `load_camera` reads: `*.camera.json`, calibmar, OpenCV, mrcal, OpenPTV `.ori`) or an
+inline camera object: the starting values.
+
+Instead of `images`, `"csv": "points.csv"` (relative to this file) gives the correspondences as a plain CSV with a
+header row naming at least the columns `camera,frame,u,v,x,y,z` (any order; other columns such as `id` are
+ignored; x, y, z in metres in the target frame, u, v in pixels): one row per observed point, rows of the same
+camera and frame form one image.
 """
 from __future__ import annotations
 
@@ -55,9 +61,13 @@ def load_correspondences(path) -> tuple[dict[str, Camera], list[View]]:
         except Exception as e:  # noqa: BLE001 - re-raised with the file and field named
             raise CorrespondenceError(f"{path}: cameras.{name}: {e}") from None
     views = []
+    if "csv" in doc:
+        if not isinstance(doc["csv"], str):
+            raise CorrespondenceError(f"{path}: field 'csv' must be a file name")
+        return cameras, load_csv_views(path.parent / doc["csv"], cameras)
     images = doc.get("images")
     if not isinstance(images, list) or not images:
-        raise CorrespondenceError(f"{path}: field 'images' must be a non-empty list")
+        raise CorrespondenceError(f"{path}: field 'images' must be a non-empty list (or 'csv' a CSV file)")
     for i, im in enumerate(images):
         where = f"{path}: images[{i}]"
         if not isinstance(im, dict):
@@ -83,6 +93,52 @@ def load_correspondences(path) -> tuple[dict[str, Camera], list[View]]:
                                       f"cameras with the same frame were taken together), got {frame!r}")
         views.append(View(im["camera"], frame, X, px))
     return cameras, views
+
+
+CSV_COLUMNS = ("camera", "frame", "u", "v", "x", "y", "z")
+
+
+def load_csv_views(path, cameras) -> list[View]:
+    """Views from a plain CSV of 2D-3D correspondences (see the module docstring)."""
+    import csv
+
+    path = Path(path)
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f))
+    except OSError as e:
+        raise CorrespondenceError(f"{path}: cannot read ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise CorrespondenceError(f"{path}: not a text CSV file") from None
+    if not rows:
+        raise CorrespondenceError(f"{path}: empty; the first row names the columns {','.join(CSV_COLUMNS)}")
+    head = [h.strip().lower() for h in rows[0]]
+    missing = [c for c in CSV_COLUMNS if c not in head]
+    if missing:
+        raise CorrespondenceError(f"{path}: header row lacks columns {missing}; it needs {','.join(CSV_COLUMNS)}")
+    col = {c: head.index(c) for c in CSV_COLUMNS}
+    groups: dict[tuple[str, int], list] = {}
+    for i, row in enumerate(rows[1:], start=2):
+        if not any(x.strip() for x in row):
+            continue
+        try:
+            cam = row[col["camera"]].strip()
+            frame = int(row[col["frame"]])
+            vals = [float(row[col[c]]) for c in ("u", "v", "x", "y", "z")]
+        except (IndexError, ValueError):
+            raise CorrespondenceError(f"{path}: line {i}: needs camera, an integer frame and numbers u,v,x,y,z") from None
+        if not np.all(np.isfinite(vals)):
+            raise CorrespondenceError(f"{path}: line {i}: non-finite value")
+        if cam not in cameras:
+            raise CorrespondenceError(f"{path}: line {i}: camera {cam!r} is not in 'cameras' ({list(cameras)})")
+        groups.setdefault((cam, frame), []).append(vals)
+    if not groups:
+        raise CorrespondenceError(f"{path}: no correspondence rows")
+    views = []
+    for (cam, frame), vals in groups.items():
+        a = np.asarray(vals)
+        views.append(View(cam, frame, a[:, 2:5], a[:, 0:2]))
+    return views
 
 
 def correspondences_document(cameras: dict[str, Camera], views: list[View]) -> dict:

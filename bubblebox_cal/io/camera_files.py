@@ -26,6 +26,7 @@ from bubblebox_cal.geometry.poses import invert
 from bubblebox_cal.io.calibmar import CameraFileError, _load_yaml_text, read_calibmar_with_pose, write_calibmar
 from bubblebox_cal.io.mrcal import MrcalIOError, read_cameramodel, write_cameramodel
 from bubblebox_cal.io.opencv import OpenCVIOError, read_opencv_camera_with_pose, write_opencv_camera
+from bubblebox_cal.io.openptv import read_openptv
 from bubblebox_core.atomic import atomic_write_json
 from bubblebox_core.jsonio import check_header, parse_json_text
 
@@ -128,11 +129,18 @@ def _claims_ros(path: Path, text: str | None) -> bool:
 
 # name -> (claims(path, text or None), read(path, text) -> (Camera, ref_from_camera or None)); tried in order,
 # `text` is None for binary-named files
+def _read_openptv(path):
+    """OpenPTV `cam.ori` (+ `cam.addpar` beside it, `ptv.par` beside it or in parameters/): (Camera,
+    world_from_camera)."""
+    return read_openptv(path)
+
+
 CAMERA_READERS: dict[str, tuple[Callable, Callable]] = {
     "mrcal": (lambda path, text: path.suffix == ".cameramodel", _read_mrcal),
     "opencv": (lambda path, text: text is not None and "opencv-matrix" in text, _read_opencv),
     "ros": (_claims_ros, _read_ros),
     "bubblebox": (lambda path, text: text is not None and text.lstrip().startswith("{"), _read_bubblebox),
+    "openptv": (lambda path, text: path.suffix == ".ori", lambda path, text: _read_openptv(path)),
     "calibmar": (lambda path, text: text is not None, _read_calibmar),
 }
 _BY_NAME_ONLY = {".cameramodel"}
