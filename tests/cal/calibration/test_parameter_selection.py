@@ -134,3 +134,21 @@ def test_failed_projections_never_cheaper_than_the_start():
     x[i] = -0.7                                                   # every point behind the camera
     assert np.isfinite(adj.residual_vector(x)).all()
     assert np.sum(adj.residual_vector(x) ** 2) > np.sum(r0 ** 2)
+
+
+def test_housing_workflow_estimate_and_fix():
+    """calibrate_housing (the `housing` CLI's library call) with --estimate / --fix: a fixed distance stays at its
+    start, the glass thickness is estimated when named, the focal length alone is freed without cx, cy."""
+    from bubblebox_cal.calibration.workflows import calibrate_housing
+
+    rng = np.random.default_rng(6)
+    truth = {"cam0": Camera(S.LENS, S.flat([0.01, 0.0, 1], 0.02))}
+    views, _ = S.observe(truth, {"cam0": np.eye(4)}, S.board_poses(6, rng, bisector_deg=0.0, tilt_sigma=0.4,
+                                                                   spread=0.05), rng)
+    start = Camera(S.LENS, S.flat([0, 0, 1], 0.02))
+    rep = calibrate_housing(start, views, estimate="housing,focal", fix="housing[cam0].distance",
+                            compare_perspective=False)
+    names = [n for n in rep.result.parameter_names if not n.startswith("target_pose")]
+    assert names == ["lens[cam0].fx", "lens[cam0].fy", "housing[cam0].normal_a", "housing[cam0].normal_b"]
+    assert rep.result.cameras["cam0"].housing.distance == 0.02
+    assert rep.result.values[names.index("lens[cam0].fx")] == pytest.approx(S.LENS.params[0], rel=2e-3)

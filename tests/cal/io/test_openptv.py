@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from bubblebox_cal import load_camera
 from bubblebox_cal.geometry import poses
 from bubblebox_cal.io.camera_files import load_camera_with_pose
 from bubblebox_cal.io.openptv import OpenPTVError
-from scipy.spatial.transform import Rotation
 
 IMX, IMY, PIX = 1280, 1024, 0.012
 
