@@ -140,8 +140,10 @@ def _tilt_check(cft: Mapping[tuple[str, int], np.ndarray], views: Sequence[View]
 def _check_determined(result: AdjustmentResult):
     bad = [n for n in result.rank_deficient if not n.startswith("target_pose")]
     if bad:
+        # a camera pose is held whole
+        fix = list(dict.fromkeys(n.split("].")[0] + "]" if n.startswith("camera_pose[") else n for n in bad))
         raise DegenerateInputError(f"the views do not determine {', '.join(bad)}: hold them fixed "
-                                   f"({fix_advice(bad)}), or add views with more tilt, distance range and image "
+                                   f"({fix_advice(fix)}), or add views with more tilt, distance range and image "
                                    "coverage")
 
 
