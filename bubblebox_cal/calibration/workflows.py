@@ -11,6 +11,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from bubblebox_cal.calibration.adjustment import Adjustment, AdjustmentResult, Estimate, View
+from bubblebox_cal.calibration.diagnostics import explain_undetermined
 from bubblebox_cal.calibration.initialization import initial_poses, scan_housing_lengths
 from bubblebox_cal.calibration.parameters import fix_advice, select, split_spec
 from bubblebox_cal.calibration.reproducible import opencv_single_thread
@@ -142,9 +143,8 @@ def _check_determined(result: AdjustmentResult):
     if bad:
         # a camera pose is held whole
         fix = list(dict.fromkeys(n.split("].")[0] + "]" if n.startswith("camera_pose[") else n for n in bad))
-        raise DegenerateInputError(f"the views do not determine {', '.join(bad)}: hold them fixed "
-                                   f"({fix_advice(fix)}), or add views with more tilt, distance range and image "
-                                   "coverage")
+        raise DegenerateInputError(f"the views do not determine {', '.join(bad)}: hold them fixed with "
+                                   f"{fix_advice(fix)}, or: {explain_undetermined(bad)}")
 
 
 def sigma_warnings(result: AdjustmentResult) -> list[str]:
@@ -287,7 +287,7 @@ def _trust(refr_rms: float, persp: dict | None, n_residuals: int) -> str | None:
 
 def calibrate_housing(camera: Camera, views: Sequence[View], *, housing_params: Sequence[str] | None = None,
                       lens_params: Sequence[str] = (), compare_perspective: bool = True, estimate=None, fix=(),
-                      loss: str = "soft_l1") -> CalibrationReport:
+                      loss: str = "soft_l1", progress=None) -> CalibrationReport:
     """Housing parameters of one camera from underwater views, in-air intrinsics given (or `lens_params` too).
     `estimate` / `fix` (names as in `parameters`, e.g. "housing,lens[cam0].fx") replace the two lists."""
     if camera.housing is None:
@@ -309,7 +309,7 @@ def calibrate_housing(camera: Camera, views: Sequence[View], *, housing_params: 
     views = _usable(st, warnings)
     _tilt_check(st.camera_from_target, views, warnings)
     adj = Adjustment(cams, views, st.rig_from_camera, st.rig_from_target, est)
-    res = adj.solve(loss=loss)
+    res = adj.solve(loss=loss, progress=progress)
     _check_determined(res)
     warnings += sigma_warnings(res)
     persp = _perspective_fit(cams, views, res.rig_from_camera, res.rig_from_target, ()) if compare_perspective else None

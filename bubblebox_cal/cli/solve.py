@@ -34,8 +34,10 @@ def run(args) -> int:
 
     doc = write_outputs(rep, args.out, plots=not args.no_plots,
                         inputs=[file_input(args.correspondences, "correspondences")])
-    lines = [f"solve: RMS {doc['rms_px']:.4f} px over {len(views)} images -> {args.out}"]
+    lines = [f"solve: RMS {doc['rms_px']:.4f} px (residual length) over {len(views)} images -> {args.out}"]
     lines += parameter_lines(doc)
+    lines.append(f"  verdict: {doc['verdict']}")
+    lines += [f"  {f}" for f in doc.get("finding_lines", [])]
     lines += [f"  warning: {w}" for w in doc.get("warnings", [])]
     emit(args, doc, "\n".join(lines))
-    return 0
+    return 1 if doc["verdict"] == "FAIL" else 0
