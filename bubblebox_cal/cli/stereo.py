@@ -10,8 +10,11 @@ HELP = "calibrate rig_from_camera of a stereo rig (optionally refining the housi
 DESCRIPTION = """Wide-baseline stereo extrinsics through the full refractive models: synchronized views of one board
 (ChArUco partial views are fine), each camera's model with its housing as starting values (--cameras, camera
 files in session camera order). The first camera is the rig frame. Writes cam<k>.yaml (calibmar, with the pose of
-cam<k> in cam0's frame), cam<k>.camera.json, result.json (rms_px, parameters with standard deviations,
-rig_from_camera 4x4 per camera, triangulation uncertainty at the corridor centre) and residual PNGs."""
+cam<k> in cam0's frame), cam<k>.camera.json, result.json (rms_px, absolute parameter values with start and
+standard deviation, rig_from_camera per camera, rig_from_target per frame, triangulation uncertainty at the
+corridor centre — a warning instead for parallel cameras) and residual PNGs. What is estimated: --estimate minus
+--fix (default `pose`, + `housing` with --refine-housings; names as result.json spells them, docs/calibration.md);
+--tie cam0,cam1 shares one flat interface between cameras (estimated once, in the rig frame)."""
 
 
 def add_arguments(p):
