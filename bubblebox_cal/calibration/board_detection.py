@@ -9,6 +9,7 @@ finished images. Per image: status `found` / `not_found` / `rejected` (with a re
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import os
 import time
 from pathlib import Path
@@ -32,16 +33,43 @@ class DetectionError(InputError):
     """Detections cannot be made or read; the message names the session/file and the fix."""
 
 
+DETECTORS = ("auto", "classic", "sb", "charuco")
+
+
 @dataclasses.dataclass(frozen=True)
 class DetectorSettings:
-    """Acceptance thresholds. `max_blur_px`: largest edge blur (Gaussian sigma, px) accepted."""
+    """Acceptance thresholds. `max_blur_px`: largest edge blur (Gaussian sigma, px) accepted.
+
+    `detector`: one of DETECTORS. Checkerboard checks (docs/detections-format.md): `max_residual_sq`: largest
+    distance (squares) of a corner from the homography of its neighbours; `min_square_contrast`: smallest
+    contrast of every square against its neighbours, as a fraction of the board's black-to-white range (also
+    the alternation needed in the squares just outside the grid); `max_turn_deg`: largest in-image turn of a
+    view's board axes from the other views' consensus (180 = off).
+    """
     min_corners: int = 8
     max_blur_px: float = 3.0
     max_marker_error: float = 0.05  # ChArUco: marker corners vs the board's layout, in squares
     min_gap_px: float = 2.0  # ChArUco: smallest white gap (px) between a corner and the marker edges
+    detector: str = "auto"
+    max_residual_sq: float = 0.1
+    min_square_contrast: float = 0.25
+    max_turn_deg: float = 45.0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def check_detector(board: Board, detector: str) -> str:
+    """The detector name for `board`, or a DetectionError naming the option and the fix."""
+    if detector not in DETECTORS:
+        raise DetectionError(f"--detector {detector!r}: unknown; use one of {', '.join(DETECTORS)}")
+    if board.kind == "charuco" and detector in ("classic", "sb"):
+        raise DetectionError(f"--detector {detector}: is for checkerboards, the target {board.spec} is a ChArUco "
+                             "board; use --detector charuco (or auto)")
+    if board.kind == "checkerboard" and detector == "charuco":
+        raise DetectionError(f"--detector charuco: the target {board.spec} is a checkerboard; use --detector "
+                             "auto, classic or sb")
+    return detector
 
 
 # --------------------------------------------------------------------------------------------- one image
@@ -91,10 +119,16 @@ def image_quality(gray: np.ndarray, pixels: np.ndarray | None = None) -> dict:
     if pixels is not None and len(pixels) >= 3:
         hull = cv2.convexHull(pixels.astype(np.float32))
         area = float(cv2.contourArea(hull)) / (w * h)
-        mask = np.zeros_like(gray)
-        cv2.fillConvexPoly(mask, np.round(hull).astype(np.int32), 255)
-        if mask.sum() == 0:
-            mask = None
+        # the board's bounding box (+ 2 px for the filters' support): the filters run there only
+        x0, y0 = np.clip(np.floor(hull.reshape(-1, 2).min(axis=0)).astype(int) - 2, 0, None)
+        x1, y1 = np.ceil(hull.reshape(-1, 2).max(axis=0)).astype(int) + 3
+        x1, y1 = min(int(x1), w), min(int(y1), h)
+        if x1 - x0 >= 3 and y1 - y0 >= 3:
+            gray = gray[y0:y1, x0:x1]
+            mask = np.zeros_like(gray)
+            cv2.fillConvexPoly(mask, np.round(hull.reshape(-1, 2) - [x0, y0]).astype(np.int32), 255)
+            if mask.sum() == 0:
+                mask = None
     g = gray.astype(np.float32)
     lap = cv2.Laplacian(g, cv2.CV_32F)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8.0
@@ -141,10 +175,12 @@ class _Detector:
         gray = _to_gray8(img)
         h, w = gray.shape
         base = {"width": int(w), "height": int(h)}
+        extra = {}
         if self.board.kind == "checkerboard":
-            ids, px, reason = self._checkerboard(gray)
+            ids, px, reason, extra = self._checkerboard(gray)
         else:
             ids, px, reason = self._charuco(gray)
+            extra = {"detector": "charuco"} | ({"reason_code": "layout"} if reason and px is not None else {})
         if px is None:
             q = image_quality(gray)
             hint = reason or "no board found"
@@ -152,36 +188,138 @@ class _Detector:
                 hint += f"; low contrast ({q['contrast']:.2f}): check exposure and lighting"
             if q["blur_px"] > self.settings.max_blur_px:
                 hint += f"; image blurred (edge width {q['blur_px']:.1f} px): check focus and motion"
-            return base | {"status": "not_found", "reason": hint, "quality": q}
+            return base | extra | {"status": "not_found", "reason": hint, "quality": q}
         q = image_quality(gray, px)
-        out = base | {"ids": ids.tolist(), "pixels": px.tolist(), "quality": q}
+        out = base | extra | {"ids": ids.tolist(), "pixels": px.tolist(), "quality": q}
         s = self.settings
         if reason:
             return out | {"status": "rejected", "reason": reason}
         if len(ids) < s.min_corners:
-            return out | {"status": "rejected", "reason": f"too few corners ({len(ids)} < {s.min_corners})"}
+            return out | {"status": "rejected", "reason_code": "too_few",
+                          "reason": f"too few corners ({len(ids)} < {s.min_corners})"}
         if _collinear(self.board, ids):
-            return out | {"status": "rejected", "reason": "corners on a single board row or column"}
+            return out | {"status": "rejected", "reason_code": "collinear",
+                          "reason": "corners on a single board row or column"}
         if q["blur_px"] > s.max_blur_px:
-            return out | {"status": "rejected",
+            return out | {"status": "rejected", "reason_code": "blur",
                           "reason": f"blur: edge width {q['blur_px']:.1f} px > {s.max_blur_px:g} px"}
         return out | {"status": "found"}
 
-    def _checkerboard(self, gray):
+    # -- checkerboards: candidates from several detectors, each checked (board_checks) before it is used
+    def _candidates(self, gray, board: Board):
+        """(detector name, corners (N, 2) in OpenCV's order or None) lazily, fastest first."""
         import cv2
 
+        size = (board.inner_x, board.inner_y)
+        mode = self.settings.detector
+        flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
+        h, w = gray.shape
+        half = max(h, w) >= 1000  # the detectors' cost grows with the image: a half-size image is 4x cheaper
+        if mode in ("auto", "classic"):
+            # on the image flattened to its local black-to-white range: glare and uneven light make the classic
+            # detector fail (slowly) on the raw image; at half size when the image is large (refined at full)
+            flat = flatten_illumination(gray)
+            if half:
+                small = cv2.resize(flat, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+                ok, c = cv2.findChessboardCorners(small, size, flags=flags)
+                yield "classic", (c.reshape(-1, 2).astype(np.float64) * 2 + 0.5 if ok and c is not None else None)
+            else:
+                ok, c = cv2.findChessboardCorners(flat, size, flags=flags)
+                yield "classic", (c.reshape(-1, 2).astype(np.float64) if ok and c is not None else None)
+        if mode == "auto":
+            if half:
+                small = cv2.resize(gray, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+                ok, c = cv2.findChessboardCornersSB(small, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+                # pixel centres: full = 2 * half + 0.5
+                yield "sb-half", (c.reshape(-1, 2).astype(np.float64) * 2 + 0.5 if ok and c is not None else None)
+        if mode in ("auto", "classic"):  # the raw image last: a failing classic search there can take seconds
+            ok, c = cv2.findChessboardCorners(gray, size, flags=flags)
+            yield "classic-raw", (c.reshape(-1, 2).astype(np.float64) if ok and c is not None else None)
+        if mode in ("auto", "sb"):
+            ok, c = cv2.findChessboardCornersSB(gray, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+            yield "sb", (c.reshape(-1, 2).astype(np.float64) if ok and c is not None else None)
+        if mode == "sb":  # the exhaustive search is slow: only on request
+            ok, c = cv2.findChessboardCornersSB(gray, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE |
+                                                cv2.CALIB_CB_EXHAUSTIVE)
+            yield "sb-exhaustive", (c.reshape(-1, 2).astype(np.float64) if ok and c is not None else None)
+
+    def _checked_grid(self, gray, board: Board, *, first_only: bool = False, on_first_failure=None):
+        """The first candidate that passes every check: (detector, px in id order, None, metrics), or (None,
+        the last rejected candidate's px or None, [(detector, code, reason)...], {}). `on_first_failure()`:
+        called when the first (fast) candidate failed; True stops the search (the slow detectors are skipped)."""
+        from bubblebox_cal.calibration.board_checks import check_checkerboard
+
+        rejected = []
+        last = None
+        it = self._candidates(gray, board)  # lazy: a candidate's detector runs only when it is drawn
+        for i in itertools.count():
+            if i == 1 and on_first_failure is not None and on_first_failure():
+                break
+            name, corners = next(it, (None, None))
+            if name is None:
+                break
+            if corners is None:
+                continue
+            px = _canonical_checkerboard_order(gray, board, corners)
+            px = _refine(gray, board, np.arange(board.n_corners), px, 0.35)
+            code, reason, metrics = check_checkerboard(gray, board, px, self.settings)
+            if code == "geometry":  # a few corners the detector placed wrongly (glare): re-seed and re-check
+                fixed = _repair_corners(gray, board, px, self.settings.max_residual_sq)
+                if fixed is not None:
+                    code2, reason2, metrics2 = check_checkerboard(gray, board, fixed, self.settings)
+                    if code2 is None:
+                        return name, fixed, None, metrics2 | {"repaired_corners": int(
+                            np.sum(np.linalg.norm(fixed - px, axis=1) > 0.5))}
+            if code is None:
+                return name, px, None, metrics
+            rejected.append((name, code, reason, metrics))
+            last = px
+            if first_only:
+                break
+        return None, last, rejected, {}
+
+    def _checkerboard(self, gray):
         b = self.board
-        flags = cv2.CALIB_CB_NORMALIZE_IMAGE  # CALIB_CB_ACCURACY is 4x slower; cornerSubPix below refines
-        ok, corners = cv2.findChessboardCornersSB(gray, (b.inner_x, b.inner_y), flags=flags)
-        if not ok:  # the exhaustive search is slow; only when the fast one fails
-            ok, corners = cv2.findChessboardCornersSB(gray, (b.inner_x, b.inner_y),
-                                                      flags=flags | cv2.CALIB_CB_EXHAUSTIVE)
-        if not ok or corners is None:
-            return None, None, f"no {b.inner_x} x {b.inner_y} checkerboard found"
-        px = corners.reshape(-1, 2).astype(np.float64)
-        px = _canonical_checkerboard_order(gray, b, px)
         ids = np.arange(b.n_corners)
-        return ids, _refine(gray, b, ids, px, 0.35), None
+        probe = {}
+
+        def spec_probe() -> bool:  # the smaller board found and checked: the spec's grid cannot be there
+            probe["hint"] = self._spec_hint(gray)
+            return probe["hint"] is not None
+
+        name, px, rejected, metrics = self._checked_grid(gray, b, on_first_failure=spec_probe)
+        if name is not None:
+            return ids, px, None, {"detector": name, "checks": metrics}
+        hint = probe["hint"] if "hint" in probe else self._spec_hint(gray)
+        if rejected:
+            d, code, reason, metrics = rejected[0]
+            extra = {"detector": d, "reason_code": code, "checks": metrics,
+                     "tried": [f"{n}: {c}" for n, c, _, _ in rejected]}
+            if hint:
+                return ids, px, f"{reason}; {hint}", extra | {"reason_code": "spec_counts_squares"}
+            return ids, px, f"{d}: {reason}", extra
+        mode = {"detector": self.settings.detector}
+        if hint:
+            return None, None, f"no {b.inner_x} x {b.inner_y} checkerboard found; {hint}", \
+                mode | {"reason_code": "spec_counts_squares"}
+        return None, None, f"no {b.inner_x} x {b.inner_y} checkerboard found", mode
+
+    def _spec_hint(self, gray) -> str | None:
+        """When the spec's grid is not there: is the board one corner smaller each way (the spec counts
+        squares, not inner corners)? The classic detector only, one try."""
+        b = self.board
+        if b.inner_x < 3 or b.inner_y < 3:
+            return None
+        import dataclasses as dc
+
+        smaller = dc.replace(b, squares_x=b.squares_x - 1, squares_y=b.squares_y - 1)
+        name, px, _, _ = self._checked_grid(gray, smaller, first_only=True)
+        if name is None:
+            return None
+        fixed = smaller.spec
+        return (f"a board with {smaller.inner_x} x {smaller.inner_y} inner corners is in the image: the spec "
+                f"{b.spec} gives {b.inner_x} x {b.inner_y} inner corners, which is the count of squares of that "
+                f"board; checkerboard specs count inner corners: use --target {fixed}")
 
     def _charuco(self, gray):
 
@@ -267,6 +405,46 @@ class _Detector:
                     f"(spec {self.board.marker_size * 1000:g} mm on {self.board.square_size * 1000:g} mm "
                     "squares), rows/columns swapped or a different board")
         return None
+
+
+def _repair_corners(gray, board: Board, px: np.ndarray, max_residual_sq: float, max_share: float = 0.1):
+    """Corners off the homography of their neighbours, when they are at most `max_share` of the grid: each
+    moved to its neighbours' prediction and refined there (cornerSubPix), one at a time from the worst.
+    None when there are more (the grid itself is wrong)."""
+    from bubblebox_cal.calibration.board_checks import geometry_residuals
+
+    res, pred = geometry_residuals(board, px, predictions=True)
+    bad = np.flatnonzero(res > max_residual_sq)
+    if bad.size == 0 or bad.size > max_share * len(px):
+        return None
+    out = px.copy()
+    for _ in range(2):
+        res, pred = geometry_residuals(board, out, predictions=True)
+        bad = np.flatnonzero(res > max_residual_sq)
+        if bad.size == 0:
+            break
+        out[bad] = pred[bad]
+        out = _refine(gray, board, np.arange(board.n_corners), out, 0.35)
+    return out
+
+
+def flatten_illumination(gray: np.ndarray) -> np.ndarray:
+    """uint8 image stretched to its local black-to-white range (local min and max over windows of 1/10 of the
+    image's shorter side, at quarter size, smoothed): removes glare, uneven light and vignetting for the
+    detectors; corners are refined on the original image."""
+    import cv2
+
+    h, w = gray.shape
+    f = 4 if min(h, w) >= 200 else 1
+    small = cv2.resize(gray, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA) if f > 1 else gray
+    k = max(5, min(h, w) // (10 * f))
+    ker = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
+    lo = cv2.blur(cv2.erode(small, ker), (k, k))
+    span = cv2.max(cv2.subtract(cv2.blur(cv2.dilate(small, ker), (k, k)), lo), 16)
+    if f > 1:
+        lo = cv2.resize(lo, (w, h), interpolation=cv2.INTER_LINEAR)
+        span = cv2.resize(span, (w, h), interpolation=cv2.INTER_LINEAR)
+    return cv2.divide(cv2.subtract(gray, lo), span, scale=255.0)  # uint8 arithmetic, saturating
 
 
 def _refine(gray, board: Board, ids, px, frac: float, return_local: bool = False):
@@ -402,10 +580,15 @@ def _run_pool(tasks, n_workers, board, settings, record):
         with ProcessPoolExecutor(n_workers, mp_context=mp.get_context(method), initializer=_init_worker,
                                  initargs=(board.to_dict(), settings.to_dict())) as ex:
             futures = [ex.submit(_work_batch, tasks[i:i + 4]) for i in range(0, len(tasks), 4)]
-            for fut in as_completed(futures):
-                for c, f, res in fut.result():
-                    record(c, f, res)
-                    done.add((c, f))
+            try:
+                for fut in as_completed(futures):
+                    for c, f, res in fut.result():
+                        record(c, f, res)
+                        done.add((c, f))
+            except DetectionError:  # a refusal (wrong spec): do not wait for the remaining images
+                for fut in futures:
+                    fut.cancel()
+                raise
     except (BrokenProcessPool, OSError) as e:
         print(f"detection: worker processes failed ({type(e).__name__}: {e}); continuing in this process",
               file=sys.stderr)
@@ -521,6 +704,11 @@ class Detections:
         settings = {}
         for k, default in DetectorSettings().to_dict().items():
             v = raw.get(k, default)
+            if isinstance(default, str):
+                if v not in DETECTORS:
+                    raise DetectionError(f"{path}: settings.{k} must be one of {DETECTORS}, got {v!r}")
+                settings[k] = v
+                continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or \
                     (isinstance(default, int) and v != int(v)):
                 raise DetectionError(f"{path}: settings.{k} must be a number like {default!r}, got {v!r}")
@@ -584,15 +772,25 @@ def default_detections_path(session: Session) -> Path:
 
 def detect_session(session, board, *, out: str | os.PathLike | None = None, workers: int | None = None,
                    resume: bool = True, progress: bool = True, cameras: list[str] | None = None,
-                   settings: DetectorSettings | None = None, save_interval_s: float = 2.0) -> Detections:
+                   settings: DetectorSettings | None = None, save_interval_s: float = 2.0,
+                   detector: str | None = None, report=None) -> Detections:
     """Detect `board` in every image of `session` (a Session, a session folder, one or two image folders).
 
     Writes the detections file `out` (default SESSION/detections.json) atomically every `save_interval_s`
     and at the end. With `resume`, images already finished in an existing file (same board, same settings)
-    are not redone; unreadable images are retried. `workers`: processes (default: the available cores).
+    are not redone; unreadable images are retried (and checkerboard results of the earlier, unchecked
+    detector, which carry no `detector` field). `workers`: processes (default: the available cores).
+    `detector`: one of DETECTORS (overrides `settings.detector`). `report`: a callable given one line per
+    image that is not used (rejected, not found, unreadable) with its reason, at the end (e.g. print to stderr).
+
+    A checkerboard spec that counts squares instead of inner corners is refused (DetectionError) as soon as
+    the first images show the smaller board and none shows the spec's.
     """
     board = load_target(board)
     settings = settings or DetectorSettings()
+    if detector:
+        settings = dataclasses.replace(settings, detector=detector)
+    check_detector(board, settings.detector)
     sess = _as_session(session)
     cams = list(cameras) if cameras else sess.cameras
     for c in cams:
@@ -631,7 +829,8 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
         cam["width"], cam["height"] = info.width, info.height
         for rec in sess.frames(c):
             done = cam["images"].get(rec.frame)
-            if done is not None and done.get("status") in FINISHED and done.get("file") == rec.path.name:
+            if done is not None and done.get("status") in FINISHED and done.get("file") == rec.path.name and \
+                    (board.kind != "checkerboard" or "detector" in done or done.get("wrong_size")):
                 continue
             tasks.append((c, rec.frame, str(rec.path)))
     n_workers = workers or len(os.sched_getaffinity(0))
@@ -641,6 +840,7 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
         bar = progress_bar(len(tasks), f"detect {board.spec}", "img", leave=False)
     last = time.monotonic()
     file_of = {(c, f): Path(p).name for c, f, p in tasks}
+    tally = {"found": 0, "spec": 0, "hint": ""}
 
     def record(c, f, res):
         nonlocal last
@@ -654,6 +854,16 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
         det.cameras[c]["images"][int(f)] = res
         if bar is not None:
             bar.update(1)
+        tally["found"] += res.get("status") == "found"
+        if res.get("reason_code") == "spec_counts_squares":
+            tally["spec"] += 1
+            tally["hint"] = res.get("reason", "")
+        if tally["spec"] >= 3 and tally["found"] == 0:
+            det.save(out)
+            hint = tally["hint"].split("; ", 1)[-1]
+            raise DetectionError(f"{sess.root}: --target {board.spec}: the first {tally['spec']} images show a "
+                                 f"{board.inner_x - 1} x {board.inner_y - 1} inner-corner board and none a "
+                                 f"{board.inner_x} x {board.inner_y} one: {hint}")
         if time.monotonic() - last > save_interval_s:
             det.save(out)
             last = time.monotonic()
@@ -669,8 +879,56 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
         if bar is not None:
             bar.close()
         det.save(out)
+    if board.kind == "checkerboard":
+        _orientation_pass(det, settings)
+        det.save(out)
     det.missing = list(sess.missing)
+    if report is not None:
+        for line in problem_lines(det, cams):
+            report(line)
     return det
+
+
+def _orientation_pass(det: "Detections", settings: DetectorSettings) -> None:
+    """Reject the views whose board axes are turned from the consensus of the camera's other views
+    (board_checks.turned_views; a 90° turn is the signature of a grid made of border rows), and give back
+    views an earlier pass rejected when the consensus no longer says so."""
+    from bubblebox_cal.calibration.board_checks import board_axis_angles, turned_views
+
+    b = det.board
+    if b.inner_x == b.inner_y:
+        return  # a square grid turned 90° is the same grid
+    for c in det.camera_names:
+        imgs = det.cameras[c]["images"]
+        cand = {k: r for k, r in imgs.items() if r.get("status") == "found" or r.get("reason_code") == "turned"}
+        angles = {k: board_axis_angles(b, np.asarray(r["pixels"], float)) for k, r in cand.items()
+                  if len(r.get("pixels", ())) == b.n_corners}
+        turned = turned_views(angles, settings.max_turn_deg)
+        for k, r in cand.items():
+            if k in turned:
+                r.update(status="rejected", reason_code="turned",
+                         reason=f"the board's axes are turned {turned[k]:.0f}° from the other {len(angles) - 1} views' "
+                                f"(> {settings.max_turn_deg:g}°): a grid built from the border rows of a board held "
+                                "like the others; if the board really was turned, detect it with a separate "
+                                "session")
+            elif r.get("reason_code") == "turned":
+                r.update(status="found")
+                r.pop("reason_code", None)
+                r.pop("reason", None)
+
+
+def problem_lines(det: "Detections", cameras=None, skip_unusable: bool = False) -> list[str]:
+    """One line per image that is not used: `CAMERA frame N (FILE): STATUS: REASON`; `skip_unusable` leaves
+    out the images `Detections.unusable_images` lists (unreadable, wrong size)."""
+    out = []
+    for c in cameras or det.camera_names:
+        for k, status, reason in det.problems(c):
+            r = det.cameras[c]["images"][k]
+            if skip_unusable and (status == "unreadable" or r.get("wrong_size")):
+                continue
+            f = r.get("file", "")
+            out.append(f"{c} frame {k} ({f}): {status.replace('_', ' ')}: {reason}")
+    return out
 
 
 def corners_vnl_text(det: "Detections", cameras=None) -> str:

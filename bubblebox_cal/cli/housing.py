@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from bubblebox_cal.cli.selection import add_selection_arguments, parameter_lines
+from bubblebox_cal.cli.options import add_detector_argument
 from bubblebox_core.arg_types import nonneg_float, number_in, positive_float
 from bubblebox_core.cli import emit
 
@@ -59,6 +60,7 @@ def add_arguments(p):
     add_selection_arguments(p, default="housing", ties=False)
     p.add_argument("--no-progress", action="store_true", help="no progress lines")
     p.add_argument("--out", required=True, help="output folder")
+    add_detector_argument(p)
 
 
 def _parse_centre(text):
@@ -179,6 +181,7 @@ def run(args) -> int:
     from bubblebox_cal.calibration.session_views import views_from_session
     from bubblebox_cal.calibration.targets import load_target
     from bubblebox_cal.calibration.workflows import calibrate_housing
+    from bubblebox_cal.cli.options import print_problem
     from bubblebox_cal.geometry.camera import Camera
     from bubblebox_core.progress import progress_bar
 
@@ -188,7 +191,7 @@ def run(args) -> int:
     cam = Camera(cam.lens, h)
     det_path = Path(args.detections) if args.detections else Path(args.out) / "detections.json"
     names, views = views_from_session(args.session, board, progress=not (args.json or args.no_progress),
-                                      out=det_path)
+                                      out=det_path, detector=args.detector, report=print_problem)
     name = args.camera or names[0]
     views = [v for v in views if v.camera == name]
     bar = progress_bar(None, f"housing {name}: solve", "evaluations", disable=args.json or args.no_progress)

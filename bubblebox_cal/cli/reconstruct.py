@@ -62,6 +62,11 @@ def add_reconstruction_options(p):
                    help="3D size: 'cone' (default: the vertical spheroid tangent to the rays of both contours, the "
                         "intersection of the two viewing cones, sub-pixel edges) or 'moments' (second moments of "
                         "the back-projected silhouettes, ~15 %% faster per sequence)")
+    p.add_argument("--no-error-bars", action="store_true",
+                   help="skip the per-bubble standard deviations (the *_std columns; docs/reconstruction-outputs.md)")
+    p.add_argument("--edge-sigma-px", type=positive_float, default=0.03, metavar="PX",
+                   help="edge-location uncertainty of the silhouettes (px, persistent over a track) in the size "
+                        "error bars (default 0.03, measured on the bubble simulator; blurred footage: larger)")
 
 
 def run(args) -> int:
@@ -99,7 +104,17 @@ def summary_line(out, s) -> str:
     return (f"{out}: {s['count']} bubbles ({s['count_stereo']} stereo, {s['count_monocular']} "
             f"monocular), total {s['total_volume_m3'] * 1e6:.4f} mL, mean "
             f"{(mv or 0) * 1e9:.2f} uL, mean rise {s['mean_rise_speed_m_s'] or float('nan'):.3f} m/s, "
-            f"flux {s['flux_ml_min']:.3f} mL/min{flags}")
+            f"flux {s['flux_ml_min']:.3f}{_flux_std(s)} mL/min{flags}")
+
+
+def _flux_std(s) -> str:
+    """' +- X' (1 sigma, mL/min) of the flux where the error bars were computed, ' +- ? (...)' where not."""
+    if "flux_m3_s_std" not in s:
+        return ""
+    v = s["flux_m3_s_std"]
+    if v is None or v != v:   # NaN
+        return " +- ? (calibration share missing)" if not s["error_bars"]["calibration_available"] else " +- ?"
+    return f" +- {v * 6e7:.3f}"
 
 
 def write_result(result, rig, unvalidated: bool, out, *, plots: bool = True) -> list:
@@ -168,5 +183,7 @@ def bundle_and_options(args):
         raise InputError(f"--workers {args.workers}: give a number of processes >= 1")
     options = ReconstructionOptions(cams=cams, fps=args.fps, mono_distance_m=args.mono_distance_m,
                                     flux_plane_z_m=args.flux_plane_z_m, roi=roi, deblur=deblur,
-                                    shape_method=args.shape, workers=args.workers)
+                                    shape_method=args.shape, workers=args.workers,
+                                    error_bars=not getattr(args, "no_error_bars", False),
+                                    edge_sigma_px=getattr(args, "edge_sigma_px", 0.03))
     return rig, unvalidated, options

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from bubblebox_cal.cli.selection import add_selection_arguments, ties_of
+from bubblebox_cal.cli.options import add_detector_argument
 from bubblebox_core.arg_types import nonneg_int
 from bubblebox_core.cli import emit
 from bubblebox_core.errors import InputError
@@ -30,6 +31,7 @@ def add_arguments(p):
     p.add_argument("--world-board-mount", choices=("plumb", "level"), default="plumb",
                    help="how the reference board was mounted (default plumb: vertical, rows horizontal, top up)")
     p.add_argument("--out", required=True, help="output folder")
+    add_detector_argument(p)
 
 
 def _phase_printer(prefix: str):
@@ -50,23 +52,31 @@ def run(args) -> int:
     from bubblebox_cal.calibration.session_views import views_from_session
     from bubblebox_cal.calibration.targets import load_target
     from bubblebox_cal.calibration.workflows import calibrate_stereo
+    from bubblebox_cal.cli.options import print_problem
     from bubblebox_cal.geometry.rig import Rig
 
     files = [f for f in args.cameras.split(",") if f]
     board = load_target(args.target)
     cams = [load_camera(f) for f in files]
-    names, views = views_from_session(args.session, board, progress=not args.json)
+    names, views = views_from_session(args.session, board, progress=not args.json, detector=args.detector,
+                                      report=print_problem)
     if len(names) != len(cams):
         raise InputError(f"the session has cameras {names} but --cameras gives {len(cams)} files")
     estimate = args.estimate + (",housing" if args.refine_housings else "")
     rep = calibrate_stereo(dict(zip(names, cams)), views, refine_housings=args.refine_housings,
                            log=None if args.json else _phase_printer("stereo"), estimate=estimate, fix=args.fix,
                            ties=ties_of(args), loss=args.loss)
-    extra = None
+    from bubblebox_cal.bundle import covariance
+
+    r = rep.result
+    # the camera parameters' covariance, which `bundle import --rig result.json` carries into the bundle
+    cov = covariance.section(r.parameter_names, r.covariance, rms_px=r.rms_px)
+    extra = {covariance.FIELD: cov} if cov is not None else None
     if args.world_board is not None:
         r = rep.result
-        extra = {"world": world_from_views(Rig(dict(r.cameras), dict(r.rig_from_camera)), views, args.world_board,
-                                           board, args.world_board_mount, source_name=" ".join(args.session))}
+        extra = dict(extra or {})
+        extra["world"] = world_from_views(Rig(dict(r.cameras), dict(r.rig_from_camera)), views, args.world_board,
+                                           board, args.world_board_mount, source_name=" ".join(args.session))
     from bubblebox_core.html_report import file_input
 
     inputs = [file_input(s, "session") for s in args.session] + [file_input(args.target, "target")]
@@ -77,7 +87,7 @@ def run(args) -> int:
         lines.append(f"  rig_from_{k}: t = [{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] mm")
     if rep.triangulation_std_m is not None:
         lines.append(f"  triangulation std at the corridor centre: {rep.triangulation_std_m * 1e3:.4f} mm")
-    if extra:
+    if extra and "world" in extra:
         w = extra["world"]
         lines.append(f"  world frame from board view {args.world_board} ({args.world_board_mount}): up in rig "
                      f"{np.round(np.asarray(w['world_from_rig'])[2, :3], 4).tolist()} +- {w['up_sigma_deg']:.3f} deg")

@@ -12,7 +12,7 @@ import numpy as np
 
 from bubblebox_cal.geometry.ray_cache import CachedRig
 from bubblebox_cal.reconstruction import tracks as _tracks
-from bubblebox_cal.reconstruction import vertical
+from bubblebox_cal.reconstruction import uncertainty, vertical
 from bubblebox_cal.reconstruction.frame import reconstruct_frame
 from bubblebox_cal.reconstruction.observation import Observation
 from bubblebox_cal.reconstruction.options import SHAPE_METHODS, ReconstructionError, ReconstructionOptions
@@ -24,15 +24,20 @@ __all__ = ["reconstruct", "reconstruct_bundle", "reconstruct_frame", "plan_frame
            "SHAPE_METHODS"]
 
 
-def reconstruct(rig, session, options: ReconstructionOptions | None = None, *, progress=None, **overrides) -> dict:
+def reconstruct(rig, session, options: ReconstructionOptions | None = None, *, progress=None, calibration=None,
+                **overrides) -> dict:
     """Run the pipeline over a `bubblebox_core.session.Session` with `options` (keyword arguments override its
     fields, e.g. `cams=("cam0", "cam2")`). `rig`'s frame is the frame of every output position (the world
     frame, +z up, when given a `BundleRig.in_world()`). `progress(n)` is called after each frame.
     Returns {"tracks", "rows", "summary", "preprocessor"}.
+    `calibration`: the calibration covariance for the error bars (`uncertainty.CalibrationCovariance`);
+    default: the covariance `rig` carries when it is a `BundleRig` (none: the calibration share is NaN).
 
     The stages are public for callers that spread the frame stage elsewhere (`reconstruct-batch` on a
     cluster): `plan_frames` -> `frame_function` per frame (any process, any order) -> `link_frames`."""
     opt = dataclasses.replace(options or ReconstructionOptions(), **overrides)
+    if calibration is None and opt.error_bars and not opt.mono and hasattr(rig, "info"):
+        calibration = uncertainty.CalibrationCovariance.from_bundle(rig, cams=opt.cams)
     rig = cached_rig(rig)
     plan = plan_frames(rig, session, opt)
     one = frame_function(rig, session, plan)
@@ -41,7 +46,7 @@ def reconstruct(rig, session, options: ReconstructionOptions | None = None, *, p
         per_frame.append((f, t, r))
         if progress:
             progress(n)
-    return link_frames(rig, plan, per_frame)
+    return link_frames(rig, plan, per_frame, calibration=calibration)
 
 
 @dataclasses.dataclass
@@ -107,9 +112,11 @@ def frame_function(rig, session, plan: FramePlan):
     return one
 
 
-def link_frames(rig, plan: FramePlan, per_frame) -> dict:
+def link_frames(rig, plan: FramePlan, per_frame, *, calibration=None) -> dict:
     """per_frame: [(frame, time s, frame result)] for every frame of `plan`, in time order -> the result
-    (tracks, rows, summary): tracking runs once over the whole sequence's observations."""
+    (tracks, rows, summary): tracking runs once over the whole sequence's observations. `calibration`
+    (`uncertainty.CalibrationCovariance`, in `rig`'s frame): the calibration share of the error bars (None:
+    reported missing)."""
     opt = plan.options
     if [f for f, _, _ in per_frame] != list(plan.frames):
         raise ReconstructionError("link_frames: the frame results do not cover the plan's frames in order")
@@ -121,6 +128,12 @@ def link_frames(rig, plan: FramePlan, per_frame) -> dict:
     linked = _tracks.link(obs, opt)
     rows = _tracks.bubble_rows(linked.tracks, opt)
     summary = summarize(rows, linked, stats, opt, rig=rig, preprocessor=plan.preprocessor)
+    if opt.error_bars:
+        summary.update(uncertainty.add_error_bars(rows, linked.tracks, rig, opt, calibration, stats.duration_s))
+        if calibration is None and not opt.mono and rows:
+            # a notice, not a data flag: the data are fine, their error bars lack a share (the exit code of
+            # `reconstruct` follows the data flags)
+            summary["notes"].append(uncertainty.MISSING)
     return {"tracks": linked.tracks, "rows": rows, "summary": summary, "preprocessor": plan.preprocessor,
             "observations": obs}
 
@@ -137,7 +150,10 @@ def reconstruct_bundle(bundle_rig, session, options: ReconstructionOptions | Non
     world = vertical.world_frame(bundle_rig, up)
     if world["world_from_rig"] is None:
         world, _ = vertical.estimate_world(bundle_rig, session, opt, reconstruct)
-    result = reconstruct(bundle_rig.in_world(world["world_from_rig"]), session, opt, progress=progress)
+    cal = (uncertainty.CalibrationCovariance.from_bundle(bundle_rig, world["world_from_rig"], opt.cams)
+           if opt.error_bars and not opt.mono else None)
+    result = reconstruct(bundle_rig.in_world(world["world_from_rig"]), session, opt, progress=progress,
+                         calibration=cal)
     return with_world_fields(result, world)
 
 
