@@ -1,8 +1,8 @@
 """`bubblebox-cal housing SESSION --target SPEC --intrinsics CAM --port flat|dome --out DIR`."""
 from __future__ import annotations
 
-from bubblebox_cal.cli.selection import add_selection_arguments, parameter_lines
 from bubblebox_cal.cli.options import add_detector_argument
+from bubblebox_cal.cli.selection import add_selection_arguments, parameter_lines
 from bubblebox_core.arg_types import nonneg_float, number_in, positive_float
 from bubblebox_core.cli import emit
 

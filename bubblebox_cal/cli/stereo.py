@@ -1,8 +1,8 @@
 """`bubblebox-cal stereo SESSION --target SPEC --cameras CAM0,CAM1 --out DIR`."""
 from __future__ import annotations
 
-from bubblebox_cal.cli.selection import add_selection_arguments, ties_of
 from bubblebox_cal.cli.options import add_detector_argument
+from bubblebox_cal.cli.selection import add_selection_arguments, ties_of
 from bubblebox_core.arg_types import nonneg_int
 from bubblebox_core.cli import emit
 from bubblebox_core.errors import InputError
