@@ -142,11 +142,10 @@ def test_a_smaller_model_that_fits_worse_does_not_replace_a_distorted_lens():
     """A real OPENCV lens (k1 -0.1) seen without corners near the image corners: the fitted OPENCV model's
     extrapolation folds just inside the corners, but a PINHOLE fits clearly worse than the noise allows (the
     lens is distorted): the model stays, with a degenerate-model WARN, and the focal length stays near truth."""
-    from ti_synth import random_poses
-
     from bubblebox_cal.calibration.intrinsics import calibrate_intrinsics
     from bubblebox_cal.calibration.targets import parse_target
     from bubblebox_cal.geometry.lenses import LensModel
+    from ti_synth import random_poses
 
     board = parse_target("checkerboard:9x6:0.03")
     lens = LensModel("OPENCV", [900, 905, 640, 480, -0.1, 0.02, 1e-4, -2e-4], 1280, 960)
