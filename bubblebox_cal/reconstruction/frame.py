@@ -126,7 +126,8 @@ def merged_silhouette(det, *, min_solidity: float = 0.93, min_ellipse_ratio: flo
 def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: float = 4.0,
                       max_size_ratio: float = 1.35, max_ray_gap_m: float = 0.003,
                       mono_distance_m: float | None = None, rois: dict | None = None,
-                      shape_method: str = "cone") -> dict:
+                      shape_method: str = "cone", backgrounds: dict | None = None,
+                      split_touching: bool = True) -> dict:
     """One frame -> {"bubbles": [Observation], "detections": {cam: n}, "edge": n, "overlap": n}.
 
     Observations (`observation.Observation`) in `rig`'s frame; overlap = one silhouette of a merged pair:
@@ -136,16 +137,22 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
     `rois[cam]` (x, y, w, h) when given. `rig` is best a `ray_cache.CachedRig` (silhouette pixels are
     back-projected once per sequence). `shape_method`: "moments" (second moments of each back-projected
     silhouette, the prior) or "cone" (`shape.ellipsoids_from_silhouettes`: a vertical spheroid tangent to the
-    rays of both contours, sub-pixel edges from the images)."""
+    rays of both contours, sub-pixel edges from the images). `backgrounds`: {camera: per-pixel back-light model}
+    for uneven light (`detection.background_model`). `split_touching`: silhouettes that look like two bubbles
+    are split along their distance-transform saddle (`detection.split_touching`); the parts are matched like
+    any silhouette, their observations positioned but not sized (the cut is not an edge)."""
     if shape_method not in SHAPE_METHODS:
         raise ReconstructionError(f"shape_method {shape_method!r}: use one of {SHAPE_METHODS}")
     dets, n_edge = {}, 0
     for c in cams:
-        ds = detection.detect(images[c])
+        ds = detection.detect(images[c], background=None if backgrounds is None else backgrounds.get(c))
+        if split_touching and len(cams) == 2:
+            ds = [p for d in ds for p in (detection.split_touching(d) if merged_silhouette(d) else [d])]
         cut = [d.touches_edge or (rois is not None and rois.get(c) is not None
                                   and _roi.touches_roi_border(_bbox(d), rois[c])) for d in ds]
         n_edge += sum(cut)
         dets[c] = [d for d, k in zip(ds, cut) if not k]
+    quality = _quality(dets)
     if len(cams) == 1:
         c = cams[0]
         D = mono_distance_m if mono_distance_m is not None else corridor_distance_m(rig, c)
@@ -153,9 +160,9 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
         # a silhouette of two bubbles is neither a size nor a position: the tracks bridge it
         keep = [d for d in dets[c] if not merged_silhouette(d)]
         return {"bubbles": [_mono_obs(rig, c, d, scale, D) for d in keep], "detections": {c: len(dets[c])},
-                "edge": n_edge, "overlap": len(dets[c]) - len(keep)}
+                "edge": n_edge, "overlap": len(dets[c]) - len(keep), "quality": quality}
     a, b = cams
-    merged = {c: [merged_silhouette(d) for d in dets[c]] for c in cams}
+    merged = {c: [(not d.split) and merged_silhouette(d) for d in dets[c]] for c in cams}
     ca = np.array([d.centre_px for d in dets[a]]).reshape(-1, 2)
     cb = np.array([d.centre_px for d in dets[b]]).reshape(-1, 2)
     ray_cache = {}
@@ -177,12 +184,14 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
     gate &= ~np.array(merged[a], bool).reshape(-1, 1) & ~np.array(merged[b], bool).reshape(1, -1)
     # candidate pairs: triangulate, measure both silhouettes, refuse inconsistent sizes
     cand = {}
+    pair_rays = {}
     idx = np.argwhere(gate)
     if len(idx):
         oa, da = rig.backproject(a, ca[idx[:, 0]])
         ob, db = rig.backproject(b, cb[idx[:, 1]])
         X, gap, ok = triangulate_midpoint(oa, da, ob, db)
-        for (i, j), x, g, k in zip(idx, X, gap, ok):
+        for n_, ((i, j), x, g, k) in enumerate(zip(idx, X, gap, ok)):
+            pair_rays[(int(i), int(j))] = {a: (oa[n_], da[n_]), b: (ob[n_], db[n_])}
             if not k or g > max_ray_gap_m:
                 gate[i, j] = False
                 continue
@@ -199,14 +208,19 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
     used = {a: set(), b: set()}
     fits = [None] * len(pairs)
     if shape_method == "cone" and pairs:
-        thr = {c: 0.5 * (detection.background_level(images[c]) + detection.DARK_LEVEL) for c in cams}
+        thr0 = {c: 0.5 * (detection.background_level(images[c]) + detection.DARK_LEVEL) for c in cams}
+
+        def thr(c, d):   # the detection's own edge level (adaptive detection), the fixed one otherwise
+            return d.threshold if np.isfinite(d.threshold) else thr0[c]
         fits = shape.ellipsoids_from_silhouettes(
-            rig, [([(a, dets[a][i].contour, images[a], thr[a]), (b, dets[b][j].contour, images[b], thr[b])],
+            rig, [([(a, dets[a][i].contour, images[a], thr(a, dets[a][i])),
+                    (b, dets[b][j].contour, images[b], thr(b, dets[b][j]))],
                    cand[(i, j)][0]) for i, j in pairs], prior="vertical-axis", ambiguity=False)
     for (i, j), fit in zip(pairs, fits):
         x, axes, vol, vol_np, epi, gap = cand[(i, j)]
         o = Observation(centre_m=x, semi_axes_m=axes, volume_m3=vol, volume_noprior_m3=vol_np, epipolar_px=epi,
-                        ray_gap_m=gap)
+                        ray_gap_m=gap, view_rays=pair_rays.get((int(i), int(j))),
+                        split=bool(dets[a][i].split or dets[b][j].split))
         if fit is not None:
             o.volume_moments_m3 = vol
             if fit.success:   # the cone fit's spheroid; its centre is a 3D measurement too
@@ -214,6 +228,8 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
                 o.volume_noprior_m3 = fit.volume_m3 * vol_np / vol
             else:             # no size from this pair (NaN + flag upstream, never the other method silently)
                 o.sized, o.shape_failed = False, True
+        if o.split:           # a silhouette cut from touching bubbles: the cut is no edge, the size not a size
+            o.sized = False
         obs.append(o)
         used[a].add(i)
         used[b].add(j)
@@ -268,5 +284,15 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
             obs.append(Observation(centre_m=x, semi_axes_m=np.array([h, h, v]), volume_m3=vol,
                                    volume_noprior_m3=vol, monocular=True, camera=c, ray=(o[0], dr[0]),
                                    merged=merged[c][k], positioned=False))
-    return {"bubbles": obs, "detections": {c: len(dets[c]) for c in cams}, "edge": n_edge, "overlap": n_overlap}
+    return {"bubbles": obs, "detections": {c: len(dets[c]) for c in cams}, "edge": n_edge, "overlap": n_overlap,
+            "quality": quality}
+
+
+def _quality(dets) -> dict:
+    """What the validity check needs from a frame's kept detections: their contrasts, edge widths (px), and
+    how many were split from touching bubbles or look merged."""
+    ds = [d for c in dets for d in dets[c]]
+    return {"contrast": [float(d.contrast) for d in ds if np.isfinite(d.contrast) and not d.split],
+            "edge_width_px": [float(d.edge_width_px) for d in ds if np.isfinite(d.edge_width_px) and not d.split],
+            "split": int(sum(d.split for d in ds)), "n": len(ds)}
 

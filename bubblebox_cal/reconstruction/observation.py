@@ -18,7 +18,8 @@ class Observation:
     merged: a single-view silhouette that looks like two bubbles. shape_failed: the cone fit failed (no size).
     volume_moments_m3: the second-moment volume where the cone fit replaced it.
     epipolar_px / ray_gap_m (stereo pairs): distance of the second view's centre from the first view's
-    refractive epipolar curve (px), and the distance between the two centre rays (m).
+    refractive epipolar curve (px), and the distance between the two centre rays (m). view_rays: the two centre
+    rays of a stereo pair (the ghost-track check). split: one view's silhouette was split from touching bubbles.
 
     Read access by field name (`obs["centre_m"]`, `obs.get("camera")`) serves record-style consumers.
     """
@@ -37,6 +38,8 @@ class Observation:
     volume_moments_m3: float | None = None
     epipolar_px: float | None = None
     ray_gap_m: float | None = None
+    view_rays: dict | None = None      # stereo pairs: {camera: (origin, direction)} of each view's centre ray
+    split: bool = False                # from a silhouette of touching bubbles split in one view (size not used)
 
     def __getitem__(self, key: str):
         if key not in _FIELDS:

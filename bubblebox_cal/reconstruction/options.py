@@ -23,6 +23,7 @@ class ReconstructionOptions:
     mono_distance_m: monocular mode: assumed camera-to-bubble distance (m) along the optical axis; None = the
         camera's distance to the corridor centre.
     min_track_frames / min_monocular_frames: observations a 3D / single-view track needs to be a bubble.
+    min_track_s: and at least this long (s) at high frame rates (9 frames at 120 Hz, 5 at 60 Hz, 3 at 20 Hz).
     max_gap: frames a track may go unseen and continue.
     roi: None (whole image), "auto" (motion heat map) or {camera: (x, y, w, h)} in pixels.
     deblur: False, True or "auto" (blind PSF + Wiener deconvolution).
@@ -38,6 +39,7 @@ class ReconstructionOptions:
     mono_distance_m: float | None = None
     min_track_frames: int = 3
     min_monocular_frames: int = 3
+    min_track_s: float = 0.075
     max_gap: int = 3
     roi: object = None
     deblur: object = False

@@ -11,6 +11,7 @@ import dataclasses
 import numpy as np
 
 from bubblebox_cal.geometry.ray_cache import CachedRig
+from bubblebox_cal.reconstruction import detection
 from bubblebox_cal.reconstruction import tracks as _tracks
 from bubblebox_cal.reconstruction import vertical
 from bubblebox_cal.reconstruction.frame import reconstruct_frame
@@ -51,6 +52,7 @@ def reconstruct(rig, session, options: ReconstructionOptions | None = None, *, p
 
     pre = _fit_preprocessor(session, idx, read, opt)
     rois = {c: pre.roi(c) for c in cams} if pre is not None and opt.roi is not None else None
+    backgrounds, light_spread = _background_models(idx, read, pre, cams)
 
     def one(f):
         images = read(f)
@@ -58,9 +60,10 @@ def reconstruct(rig, session, options: ReconstructionOptions | None = None, *, p
             images = {c: pre.apply(c, images[c])[0] for c in cams}
         return reconstruct_frame(rig, images, cams, mono_distance_m=opt.mono_distance_m, rois=rois,
                                  shape_method=opt.shape_method, gate_px=opt.epipolar_gate_px,
-                                 max_ray_gap_m=opt.max_ray_gap_m)
+                                 max_ray_gap_m=opt.max_ray_gap_m, backgrounds=backgrounds)
 
     stats = FrameStats(cams, list(idx), times)
+    stats.light_spread = light_spread
     per_frame = []
     for n, (f, t, r) in enumerate(_frame_results(one, idx, times, opt.workers)):
         stats.add(r)
@@ -130,6 +133,22 @@ def _frame_times(session, cam, idx, fps) -> list:
             ts = f / fps
         times.append(float(ts))
     return times
+
+
+def _background_models(idx, read, pre, cams, n: int = 9):
+    """Per camera the back-light model from `n` frames spread over the sequence (`detection.background_model`):
+    ({camera: model, only for uneven light}, {camera: relative spread of the light})."""
+    k = np.unique(np.linspace(0, len(idx) - 1, min(n, len(idx))).astype(int))
+    frames = [read(idx[i]) for i in k]
+    if pre is not None:
+        frames = [{c: pre.apply(c, im[c])[0] for c in cams} for im in frames]
+    models, spread = {}, {}
+    for c in cams:
+        m, sp = detection.background_model([im[c] for im in frames])
+        spread[c] = sp
+        if m is not None:
+            models[c] = m
+    return (models or None), spread
 
 
 def _fit_preprocessor(session, idx, read, opt):

@@ -5,6 +5,7 @@ import dataclasses
 
 import numpy as np
 
+from bubblebox_cal.reconstruction import validity
 from bubblebox_cal.reconstruction.frame import corridor_distance_m
 
 
@@ -20,6 +21,10 @@ class FrameStats:
     stereo_pairs: int = 0
     detections_per_frame: list = dataclasses.field(default_factory=list)   # [[n per camera]] per frame
     shape_failed: int = 0
+    contrasts: list = dataclasses.field(default_factory=list)       # per kept detection (validity check)
+    edge_widths_px: list = dataclasses.field(default_factory=list)
+    split_detections: int = 0
+    light_spread: dict | None = None                                  # {camera: back-light (p98-p2)/median}
 
     def __post_init__(self):
         if self.detections is None:
@@ -34,6 +39,11 @@ class FrameStats:
         self.overlap += result["overlap"]
         self.stereo_pairs += sum(not o.monocular and not o.overlap for o in result["bubbles"])
         self.shape_failed += sum(o.shape_failed for o in result["bubbles"])
+        q = result.get("quality")
+        if q:
+            self.contrasts += q["contrast"]
+            self.edge_widths_px += q["edge_width_px"]
+            self.split_detections += q["split"]
 
     @property
     def duration_s(self) -> float:
@@ -93,7 +103,10 @@ def summarize(rows, linked, stats: FrameStats, options, *, rig, preprocessor=Non
                      "pairs (their sizes are not used): tilted or merged bubbles, or a wrong bundle")
     if not rows:
         flags.append("empty: no bubble was tracked")
+    valid = validity.check(stats, rows, options)
+    flags += valid["flags"]
     return {
+        "validity": valid,
         "count": len(rows), "count_stereo": int(len(rows) - n_mono), "count_monocular": int(n_mono),
         "cameras": list(cams), "mode": "mono" if mono_mode else "stereo",
         "total_volume_m3": float(vols.sum()) if len(rows) else 0.0,
@@ -112,6 +125,7 @@ def summarize(rows, linked, stats: FrameStats, options, *, rig, preprocessor=Non
         "overlap_observations": stats.overlap,
         "single_view_observations_absorbed": linked.single_view_absorbed,
         "merged_single_view_silhouettes": linked.merged_single_view,
+        "ghost_tracks_dropped": getattr(linked, "ghost_tracks_dropped", 0),
         "track_fragments_joined": linked.fragments_joined, "merged_tracks_dropped": linked.merged_tracks_dropped,
         "track_end_observations_trimmed": linked.ends_trimmed, "rise_speed_prior_m_s": linked.rise_speed_prior_m_s,
         "rise_speed_spread_m_s": linked.rise_speed_spread_m_s,

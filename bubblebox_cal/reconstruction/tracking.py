@@ -8,6 +8,16 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 INFEASIBLE = 1e6
+REF_INTERVAL_S = 0.05   # the frame interval (20 Hz, the paper's) the per-frame gates are given for
+# at shorter intervals the gates shrink with the interval (a bubble moves less between frames), down to these
+# fractions (the position noise of one observation does not shrink with the frame rate)
+GATE_FLOOR_Z, GATE_FLOOR_H = 0.5, 0.4
+
+
+def gate_scale(dt: float, floor: float) -> float:
+    """Factor on a per-frame gate for a step of `dt` seconds: dt / REF_INTERVAL_S down to `floor`, 1 at and
+    above the reference interval (longer steps are handled by each gate's own growth with dt)."""
+    return float(min(1.0, max(dt / REF_INTERVAL_S, floor)))
 
 
 @dataclasses.dataclass
@@ -80,7 +90,8 @@ def track(frames: list[tuple[int, float, list[dict]]], *, gate_z_m: float = 0.00
     x dt for a track seen once, predicted with the rise prior) and `gate_h_m` horizontally (the zig-zag is not
     predicted), its volume within `max_log_volume_step` of the track's median volume, volume similarity
     breaking ties (minimum total cost per frame, Hungarian);
-    tracks unseen for more than `max_gap` frames end."""
+    tracks unseen for more than `max_gap` frames end. The gates are for a 20 Hz frame interval: at shorter
+    steps they shrink with the step (`gate_scale`), so that at 120 Hz a track does not reach a neighbour."""
     active: list[Track] = []
     done: list[Track] = []
     next_id = 0
@@ -96,8 +107,9 @@ def track(frames: list[tuple[int, float, list[dict]]], *, gate_z_m: float = 0.00
             for i, tr in enumerate(active):
                 pred = tr.predict(t, prior_rise_m_s)
                 dt = t - tr.times[-1]
-                gz = gate_z_m + (3.0 * rise_spread_m_s * dt if len(tr.obs) < 2 else 0.0)
-                gh = gate_h_m * max(1.0, dt * 20.0) ** 0.5
+                gz = gate_z_m * gate_scale(dt, GATE_FLOOR_Z) + (3.0 * rise_spread_m_s * dt if len(tr.obs) < 2
+                                                                 else 0.0)
+                gh = gate_h_m * gate_scale(dt, GATE_FLOOR_H) * max(1.0, dt / REF_INTERVAL_S) ** 0.5
                 ez = np.abs(X[:, 2] - pred[2]) / gz
                 eh = np.linalg.norm(X[:, :2] - pred[:2], axis=1) / gh
                 dv = np.abs(lv - np.log(_track_volume(tr)))

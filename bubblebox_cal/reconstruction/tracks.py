@@ -23,6 +23,7 @@ class Linked:
     merged_tracks_dropped: int = 0
     single_view_absorbed: int = 0
     merged_single_view: int = 0
+    ghost_tracks_dropped: int = 0
 
 
 def link(per_frame, options) -> Linked:
@@ -40,11 +41,14 @@ def link(per_frame, options) -> Linked:
     tracks = tracking.merge_fragments(tracks, prior_rise_m_s=prior)
     out = Linked(tracks, prior, spread, fragments_joined=n_fragments - len(tracks))
     out.ends_trimmed = sum(_trim_ends(tr) for tr in tracks) if not mono_mode else 0
+    ghosts = _ghost_tracks(tracks) if not mono_mode else set()
+    out.ghost_tracks_dropped = len(ghosts)
+    tracks = [tr for k, tr in enumerate(tracks) if k not in ghosts]
     merged = _merged_tracks(tracks) if not mono_mode else set()
     out.merged_tracks_dropped = len(merged)
     tracks = [tr for k, tr in enumerate(tracks) if k not in merged]
     if not mono_mode:
-        stereo_tracks = [tr for tr in tracks if len(tr.obs) >= options.min_track_frames]
+        stereo_tracks = [tr for tr in tracks if len(tr.obs) >= min_frames(per_frame, options)[0]]
         for c in options.cams:
             mono = []
             for f, t, obs in per_frame:
@@ -53,17 +57,27 @@ def link(per_frame, options) -> Linked:
                     if o.monocular and o.camera == c:
                         if o.merged:
                             out.merged_single_view += 1   # two bubbles in one silhouette, unresolved: not a bubble
-                        elif _near_stereo_track(f, o, stereo_tracks):
+                        elif _near_stereo_track(f, o, stereo_tracks, t):
                             out.single_view_absorbed += 1    # an overlapping view of a tracked 3D bubble
                         else:
                             keep.append(o)
                 mono.append((f, t, keep))
             mtr = tracking.track(mono, prior_rise_m_s=prior, rise_spread_m_s=spread, max_gap=options.max_gap)
-            tracks += [tr for tr in mtr if len(tr.obs) >= options.min_monocular_frames
+            tracks += [tr for tr in mtr if len(tr.obs) >= min_frames(per_frame, options)[1]
                        and not _shadows_stereo(tr, stereo_tracks)]
-    out.tracks = [tr for tr in tracks if len(tr.obs) >= (options.min_monocular_frames if tr.obs[0].monocular
-                                                         else options.min_track_frames)]
+    n_stereo, n_mono = min_frames(per_frame, options)
+    out.tracks = [tr for tr in tracks if len(tr.obs) >= (n_mono if tr.obs[0].monocular else n_stereo)]
     return out
+
+
+def min_frames(per_frame, options) -> tuple[int, int]:
+    """Observations a 3D / single-view track needs: `min_track_frames` / `min_monocular_frames`, and at high
+    frame rates at least `min_track_s` seconds of them (3 frames at 20 Hz are 0.15 s; 3 frames at 120 Hz
+    are 25 ms, as long as two bubbles of a plume stay at one height and pair up as a ghost)."""
+    t = np.array([p[1] for p in per_frame], float)
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    k = int(np.ceil(getattr(options, "min_track_s", 0.0) / dt - 1e-9)) if dt > 0 else 0
+    return max(options.min_track_frames, k), max(options.min_monocular_frames, k)
 
 
 def bubble_rows(tracks, options) -> list[dict]:
@@ -96,15 +110,37 @@ def _shadows_stereo(mono, stereo_tracks) -> bool:
     """True when most rays of a single-view track pass through a stereo track at the same frames: the
     silhouette is a stereo bubble overlapping another in that view, not a separate bubble."""
     hits = 0
-    for f, o in zip(mono.frames, mono.obs):
-        if _near_stereo_track(f, o, stereo_tracks):
+    for f, t, o in zip(mono.frames, mono.times, mono.obs):
+        if _near_stereo_track(f, o, stereo_tracks, t):
             hits += 1
     return hits > 0.5 * len(mono.obs)
 
 
-def _track_position(st, f, max_extrapolate: int = 2):
+# how far (s) a stereo track's path is extrapolated to claim a single-view silhouette: a bubble is often seen
+# whole by one camera some frames before (or after) the other; at 120 Hz that is tens of frames
+SHADOW_EXTRAPOLATE_S = 0.3
+
+
+def _track_position(st, f, max_extrapolate: int = 2, *, t=None, max_extrapolate_s=None):
     """A stereo track's centre at frame f (linear inter-/extrapolation of its positioned observations), or
-    None when f is more than `max_extrapolate` frames outside it."""
+    None when f is more than `max_extrapolate` frames outside it (or, with the time `t` (s), when t is more than
+    max(`max_extrapolate` frame intervals at 20 Hz, `max_extrapolate_s`) outside it)."""
+    if t is not None:
+        lim = max(max_extrapolate * tracking.REF_INTERVAL_S, max_extrapolate_s or 0.0)
+        if t < st.times[0] - lim or t > st.times[-1] + lim:
+            return None
+        tt = np.array([g for g, o in zip(st.times, st.obs) if o.positioned], float)
+        X = np.array([o.centre_m for o in st.obs if o.positioned])
+        if len(tt) == 0:
+            return None
+        if len(tt) == 1:
+            return X[0]
+        if t < tt[0] or t > tt[-1]:
+            k = slice(0, 8) if t < tt[0] else slice(-8, None)
+            v = np.polyfit(tt[k] - tt[k][0], X[k], 1)[0]
+            ref = 0 if t < tt[0] else -1
+            return X[ref] + v * (t - tt[ref])
+        return np.array([np.interp(t, tt, X[:, k]) for k in range(3)])
     if f < st.frames[0] - max_extrapolate or f > st.frames[-1] + max_extrapolate:
         return None
     fr = np.array([g for g, o in zip(st.frames, st.obs) if o.positioned], float)
@@ -165,11 +201,78 @@ def _merged_tracks(tracks) -> set:
     return out
 
 
-def _near_stereo_track(f, o, stereo_tracks) -> bool:
-    r = 1.5 * float(np.max(o.semi_axes_m))
+def _positions_by_frame(tracks, ext_s: float = 0.1) -> dict:
+    """{frame: (track indices (n,), centres (n, 3), largest semi-axes (n,))}: every track's centre at each frame
+    it spans (linear interpolation of its positioned observations) and up to `ext_s` seconds beyond its ends
+    (its end velocity over 8 observations)."""
+    by = {}
+    for i, tr in enumerate(tracks):
+        sel = [k for k, o in enumerate(tr.obs) if o.positioned]
+        if len(sel) < 2:
+            continue
+        fr = np.array([tr.frames[k] for k in sel], float)
+        tt = np.array([tr.times[k] for k in sel], float)
+        X = np.array([tr.obs[k].centre_m for k in sel])
+        dt = float(np.median(np.diff(tt))) / max(float(np.median(np.diff(fr))), 1.0)
+        ext = int(round(ext_s / dt)) if dt > 0 else 2
+        F = np.arange(int(fr[0]) - ext, int(fr[-1]) + ext + 1)
+        P = np.stack([np.interp(F, fr, X[:, c]) for c in range(3)], 1)
+        for ends, m in ((slice(0, 8), F < fr[0]), (slice(-8, None), F > fr[-1])):
+            if m.any():
+                v = np.polyfit(fr[ends] - fr[ends][0], X[ends], 1)[0]
+                ref = 0 if ends.start == 0 else -1
+                P[m] = X[ref] + (F[m] - fr[ref])[:, None] * v
+        r = float(np.max(np.median([o.semi_axes_m for o in tr.obs], axis=0)))
+        for f, p in zip(F.tolist(), P):
+            by.setdefault(f, []).append((i, p, r))
+    return {f: (np.array([a for a, _, _ in v]), np.array([p for _, p, _ in v]), np.array([r for _, _, r in v]))
+            for f, v in by.items()}
+
+
+def _ghost_tracks(tracks) -> set:
+    """Indices of 3D tracks that are stereo ghosts: at most of their frames, each view's centre ray passes
+    through the centre of another, longer track (two different ones), away from the ghost's own centre: two
+    bubbles at one height, each seen by one view, paired (at 120 Hz such a coincidence lasts long enough to
+    be tracked)."""
+    pos = _positions_by_frame(tracks)
+    length = np.array([len(tr.obs) for tr in tracks])
+    out = set()
+    for i, g in enumerate(tracks):
+        n = hits = 0
+        for f, o in zip(g.frames, g.obs):
+            if not o.view_rays or f not in pos:
+                continue
+            n += 1
+            idx, X, r = pos[f]
+            ok = (idx != i) & (length[idx] > len(g.obs))
+            ok &= np.linalg.norm(X - o.centre_m, axis=1) > r + float(np.max(o.semi_axes_m))
+            if not ok.any():
+                continue
+            claim = []
+            for ro, rd in o.view_rays.values():
+                w = X[ok] - ro
+                dist = np.linalg.norm(w - (w @ rd)[:, None] * rd, axis=1)
+                near = np.flatnonzero(dist < r[ok])
+                claim.append(set(idx[ok][near].tolist()))
+            if len(claim) == 2 and claim[0] and claim[1] and (claim[0] | claim[1]) and \
+                    any(a != b for a in claim[0] for b in claim[1]):
+                hits += 1
+        if n and hits > 0.5 * n:
+            out.add(i)
+    return out
+
+
+def _near_stereo_track(f, o, stereo_tracks, t=None) -> bool:
+    """True when single-view observation `o` (frame f, time t s) has its ray through a stereo track's centre
+    (within 1.5 of its largest semi-axis; extrapolated beyond the track's ends by up to SHADOW_EXTRAPOLATE_S,
+    with the zig-zag's reach, one more diameter, added)."""
+    a = float(np.max(o.semi_axes_m))
     for st in stereo_tracks:
-        X = _track_position(st, f)
-        if X is not None and _ray_point_distance(*o.ray, X) < r:
+        X = _track_position(st, f, t=t, max_extrapolate_s=SHADOW_EXTRAPOLATE_S)
+        if X is None:
+            continue
+        outside = t is not None and (t < st.times[0] or t > st.times[-1])
+        if _ray_point_distance(*o.ray, X) < (1.5 * a + (2.0 * a if outside else 0.0)):
             return True
     return False
 

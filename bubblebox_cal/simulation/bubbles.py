@@ -29,6 +29,124 @@ RIM = 0.10          # bubble rim (grazing incidence: the light is refracted/refl
 CORE = 0.80         # bubble core at normal incidence
 D_MIN_M, D_MAX_M = 0.0002, 0.020   # equivalent diameters drawn outside this range are drawn again
 
+
+
+@dataclasses.dataclass(frozen=True)
+class Shading:
+    """How a bubble looks against the back-light (levels are fractions of full scale, the back-light is
+    BACKGROUND).
+
+    kind "texture": RIM at grazing incidence rising to CORE at normal incidence as cos^`exponent` of the angle of
+    incidence (the project's original look: `rim`, `core`). kind "physical": every sample ray is traced through
+    the bubble as a refracting and reflecting ellipsoid of gas (`n_gas`) in water (`n_water`) with Fresnel
+    terms: the external reflection, and the ray transmitted into the gas, refracted out at the far side (the
+    internal reflection there is dropped: <= 2 % at the angles that reach it); each outgoing direction sees a
+    back-light of angular radius `backlight_half_angle_rad` around the undeviated line of sight
+    (`optics.backlight_radiance`). A wide back-light (diffuser, tens of degrees) gives a bright core inside a
+    dark ring; a narrow (collimated) one gives a dark disc with a small bright spot. Rim and core come out of
+    the optics."""
+    kind: str = "texture"
+    rim: float = 0.10
+    core: float = 0.80
+    exponent: float = 4.0
+    backlight_half_angle_rad: float = math.radians(30.0)
+    n_water: float = optics.N_WATER
+    n_gas: float = optics.N_GAS
+
+    def __post_init__(self):
+        if self.kind not in ("texture", "physical"):
+            raise InputError(f"shading kind {self.kind!r}: use 'texture' or 'physical'")
+        if not (0 <= self.rim <= 1 and 0 <= self.core <= 1):
+            raise InputError(f"shading rim {self.rim} / core {self.core}: give levels in 0..1 (full scale)")
+        if not (0 < self.backlight_half_angle_rad <= math.pi / 2):
+            raise InputError(f"back-light half angle {math.degrees(self.backlight_half_angle_rad):g} deg: "
+                             "give 0 < angle <= 90 deg")
+
+    def to_dict(self) -> dict:
+        if self.kind == "texture":
+            return {"kind": "texture", "rim": self.rim, "core": self.core, "exponent": self.exponent,
+                    "background": BACKGROUND}
+        return {"kind": "physical", "backlight_half_angle_deg": math.degrees(self.backlight_half_angle_rad),
+                "n_water": self.n_water, "n_gas": self.n_gas, "background": BACKGROUND,
+                "model": "Fresnel external reflection + refraction in and out of the gas ellipsoid against a "
+                         "back-light of the given angular radius around the undeviated line of sight"}
+
+
+# named appearances of real back-lit bubbles (docs/bubble-simulator.md)
+SHADINGS = {
+    "ring": Shading(),                                           # dark rim, core nearly as bright as the light
+    "dark": Shading(rim=0.12 * BACKGROUND, core=0.27 * BACKGROUND, exponent=1.0),   # dark almost throughout
+    "low-contrast": Shading(rim=0.62, core=0.82, exponent=2.0),  # turbid water / stray light: rim 69 % of bg
+    "physical": Shading("physical", backlight_half_angle_rad=math.radians(20.0)),       # diffuser: bright core
+    "physical-narrow": Shading("physical", backlight_half_angle_rad=math.radians(4.0)),  # collimated: dark disc
+}
+
+
+def shading_from(spec) -> Shading:
+    """A `Shading` from itself, None (the default ring) or a name in SHADINGS."""
+    if spec is None:
+        return SHADINGS["ring"]
+    if isinstance(spec, Shading):
+        return spec
+    if isinstance(spec, str) and spec in SHADINGS:
+        return SHADINGS[spec]
+    raise InputError(f"shading {spec!r}: use one of {', '.join(SHADINGS)} or a Shading")
+
+
+@dataclasses.dataclass(frozen=True)
+class Illumination:
+    """Back-light unevenness and what the water holds, applied to the float image of every frame:
+    `gradient` (relative change of the back-light across the image, linear along `gradient_angle_rad` from
+    +u), `vignetting` (relative drop at the image corners, quadratic in the radius), `particles` per frame
+    (dark Gaussian specks of `particle_sigma_px` sigma drawn uniformly in the image, independently per camera
+    and frame: suspended matter out of the bubbles' depth, never a bubble), `particle_depth` (their darkest
+    relative drop), drawn from `seed` and the frame index."""
+    gradient: float = 0.0
+    gradient_angle_rad: float = 0.0
+    vignetting: float = 0.0
+    particles: int = 0
+    particle_sigma_px: tuple = (0.7, 1.8)
+    particle_depth: float = 0.6
+    seed: int = 0
+
+    @property
+    def active(self) -> bool:
+        return bool(self.gradient or self.vignetting or self.particles)
+
+    def to_dict(self) -> dict:
+        return {"gradient": self.gradient, "gradient_angle_deg": math.degrees(self.gradient_angle_rad),
+                "vignetting": self.vignetting, "particles_per_frame": self.particles,
+                "particle_sigma_px": list(self.particle_sigma_px), "particle_depth": self.particle_depth}
+
+    def field(self, W: int, H: int) -> np.ndarray:
+        """The relative back-light field (H, W), 1 at the image centre."""
+        v, u = np.mgrid[0:H, 0:W].astype(float)
+        x = (u - (W - 1) / 2) / max(W - 1, 1)
+        y = (v - (H - 1) / 2) / max(H - 1, 1)
+        g = 1.0 + self.gradient * (x * math.cos(self.gradient_angle_rad) + y * math.sin(self.gradient_angle_rad))
+        return g * (1.0 - self.vignetting * (x * x + y * y) / 0.5)
+
+    def apply(self, img: np.ndarray, cam_index: int, frame: int, field: np.ndarray | None = None) -> np.ndarray:
+        """`img` (float, full scale 1) under this illumination (the bubbles' light comes from the back-light:
+        the whole image is scaled) with this frame's particles."""
+        H, W = img.shape
+        if self.gradient or self.vignetting:
+            img = img * (self.field(W, H) if field is None else field)
+        if self.particles:
+            rng = np.random.default_rng([self.seed, 31, cam_index, frame])
+            P = rng.uniform([0, 0], [W - 1, H - 1], size=(self.particles, 2))
+            sig = rng.uniform(*self.particle_sigma_px, size=self.particles)
+            dep = rng.uniform(0.3, 1.0, size=self.particles) * self.particle_depth
+            img = img.copy()
+            for (pu, pv), s, a in zip(P, sig, dep):     # a loop over specks (tens), each a small patch
+                r = int(math.ceil(3 * s))
+                u0, u1 = max(int(pu) - r, 0), min(int(pu) + r + 1, W)
+                v0, v1 = max(int(pv) - r, 0), min(int(pv) + r + 1, H)
+                vv, uu = np.mgrid[v0:v1, u0:u1]
+                img[v0:v1, u0:u1] *= 1.0 - a * np.exp(-((uu - pu) ** 2 + (vv - pv) ** 2) / (2 * s * s))
+        return img
+
+
 # Jordt et al. 2015 Table 1 ground truth (mean volume, mean rise speed), for comparisons
 PAPER_TABLE1 = {"bubbles": 300, "frames": 100, "plumes": 3, "mean_volume_m3": 42.62e-9, "mean_rise_m_s": 0.3594}
 PAPER_TABLE1_FPS = 20.0
@@ -254,6 +372,57 @@ def _hits(o, d, st):
     return t, np.where(ok, cosi, 0.0)
 
 
+def _normals(X, st):
+    """Outward unit normals (N,3, rig frame) of the ellipsoid `st` at surface points X (N,3)."""
+    R, ax, c = st["rig_from_bubble"], st["semi_axes_m"], st["centre_m"]
+    g = (((X - c) @ R) / (ax * ax)) @ R.T
+    return g / (np.linalg.norm(g, axis=1, keepdims=True) + 1e-300)
+
+
+def _exit_distance(X, d, st):
+    """Distance along unit rays d from points X inside (or on) the ellipsoid to its far surface (N,)."""
+    R, ax, c = st["rig_from_bubble"], st["semi_axes_m"], st["centre_m"]
+    p = ((X - c) @ R) / ax
+    q = (d @ R) / ax
+    A = np.einsum("ij,ij->i", q, q)
+    B = 2 * np.einsum("ij,ij->i", p, q)
+    C = np.minimum(np.einsum("ij,ij->i", p, p) - 1, 0.0)   # on the surface or inside
+    return (-B + np.sqrt(np.maximum(B * B - 4 * A * C, 0.0))) / (2 * A)
+
+
+def _shade_physical(o, d, t, st, sh: Shading) -> np.ndarray:
+    """Relative radiance (0..1 of the back-light) of rays (o, d) that hit ellipsoid `st` at distance t: Fresnel
+    reflection at the entry point + the ray refracted into the gas and out at the far side, each outgoing
+    direction weighted by the back-light seen along it (`optics.backlight_radiance` around d)."""
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    X1 = o + t[:, None] * d
+    n1 = _normals(X1, st)
+    cos1 = np.clip(-np.einsum("ij,ij->i", d, n1), 0.0, 1.0)
+    R1, _ = optics.fresnel_reflectance(cos1, sh.n_water, sh.n_gas)
+    a = sh.backlight_half_angle_rad
+    r = optics.reflect(d, n1)
+    out = R1 * optics.backlight_radiance(np.einsum("ij,ij->i", r, d), a)
+    tr = R1 < 1.0                                   # not totally reflected: the ray enters the gas
+    if np.any(tr):
+        dt = optics.refract(d[tr], n1[tr], sh.n_water / sh.n_gas)
+        X2 = X1[tr] + _exit_distance(X1[tr], dt, st)[:, None] * dt
+        n2 = _normals(X2, st)
+        cos2 = np.clip(np.einsum("ij,ij->i", dt, n2), 0.0, 1.0)
+        R2, _ = optics.fresnel_reflectance(cos2, sh.n_gas, sh.n_water)
+        e = optics.refract(dt, -n2, sh.n_gas / sh.n_water)
+        ok = np.all(np.isfinite(e), axis=1)
+        L = np.where(ok, optics.backlight_radiance(np.einsum("ij,ij->i", np.nan_to_num(e), d[tr]), a), 0.0)
+        out[tr] += (1.0 - R1[tr]) * (1.0 - R2) * L
+    return out
+
+
+def _shade(o, d, t, cosi, st, sh: Shading) -> np.ndarray:
+    """Image level (full scale 1) of hit rays."""
+    if sh.kind == "texture":
+        return sh.rim + (sh.core - sh.rim) * cosi ** sh.exponent
+    return BACKGROUND * _shade_physical(o, d, t, st, sh)
+
+
 _CUBE = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
 
 
@@ -281,7 +450,7 @@ def _project_boxes(rig, cam, states, margin_px, W, H):
 
 
 def _render_float(rig, cam, states, *, supersample=2, margin_px=3, cache: RayCache | None = None,
-                  want_info=False, want_layers=False):
+                  want_info=False, want_layers=False, shading: Shading | None = None):
     """Float image (H, W) of `states` (only born ones) and, with `want_info`, per bubble id the silhouette
     (area_px, centroid_px, bbox_px, touches_border) and the overlapping pairs [[id_a, id_b], ...] (a sample ray
     hitting both). Also the per-bubble layers {id: (v0, u0, delta image patch)} for the defocus blur."""
@@ -334,7 +503,10 @@ def _render_float(rig, cam, states, *, supersample=2, margin_px=3, cache: RayCac
         idx = sel[closer]
         tbest[idx] = t[closer]
         owner[idx] = j
-        val[idx] = RIM + (CORE - RIM) * cosi[closer] ** 4
+        if shading is None or (shading.kind == "texture" and shading == SHADINGS["ring"]):
+            val[idx] = RIM + (CORE - RIM) * cosi[closer] ** 4
+        elif idx.size:
+            val[idx] = _shade(o[idx], d[idx], t[closer], cosi[closer], st, shading)
         if want_info:
             hs = sel[hit]
             hit_lists.append(hs)
@@ -462,21 +634,26 @@ def _quantize(img, noise, rng):
 
 
 def render(rig, cam: str, states: list[dict], *, supersample: int = 2, noise: float = 0.0, rng=None,
-           margin_px: int = 3, cache: RayCache | None = None) -> np.ndarray:
+           margin_px: int = 3, cache: RayCache | None = None, shading: Shading | str | None = None) -> np.ndarray:
     """A back-lit 8-bit image of `states` seen by camera `cam` of `rig` (supersample x supersample rays/px).
 
     Shading: RIM at grazing incidence rising to CORE at normal incidence (cos^4 of the angle of incidence).
-    States with born == False are not drawn. `cache`: a `RayCache` of this camera (same images, faster)."""
-    img, _, _ = _render_float(rig, cam, states, supersample=supersample, margin_px=margin_px, cache=cache)
+    States with born == False are not drawn. `cache`: a `RayCache` of this camera (same images, faster).
+    `shading`: a `Shading` or a name in SHADINGS (default "ring", the shading above)."""
+    img, _, _ = _render_float(rig, cam, states, supersample=supersample, margin_px=margin_px, cache=cache,
+                              shading=shading_from(shading))
     return _quantize(img, noise, rng)
 
 
 def render_frame(rig, cam: str, bubbles: list[BubbleSpec], t: float, *, supersample: int = 2, noise: float = 0.0,
                  rng=None, blur: Blur = Blur(), cache: RayCache | None = None, margin_px: int = 3,
-                 states: list[dict] | None = None, quantize: bool = True):
+                 states: list[dict] | None = None, quantize: bool = True, shading: Shading | str | None = None,
+                 illumination: Illumination | None = None, cam_index: int = 0, frame: int = 0):
     """8-bit image of `bubbles` at time `t` (s) in camera `cam`, with blur, and the silhouette info at `t`
     (sharp, see `_render_float`). Returns (image, info). `quantize=False`: the float image (full scale 1.0)
-    before noise and quantization."""
+    before noise and quantization. `shading`: `Shading` or a name in SHADINGS; `illumination`: back-light
+    unevenness and particles (`Illumination`, drawn for camera number `cam_index` and frame `frame`)."""
+    shading = shading_from(shading)
     n_mb = _motion_samples(rig, cam, blur, t, bubbles)
     blur_margin = margin_px
     acc = None
@@ -485,7 +662,8 @@ def render_frame(rig, cam: str, bubbles: list[BubbleSpec], t: float, *, supersam
         tk = t if n_mb == 1 else t + ((k + 0.5) / n_mb - 0.5) * blur.exposure_s
         sts = states if (n_mb == 1 and states is not None) else [bubble_state(b, tk) for b in bubbles]
         img, inf, layers = _render_float(rig, cam, sts, supersample=supersample, margin_px=blur_margin,
-                                         cache=cache, want_info=(n_mb == 1), want_layers=blur.defocus)
+                                         cache=cache, want_info=(n_mb == 1), want_layers=blur.defocus,
+                                         shading=shading)
         if blur.defocus and layers:
             C = np.array([s["centre_m"] for s in sts])
             coc = circle_of_confusion_px(rig, cam, C, blur.focus_m, blur.aperture_m)
@@ -500,6 +678,8 @@ def render_frame(rig, cam: str, bubbles: list[BubbleSpec], t: float, *, supersam
         _, info, _ = _render_float(rig, cam, [bubble_state(b, t) for b in bubbles], supersample=supersample,
                                    margin_px=margin_px, cache=cache, want_info=True)
     info["motion_samples"] = n_mb
+    if illumination is not None and illumination.active:
+        acc = illumination.apply(acc, cam_index, frame)
     return (_quantize(acc, noise, rng) if quantize else acc), info
 
 
@@ -509,7 +689,8 @@ class SequenceOptions:
     """How a bubble sequence is simulated and written: `frames` at `fps` (Hz) of `cameras`, s x s rays per pixel
     (`supersample`), Gaussian read noise `noise` (8-bit DN) drawn from `seed`; `blur` (motion/defocus, `Blur`);
     `ray_cache`: reuse exact rays across frames (bit-identical images, `cache_bytes` for all cameras together).
-    `rig_name`, `scene`, `scene_meta` are recorded in the truth. `progress`: called with each frame index
+    `shading` (`Shading` or a name in SHADINGS) and `illumination` (`Illumination`: uneven back-light,
+    particles) set the bubbles' appearance. `rig_name`, `scene`, `scene_meta` are recorded in the truth. `progress`: called with each frame index
     written. `overwrite`: replace a session in `out`; `durable`: fsync every file."""
     frames: int
     fps: float = 60.0
@@ -526,6 +707,8 @@ class SequenceOptions:
     progress: Callable[[int], None] | None = None
     overwrite: bool = False
     durable: bool = False
+    shading: object = None            # Shading or a name in SHADINGS (None: "ring")
+    illumination: Illumination | None = None
 
 
 def simulate_sequence(rig, out, bubbles: list[BubbleSpec], options: SequenceOptions | None = None, **fields):
@@ -549,7 +732,8 @@ def simulate_sequence(rig, out, bubbles: list[BubbleSpec], options: SequenceOpti
              "world_from_rig": np.eye(4).tolist(),   # the virtual tank's rig frame is the world (+z up)
              "world_from_camera": {c: rig.rig_from_camera[c].tolist() for c in cameras},
              "scene_meta": op.scene_meta or {}, "supersample": supersample, "noise_dn": noise,
-             "blur": blur.to_dict(),
+             "blur": blur.to_dict(), "shading": shading_from(op.shading).to_dict(),
+             "illumination": op.illumination.to_dict() if op.illumination is not None else None,
              "rise_speed_definition": "mean vertical speed dz/dt of the centre (exact: z is linear in t)",
              "visibility_definition": "a silhouette (every supersample ray that hits the ellipsoid, occluded or "
                                       "not) is in_view if it covers any pixel, fully visible if none of its pixels "
@@ -574,9 +758,10 @@ def _render_sequence(rig, w: SimulatedSession, bubbles, truth: dict, op: Sequenc
         t = f / fps
         states = [bubble_state(b, t) for b in bubbles]
         frame_info = {}
-        for c in cameras:
+        for ci, c in enumerate(cameras):
             img, inf = render_frame(rig, c, bubbles, t, supersample=supersample, noise=noise, rng=rng,
-                                    blur=blur, cache=caches[c], states=states)
+                                    blur=blur, cache=caches[c], states=states, shading=op.shading,
+                                    illumination=op.illumination, cam_index=ci, frame=f)
             frame_info[c] = inf
             w.write_frame(c, f, img, timestamp_s=t)
         rows = []

@@ -86,3 +86,45 @@ def blur_per_pixel(image: np.ndarray, sigma: np.ndarray) -> np.ndarray:
         img = image if levels[i] == 0 else cv2.GaussianBlur(image, (0, 0), levels[i], borderType=cv2.BORDER_REFLECT)
         out += (w * img).astype(np.float32)
     return out
+
+
+# ------------------------------------------------------------------------------------------------ bubble optics
+N_WATER, N_GAS = 1.34, 1.0
+
+
+def fresnel_reflectance(cos_i: np.ndarray, n1: float, n2: float) -> tuple[np.ndarray, np.ndarray]:
+    """Unpolarized Fresnel reflectance R (0..1) of light going from index `n1` into `n2` at incidence cos_i (>= 0)
+    and cos of the refraction angle (NaN under total internal reflection, where R = 1)."""
+    cos_i = np.clip(cos_i, 0.0, 1.0)
+    sin2_t = (n1 / n2) ** 2 * (1.0 - cos_i * cos_i)
+    tir = sin2_t >= 1.0
+    cos_t = np.sqrt(np.clip(1.0 - sin2_t, 0.0, 1.0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rs = (n1 * cos_i - n2 * cos_t) / (n1 * cos_i + n2 * cos_t)
+        rp = (n1 * cos_t - n2 * cos_i) / (n1 * cos_t + n2 * cos_i)
+    R = np.where(tir, 1.0, 0.5 * (rs * rs + rp * rp))
+    return np.nan_to_num(R, nan=1.0), np.where(tir, np.nan, cos_t)
+
+
+def refract(d: np.ndarray, nrm: np.ndarray, eta: float) -> np.ndarray:
+    """Refracted unit directions (N,3) of unit rays `d` at surfaces with unit normals `nrm` facing against `d`,
+    eta = n_from / n_to; rows under total internal reflection are NaN."""
+    cos_i = -np.einsum("ij,ij->i", d, nrm)
+    sin2_t = eta * eta * (1.0 - cos_i * cos_i)
+    with np.errstate(invalid="ignore"):
+        cos_t = np.sqrt(1.0 - sin2_t)
+    return eta * d + (eta * cos_i - cos_t)[:, None] * nrm
+
+
+def reflect(d: np.ndarray, nrm: np.ndarray) -> np.ndarray:
+    """Mirror directions of rays `d` (N,3) at unit normals `nrm`."""
+    return d - 2.0 * np.einsum("ij,ij->i", d, nrm)[:, None] * nrm
+
+
+def backlight_radiance(cos_angle: np.ndarray, half_angle_rad: float, edge: float = 0.15) -> np.ndarray:
+    """Relative radiance (0..1) of a back-light of angular radius `half_angle_rad` seen along a direction at the
+    angle acos(cos_angle) from the undeviated line of sight: 1 inside, 0 outside, a linear edge of relative
+    width `edge` (a diffuser's soft border)."""
+    th = np.arccos(np.clip(cos_angle, -1.0, 1.0))
+    w = max(edge * half_angle_rad, 1e-6)
+    return np.clip((half_angle_rad + 0.5 * w - th) / w, 0.0, 1.0)
