@@ -173,7 +173,7 @@ def background_model(frames, *, percentile: float = 75.0, uniform_tol: float = 0
 def split_touching(det: Detection, *, min_core_ratio: float = 0.35, min_area_px: int = 12) -> list[Detection]:
     """The parts of a silhouette of touching bubbles: the distance transform of the filled silhouette has one
     peak per body; the cores (distance > `min_core_ratio` x the largest, cut at the saddle between the bodies)
-    seed a watershed on the negated distance. Returns [det] when it has one core; otherwise one Detection per
+    are the bodies; each pixel goes to the body whose inscribed circle it lies deepest in. Returns [det] when it has one core; otherwise one Detection per
     part (`split` = True: its contour runs along the cut for part of its length)."""
     x0, y0 = det.pixels.min(0).astype(int)
     x1, y1 = det.pixels.max(0).astype(int)
@@ -191,9 +191,23 @@ def split_touching(det: Detection, *, min_core_ratio: float = 0.35, min_area_px:
             break
     if best is None:
         return [det]
-    markers = best.astype(np.int32)
-    norm = np.clip(255 - dist * (255.0 / max(dmax, 1e-9)), 0, 255).astype(np.uint8)
-    ws = cv2.watershed(cv2.cvtColor(norm, cv2.COLOR_GRAY2BGR), np.where(m > 0, markers, 0).astype(np.int32))
+    # each body: its core's peak (centre) and peak distance (radius); a pixel goes to the body whose circle it
+    # is deepest in (|p - c_k| - r_k smallest): the cut runs through the neck between the two
+    K = int(best.max())
+    yy, xx = np.nonzero(m)
+    dd = dist[yy, xx]
+    lab = best[yy, xx]
+    cen, rad = [], []
+    for k in range(1, K + 1):
+        sel = lab == k
+        j = int(np.argmax(np.where(sel, dd, -1.0)))
+        cen.append((xx[j], yy[j]))
+        rad.append(float(dd[j]))
+    cen, rad = np.array(cen, float), np.array(rad)
+    score = np.hypot(xx[:, None] - cen[None, :, 0], yy[:, None] - cen[None, :, 1]) - rad[None, :]
+    own = np.argmin(score, axis=1) + 1
+    ws = np.zeros_like(best)
+    ws[yy, xx] = own
     parts = []
     for k in range(1, int(best.max()) + 1):
         pm = ((ws == k) & (m > 0)).astype(np.uint8)

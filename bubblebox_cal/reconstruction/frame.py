@@ -152,7 +152,6 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
                                   and _roi.touches_roi_border(_bbox(d), rois[c])) for d in ds]
         n_edge += sum(cut)
         dets[c] = [d for d, k in zip(ds, cut) if not k]
-    quality = _quality(dets)
     if len(cams) == 1:
         c = cams[0]
         D = mono_distance_m if mono_distance_m is not None else corridor_distance_m(rig, c)
@@ -160,7 +159,7 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
         # a silhouette of two bubbles is neither a size nor a position: the tracks bridge it
         keep = [d for d in dets[c] if not merged_silhouette(d)]
         return {"bubbles": [_mono_obs(rig, c, d, scale, D) for d in keep], "detections": {c: len(dets[c])},
-                "edge": n_edge, "overlap": len(dets[c]) - len(keep), "quality": quality}
+                "edge": n_edge, "overlap": len(dets[c]) - len(keep), "quality": _quality(dets, {c: keep})}
     a, b = cams
     merged = {c: [(not d.split) and merged_silhouette(d) for d in dets[c]] for c in cams}
     ca = np.array([d.centre_px for d in dets[a]]).reshape(-1, 2)
@@ -284,15 +283,18 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
             obs.append(Observation(centre_m=x, semi_axes_m=np.array([h, h, v]), volume_m3=vol,
                                    volume_noprior_m3=vol, monocular=True, camera=c, ray=(o[0], dr[0]),
                                    merged=merged[c][k], positioned=False))
+    stereo = {a: [dets[a][i] for i, _ in pairs], b: [dets[b][j] for _, j in pairs]}
     return {"bubbles": obs, "detections": {c: len(dets[c]) for c in cams}, "edge": n_edge, "overlap": n_overlap,
-            "quality": quality}
+            "quality": _quality(dets, stereo)}
 
 
-def _quality(dets) -> dict:
-    """What the validity check needs from a frame's kept detections: their contrasts, edge widths (px), and
-    how many were split from touching bubbles or look merged."""
-    ds = [d for c in dets for d in dets[c]]
+def _quality(dets, measured) -> dict:
+    """What the validity check needs from a frame: the contrasts and edge widths (px) of the silhouettes that
+    were measured (`measured`: stereo pairs; specks and debris that pair with nothing do not count), and how many
+    of all kept detections were split from touching bubbles."""
+    n_split = int(sum(d.split for c in dets for d in dets[c]))
+    ds = [d for c in measured for d in measured[c]]
     return {"contrast": [float(d.contrast) for d in ds if np.isfinite(d.contrast) and not d.split],
             "edge_width_px": [float(d.edge_width_px) for d in ds if np.isfinite(d.edge_width_px) and not d.split],
-            "split": int(sum(d.split for d in ds)), "n": len(ds)}
+            "split": n_split, "n": int(sum(len(v) for v in dets.values()))}
 

@@ -26,7 +26,7 @@ def check(stats, rows, options) -> dict:
     n_det = [sum(n) / max(len(n), 1) for n in stats.detections_per_frame]
     t = np.asarray(stats.times_s, float)
     fps = float(1.0 / np.median(np.diff(t))) if len(t) > 1 and np.all(np.diff(t) > 0) else None
-    kept = max(len(c) + stats.split_detections, 1)
+    kept = max(sum(stats.detections.values()), 1)
     fig = {"contrast_median": float(np.median(c)) if c.size else None,
            "edge_width_median_px": float(np.median(e)) if e.size else None,
            "detections_per_frame_mean": float(np.mean(n_det)) if n_det else 0.0,
