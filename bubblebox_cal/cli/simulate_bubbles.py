@@ -49,6 +49,19 @@ def add_arguments(p):
     p.add_argument("--f-number", type=positive_float, default=None,
                    help="defocus blur: f-number N (pupil = focal length / N, focal from --pixel-um)")
     p.add_argument("--pixel-um", type=positive_float, default=5.5, help="pixel pitch for --f-number, um (default 5.5)")
+    p.add_argument("--shading", default="ring",
+                   choices=("ring", "dark", "low-contrast", "physical", "physical-narrow"),
+                   help="bubble appearance: ring (dark rim, bright core; default), dark (dark disc), low-contrast, "
+                        "physical (Fresnel ray trace against a 20 deg back-light: bright core), physical-narrow "
+                        "(4 deg, collimated: dark disc); see docs/bubble-simulator.md")
+    p.add_argument("--backlight-deg", type=positive_float, default=None,
+                   help="physical shading with this back-light angular radius, deg (0 < deg <= 90)")
+    p.add_argument("--light-gradient", type=nonneg_float, default=0.0,
+                   help="uneven back-light: relative change across the image (default 0)")
+    p.add_argument("--vignetting", type=nonneg_float, default=0.0,
+                   help="back-light drop at the image corners, relative (default 0)")
+    p.add_argument("--particles", type=number_in(int, 0, 100000), default=0,
+                   help="dark specks (suspended particles) per frame and camera (default 0)")
     p.add_argument("--no-ray-cache", action="store_true", help="back-project every ray every frame (slower)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="random seed (default 0)")
     p.add_argument("--out", required=True, help="session folder to create")
@@ -119,6 +132,16 @@ def run(args) -> int:
             aperture_m = optics.focal_px(rig.cameras[cams[0]].lens) * args.pixel_um * 1e-6 / args.f_number
     blur = S.Blur(exposure_s=args.exposure_s, samples=args.blur_samples, focus_m=args.focus_m,
                   aperture_m=aperture_m)
+    if args.backlight_deg is not None:
+        if not 0 < args.backlight_deg <= 90:
+            raise InputError(f"--backlight-deg {args.backlight_deg}: give an angle in (0, 90] degrees")
+        import math
+        shading = S.Shading("physical", backlight_half_angle_rad=math.radians(args.backlight_deg))
+    else:
+        shading = args.shading
+    illumination = (S.Illumination(gradient=args.light_gradient, vignetting=args.vignetting,
+                                   particles=args.particles, seed=args.seed)
+                    if (args.light_gradient or args.vignetting or args.particles) else None)
     if args.scene == "paper-table1" and args.plumes != 3:
         raise InputError("--plumes: the paper-table1 scene has its three plume sources; leave --plumes out")
     try:
@@ -142,7 +165,8 @@ def run(args) -> int:
                                     rig_name=vrig.name, scene=args.scene,
                                     scene_meta={"diameter_spec_m": list(diameter) if kind == "uniform" else diameter,
                                                 "plumes": args.plumes, "seed": args.seed},
-                                    progress=(lambda f: bar.update(1)) if bar else None, overwrite=args.overwrite)
+                                    progress=(lambda f: bar.update(1)) if bar else None, overwrite=args.overwrite,
+                                    shading=shading, illumination=illumination)
         truth = S.simulate_sequence(rig, args.out, bubbles, options)
     finally:
         if bar:

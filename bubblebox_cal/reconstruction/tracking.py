@@ -201,3 +201,49 @@ def rise_speed(tr: Track) -> float:
         return float("nan")
     t, z = np.array(sel).T
     return float(np.polyfit(t, z, 1)[0])
+
+
+def merge_interleaved(tracks: list[Track], *, gate_z_m: float = 0.003, gate_h_m: float = 0.008,
+                      max_log_volume: float = 0.25) -> list[Track]:
+    """Join tracks of one bubble that alternate frames (the tracker lost it for a frame, started a second
+    track, and the observations then went to either): two tracks overlapping in time, never observed at the
+    same frame, of one volume (within `max_log_volume`), and the shorter one's centres on the longer one's
+    path (linear interpolation between its observations: within `gate_z_m` vertically, and horizontally within
+    `gate_h_m` or twice the bubble's diameter, the reach of its zig-zag, which a straight line between frames
+    does not follow) at >= 80 % of its observations inside the longer one's span. Returns the tracks."""
+    while True:
+        order = sorted(range(len(tracks)), key=lambda k: -len(tracks[k].obs))
+        vol = {k: np.log(_track_volume(tracks[k])) for k in order}
+        join = None
+        for ia, a in enumerate(order):
+            A = tracks[a]
+            ta = np.asarray(A.times)
+            XA = np.array([o.centre_m for o in A.obs])
+            fa = set(A.frames)
+            gh = max(gate_h_m, 4.0 * float(np.max(np.median([o.semi_axes_m for o in A.obs], axis=0))))
+            for b in order[ia + 1:]:
+                B = tracks[b]
+                if B.times[-1] < ta[0] or B.times[0] > ta[-1] or fa.intersection(B.frames):
+                    continue
+                if abs(vol[a] - vol[b]) > max_log_volume:
+                    continue
+                tb = np.asarray(B.times)
+                inside = (tb > ta[0]) & (tb < ta[-1])
+                if inside.sum() < 2:
+                    continue
+                XB = np.array([o.centre_m for o in B.obs])[inside]
+                P = np.stack([np.interp(tb[inside], ta, XA[:, c]) for c in range(3)], 1)
+                ok = (np.abs(XB[:, 2] - P[:, 2]) < gate_z_m) & (np.linalg.norm(XB[:, :2] - P[:, :2], axis=1) < gh)
+                if ok.mean() >= 0.8:
+                    join = (a, b)
+                    break
+            if join:
+                break
+        if join is None:
+            return tracks
+        a, b = join
+        A, B = tracks[a], tracks[b]
+        rec = sorted(zip(A.frames + B.frames, A.times + B.times, A.obs + B.obs), key=lambda r: r[0])
+        tracks = [t for k, t in enumerate(tracks) if k not in (a, b)] + [
+            Track(min(A.id, B.id), [r[0] for r in rec], [r[1] for r in rec], [r[2] for r in rec])]
+        tracks.sort(key=lambda tr: tr.times[0])

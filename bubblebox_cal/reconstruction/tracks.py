@@ -24,6 +24,7 @@ class Linked:
     single_view_absorbed: int = 0
     merged_single_view: int = 0
     ghost_tracks_dropped: int = 0
+    single_view_specks: int = 0
 
 
 def link(per_frame, options) -> Linked:
@@ -39,6 +40,7 @@ def link(per_frame, options) -> Linked:
     tracks = tracking.track(groups, prior_rise_m_s=prior, rise_spread_m_s=spread, max_gap=options.max_gap)
     n_fragments = len(tracks)
     tracks = tracking.merge_fragments(tracks, prior_rise_m_s=prior)
+    tracks = tracking.merge_interleaved(tracks)
     out = Linked(tracks, prior, spread, fragments_joined=n_fragments - len(tracks))
     out.ends_trimmed = sum(_trim_ends(tr) for tr in tracks) if not mono_mode else 0
     ghosts = _ghost_tracks(tracks) if not mono_mode else set()
@@ -63,8 +65,14 @@ def link(per_frame, options) -> Linked:
                             keep.append(o)
                 mono.append((f, t, keep))
             mtr = tracking.track(mono, prior_rise_m_s=prior, rise_spread_m_s=spread, max_gap=options.max_gap)
-            tracks += [tr for tr in mtr if len(tr.obs) >= min_frames(per_frame, options)[1]
-                       and not _shadows_stereo(tr, stereo_tracks)]
+            keep_m = [tr for tr in mtr if len(tr.obs) >= min_frames(per_frame, options)[1]
+                      and not _shadows_stereo(tr, stereo_tracks)]
+            # a silhouette no camera pairs that stays under MIN_SINGLE_VIEW_DIAMETER_M is a speck (particles,
+            # debris), not a bubble the other camera missed
+            specks = [tr for tr in keep_m if shape.equivalent_diameter(tracking._track_volume(tr))
+                      < MIN_SINGLE_VIEW_DIAMETER_M]
+            out.single_view_specks += len(specks)
+            tracks += [tr for tr in keep_m if tr not in specks]
     n_stereo, n_mono = min_frames(per_frame, options)
     out.tracks = [tr for tr in tracks if len(tr.obs) >= (n_mono if tr.obs[0].monocular else n_stereo)]
     return out
@@ -116,6 +124,8 @@ def _shadows_stereo(mono, stereo_tracks) -> bool:
     return hits > 0.5 * len(mono.obs)
 
 
+# single-view tracks (stereo mode) smaller than this equivalent diameter (m) are not counted as bubbles
+MIN_SINGLE_VIEW_DIAMETER_M = 0.001
 # how far (s) a stereo track's path is extrapolated to claim a single-view silhouette: a bubble is often seen
 # whole by one camera some frames before (or after) the other; at 120 Hz that is tens of frames
 SHADOW_EXTRAPOLATE_S = 0.3

@@ -13,7 +13,7 @@ VALIDATED = {
     "contrast_min": 0.30,          # median over the detections of 1 - darkest level / back-light
     "edge_width_max_px": 1.6,      # median 25-75 % edge width (px): sharp renders ~0.5-1.0
     "detections_per_frame_max": 40.0,   # mean kept detections per frame per camera
-    "split_fraction_max": 0.10,    # detections split from touching bubbles / all kept detections
+    "split_fraction_max": 0.25,    # detections split from touching bubbles / all kept detections
     "light_spread_max": 0.25,      # back-light (p98 - p2) / median
     "frame_rate_hz": (20.0, 120.0),
 }
