@@ -11,9 +11,8 @@ import dataclasses
 import numpy as np
 
 from bubblebox_cal.geometry.ray_cache import CachedRig
-from bubblebox_cal.reconstruction import detection
+from bubblebox_cal.reconstruction import detection, vertical
 from bubblebox_cal.reconstruction import tracks as _tracks
-from bubblebox_cal.reconstruction import vertical
 from bubblebox_cal.reconstruction.frame import reconstruct_frame
 from bubblebox_cal.reconstruction.observation import Observation
 from bubblebox_cal.reconstruction.options import SHAPE_METHODS, ReconstructionError, ReconstructionOptions
