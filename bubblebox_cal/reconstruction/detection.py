@@ -16,6 +16,7 @@ import numpy as np
 DARK_LEVEL = 26.0   # 8-bit level of a back-lit bubble's rim (the silhouette threshold is halfway to the back-light)
 SEED_CONTRAST = 0.06  # a blob must be this much (fraction of the back-light, and >= SEED_MIN_DN) darker to seed
 SEED_MIN_DN = 8.0
+MIN_CONTRAST = 0.2    # a blob whose darkest level is not this much below the back-light is noise, ringing or haze
 
 
 @dataclasses.dataclass
@@ -65,7 +66,8 @@ def detect(img: np.ndarray, *, min_area_px: int = 12, threshold: float | None = 
     `adaptive` (default): blobs darker than the back-light by SEED_CONTRAST are found first; each blob's
     edge threshold is halfway between the back-light and max(its darkest level, `dark_level`), so a pale bubble
     (low contrast, turbid water) or a dark disc is cut at its own half-contrast edge, and a bubble with the
-    usual dark rim at exactly the original threshold. `adaptive=False`: the fixed threshold halfway between
+    usual dark rim at exactly the original threshold; blobs less than MIN_CONTRAST darker than the light at
+    their darkest are not bubbles (noise, deconvolution ringing, haze). `adaptive=False`: the fixed threshold halfway between
     the back-light and `dark_level` (DARK_LEVEL). `background`: the back-light, a level or a per-pixel
     model (H, W) of an uneven light (`background_model`); default the image's median."""
     img = np.asarray(img)
@@ -98,7 +100,7 @@ def detect(img: np.ndarray, *, min_area_px: int = 12, threshold: float | None = 
         bgk = float(background[y + h // 2, x + w // 2]) if field else bg
         dk = max(lo, dark_level)
         thr = 0.5 * (bgk + dk)
-        if not lo < thr:
+        if not lo < thr or lo > (1.0 - MIN_CONTRAST) * bgk:
             continue
         m = dark_mask(patch, thr) & sub
         a_seed = float(cv2.countNonZero(sub))

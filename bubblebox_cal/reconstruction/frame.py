@@ -127,7 +127,7 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
                       max_size_ratio: float = 1.35, max_ray_gap_m: float = 0.003,
                       mono_distance_m: float | None = None, rois: dict | None = None,
                       shape_method: str = "cone", backgrounds: dict | None = None,
-                      split_touching: bool = True) -> dict:
+                      split_touching: bool = True, fixed_threshold: tuple = ()) -> dict:
     """One frame -> {"bubbles": [Observation], "detections": {cam: n}, "edge": n, "overlap": n}.
 
     Observations (`observation.Observation`) in `rig`'s frame; overlap = one silhouette of a merged pair:
@@ -140,12 +140,15 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
     rays of both contours, sub-pixel edges from the images). `backgrounds`: {camera: per-pixel back-light model}
     for uneven light (`detection.background_model`). `split_touching`: silhouettes that look like two bubbles
     are split along their distance-transform saddle (`detection.split_touching`); the parts are matched like
-    any silhouette, their observations positioned but not sized (the cut is not an edge)."""
+    any silhouette, their observations positioned but not sized (the cut is not an edge). `fixed_threshold`:
+    cameras detected with the fixed dark-rim threshold (deconvolved frames: their ringing breaks a blob's
+    darkest level, and deblurring was validated with the fixed one)."""
     if shape_method not in SHAPE_METHODS:
         raise ReconstructionError(f"shape_method {shape_method!r}: use one of {SHAPE_METHODS}")
     dets, n_edge = {}, 0
     for c in cams:
-        ds = detection.detect(images[c], background=None if backgrounds is None else backgrounds.get(c))
+        ds = detection.detect(images[c], background=None if backgrounds is None else backgrounds.get(c),
+                              adaptive=c not in fixed_threshold)
         if split_touching and len(cams) == 2:
             ds = [p for d in ds for p in (detection.split_touching(d) if merged_silhouette(d) else [d])]
         cut = [d.touches_edge or (rois is not None and rois.get(c) is not None

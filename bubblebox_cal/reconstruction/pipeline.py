@@ -59,7 +59,8 @@ def reconstruct(rig, session, options: ReconstructionOptions | None = None, *, p
             images = {c: pre.apply(c, images[c])[0] for c in cams}
         return reconstruct_frame(rig, images, cams, mono_distance_m=opt.mono_distance_m, rois=rois,
                                  shape_method=opt.shape_method, gate_px=opt.epipolar_gate_px,
-                                 max_ray_gap_m=opt.max_ray_gap_m, backgrounds=backgrounds)
+                                 max_ray_gap_m=opt.max_ray_gap_m, backgrounds=backgrounds,
+                                 fixed_threshold=tuple(c for c in cams if pre is not None and pre.deblurs(c)))
 
     stats = FrameStats(cams, list(idx), times)
     stats.light_spread = light_spread

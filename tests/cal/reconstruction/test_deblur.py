@@ -32,10 +32,12 @@ def blur(img, k, seed=0, noise=NOISE_DN):
 
 
 def area_errors(img, ref):
-    """Per bubble of `ref` (sharp): |area - sharp area| / sharp area of the pipeline detector's silhouette
+    """Per bubble of `ref` (sharp): |area - sharp area| / sharp area of the fixed-threshold detector's silhouette
     (1.0 when the bubble is lost)."""
     def dets(im):
-        ds = [d for d in detection.detect(im) if not d.touches_edge]
+        # one fixed silhouette level for the sharp, blurred and deconvolved images (the pipeline detects
+        # deconvolved frames with it: their ringing breaks the adaptive detector's darkest-level estimate)
+        ds = [d for d in detection.detect(im, adaptive=False) if not d.touches_edge]
         return np.array([d.centre_px for d in ds]).reshape(-1, 2), np.array([d.area_px for d in ds])
     C0, A0 = dets(ref.astype(np.uint8))
     C, A = dets(img)
