@@ -10,11 +10,11 @@ import numpy as np
 
 # the range the matrix covers (figures of the matrix cells, benchmarks/reconstruction_matrix.py)
 VALIDATED = {
-    "contrast_min": 0.30,          # median over the detections of 1 - darkest level / back-light
-    "edge_width_max_px": 1.6,      # median 25-75 % edge width (px): sharp renders ~0.5-1.0
-    "detections_per_frame_max": 40.0,   # mean kept detections per frame per camera
-    "split_fraction_max": 0.25,    # detections split from touching bubbles / all kept detections
-    "light_spread_max": 0.25,      # back-light (p98 - p2) / median
+    "contrast_min": 0.30,          # median of 1 - darkest level / back-light (matrix: 0.31-1.0)
+    "edge_width_max_px": 1.25,     # median edge ramp width (px): the matrix cells 0.48-1.16 (no blur cell)
+    "detections_per_frame_max": 40.0,   # mean kept detections per frame per camera (matrix: up to 39.9)
+    "split_fraction_max": 0.18,    # split from touching bubbles / kept detections (matrix: up to 0.172)
+    "light_spread_max": 0.15,      # back-light (p98 - p2) / median (matrix: 0 and 0.139)
     "frame_rate_hz": (20.0, 120.0),
 }
 
