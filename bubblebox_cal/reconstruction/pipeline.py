@@ -11,8 +11,8 @@ import dataclasses
 import numpy as np
 
 from bubblebox_cal.geometry.ray_cache import CachedRig
+from bubblebox_cal.reconstruction import detection, uncertainty, vertical
 from bubblebox_cal.reconstruction import tracks as _tracks
-from bubblebox_cal.reconstruction import uncertainty, vertical
 from bubblebox_cal.reconstruction.frame import reconstruct_frame
 from bubblebox_cal.reconstruction.observation import Observation
 from bubblebox_cal.reconstruction.options import SHAPE_METHODS, ReconstructionError, ReconstructionOptions
@@ -59,6 +59,8 @@ class FramePlan:
     times: list
     preprocessor: object = None
     rois: dict | None = None
+    backgrounds: dict | None = None     # per-camera back-light model (`detection`), None: uniform light
+    light_spread: dict | None = None    # {camera: the back-light's relative unevenness}, for the validity check
 
 
 def cached_rig(rig):
@@ -81,7 +83,8 @@ def plan_frames(rig, session, opt: ReconstructionOptions) -> FramePlan:
     times = _frame_times(session, cams[0], idx, opt.fps)
     pre = _fit_preprocessor(session, idx, _reader(rig, session, cams), opt)
     rois = {c: pre.roi(c) for c in cams} if pre is not None and opt.roi is not None else None
-    return FramePlan(opt, list(idx), times, pre, rois)
+    backgrounds, light_spread = _background_models(idx, _reader(rig, session, cams), pre, cams)
+    return FramePlan(opt, list(idx), times, pre, rois, backgrounds, light_spread)
 
 
 def _reader(rig, session, cams):
@@ -101,6 +104,7 @@ def frame_function(rig, session, plan: FramePlan):
     opt, pre, rois = plan.options, plan.preprocessor, plan.rois
     cams = opt.cams
     read = _reader(rig, session, cams)
+    fixed = tuple(c for c in cams if pre is not None and pre.deblurs(c))
 
     def one(f):
         images = read(f)
@@ -108,7 +112,8 @@ def frame_function(rig, session, plan: FramePlan):
             images = {c: pre.apply(c, images[c])[0] for c in cams}
         return reconstruct_frame(rig, images, cams, mono_distance_m=opt.mono_distance_m, rois=rois,
                                  shape_method=opt.shape_method, gate_px=opt.epipolar_gate_px,
-                                 max_ray_gap_m=opt.max_ray_gap_m)
+                                 max_ray_gap_m=opt.max_ray_gap_m, backgrounds=plan.backgrounds,
+                                 fixed_threshold=fixed)
     return one
 
 
@@ -121,6 +126,7 @@ def link_frames(rig, plan: FramePlan, per_frame, *, calibration=None) -> dict:
     if [f for f, _, _ in per_frame] != list(plan.frames):
         raise ReconstructionError("link_frames: the frame results do not cover the plan's frames in order")
     stats = FrameStats(opt.cams, list(plan.frames), list(plan.times))
+    stats.light_spread = plan.light_spread
     obs = []
     for f, t, r in per_frame:
         stats.add(r)
@@ -203,6 +209,22 @@ def _frame_times(session, cam, idx, fps) -> list:
             ts = f / fps
         times.append(float(ts))
     return times
+
+
+def _background_models(idx, read, pre, cams, n: int = 9):
+    """Per camera the back-light model from `n` frames spread over the sequence (`detection.background_model`):
+    ({camera: model, only for uneven light}, {camera: relative spread of the light})."""
+    k = np.unique(np.linspace(0, len(idx) - 1, min(n, len(idx))).astype(int))
+    frames = [read(idx[i]) for i in k]
+    if pre is not None:
+        frames = [{c: pre.apply(c, im[c])[0] for c in cams} for im in frames]
+    models, spread = {}, {}
+    for c in cams:
+        m, sp = detection.background_model([im[c] for im in frames])
+        spread[c] = sp
+        if m is not None:
+            models[c] = m
+    return (models or None), spread
 
 
 def _fit_preprocessor(session, idx, read, opt):

@@ -8,6 +8,16 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 INFEASIBLE = 1e6
+REF_INTERVAL_S = 0.05   # the frame interval (20 Hz, the paper's) the per-frame gates are given for
+# at shorter intervals the gates shrink with the interval (a bubble moves less between frames), down to these
+# fractions (the position noise of one observation does not shrink with the frame rate)
+GATE_FLOOR_Z, GATE_FLOOR_H = 0.5, 0.4
+
+
+def gate_scale(dt: float, floor: float) -> float:
+    """Factor on a per-frame gate for a step of `dt` seconds: dt / REF_INTERVAL_S down to `floor`, 1 at and
+    above the reference interval (longer steps are handled by each gate's own growth with dt)."""
+    return float(min(1.0, max(dt / REF_INTERVAL_S, floor)))
 
 
 @dataclasses.dataclass
@@ -80,7 +90,8 @@ def track(frames: list[tuple[int, float, list[dict]]], *, gate_z_m: float = 0.00
     x dt for a track seen once, predicted with the rise prior) and `gate_h_m` horizontally (the zig-zag is not
     predicted), its volume within `max_log_volume_step` of the track's median volume, volume similarity
     breaking ties (minimum total cost per frame, Hungarian);
-    tracks unseen for more than `max_gap` frames end."""
+    tracks unseen for more than `max_gap` frames end. The gates are for a 20 Hz frame interval: at shorter
+    steps they shrink with the step (`gate_scale`), so that at 120 Hz a track does not reach a neighbour."""
     active: list[Track] = []
     done: list[Track] = []
     next_id = 0
@@ -96,8 +107,9 @@ def track(frames: list[tuple[int, float, list[dict]]], *, gate_z_m: float = 0.00
             for i, tr in enumerate(active):
                 pred = tr.predict(t, prior_rise_m_s)
                 dt = t - tr.times[-1]
-                gz = gate_z_m + (3.0 * rise_spread_m_s * dt if len(tr.obs) < 2 else 0.0)
-                gh = gate_h_m * max(1.0, dt * 20.0) ** 0.5
+                gz = gate_z_m * gate_scale(dt, GATE_FLOOR_Z) + (3.0 * rise_spread_m_s * dt if len(tr.obs) < 2
+                                                                 else 0.0)
+                gh = gate_h_m * gate_scale(dt, GATE_FLOOR_H) * max(1.0, dt / REF_INTERVAL_S) ** 0.5
                 ez = np.abs(X[:, 2] - pred[2]) / gz
                 eh = np.linalg.norm(X[:, :2] - pred[:2], axis=1) / gh
                 dv = np.abs(lv - np.log(_track_volume(tr)))
@@ -189,3 +201,49 @@ def rise_speed(tr: Track) -> float:
         return float("nan")
     t, z = np.array(sel).T
     return float(np.polyfit(t, z, 1)[0])
+
+
+def merge_interleaved(tracks: list[Track], *, gate_z_m: float = 0.003, gate_h_m: float = 0.008,
+                      max_log_volume: float = 0.25) -> list[Track]:
+    """Join tracks of one bubble that alternate frames (the tracker lost it for a frame, started a second
+    track, and the observations then went to either): two tracks overlapping in time, never observed at the
+    same frame, of one volume (within `max_log_volume`), and the shorter one's centres on the longer one's
+    path (linear interpolation between its observations: within `gate_z_m` vertically, and horizontally within
+    `gate_h_m` or twice the bubble's diameter, the reach of its zig-zag, which a straight line between frames
+    does not follow) at >= 80 % of its observations inside the longer one's span. Returns the tracks."""
+    while True:
+        order = sorted(range(len(tracks)), key=lambda k: -len(tracks[k].obs))
+        vol = {k: np.log(_track_volume(tracks[k])) for k in order}
+        join = None
+        for ia, a in enumerate(order):
+            A = tracks[a]
+            ta = np.asarray(A.times)
+            XA = np.array([o.centre_m for o in A.obs])
+            fa = set(A.frames)
+            gh = max(gate_h_m, 4.0 * float(np.max(np.median([o.semi_axes_m for o in A.obs], axis=0))))
+            for b in order[ia + 1:]:
+                B = tracks[b]
+                if B.times[-1] < ta[0] or B.times[0] > ta[-1] or fa.intersection(B.frames):
+                    continue
+                if abs(vol[a] - vol[b]) > max_log_volume:
+                    continue
+                tb = np.asarray(B.times)
+                inside = (tb > ta[0]) & (tb < ta[-1])
+                if inside.sum() < 2:
+                    continue
+                XB = np.array([o.centre_m for o in B.obs])[inside]
+                P = np.stack([np.interp(tb[inside], ta, XA[:, c]) for c in range(3)], 1)
+                ok = (np.abs(XB[:, 2] - P[:, 2]) < gate_z_m) & (np.linalg.norm(XB[:, :2] - P[:, :2], axis=1) < gh)
+                if ok.mean() >= 0.8:
+                    join = (a, b)
+                    break
+            if join:
+                break
+        if join is None:
+            return tracks
+        a, b = join
+        A, B = tracks[a], tracks[b]
+        rec = sorted(zip(A.frames + B.frames, A.times + B.times, A.obs + B.obs), key=lambda r: r[0])
+        tracks = [t for k, t in enumerate(tracks) if k not in (a, b)] + [
+            Track(min(A.id, B.id), [r[0] for r in rec], [r[1] for r in rec], [r[2] for r in rec])]
+        tracks.sort(key=lambda tr: tr.times[0])
