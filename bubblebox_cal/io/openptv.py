@@ -2,14 +2,26 @@
 point and distance, glass vector), `cam.addpar` (Brown + affine distortion) and the multimedia parameters of
 `ptv.par` (image size, pixel size, n1 air / n2 glass / n3 water, glass thickness).
 
-Conventions (liboptv `img_coord`, `flat_to_dist`, `distort_brown_affin`, `metric_to_pixel`): millimetres; the
-OpenPTV camera frame has y up and looks along -z, so camera (OpenCV axes) = diag(1, -1, -1) · dm^T (X - X0);
-metric image coordinates x = -cc p_x / p_z + xh, y likewise + yh, pixel u = scx x / pix_x + imx / 2,
-v = -y / pix_y + imy / 2 (OpenPTV's pixel coordinates are taken to be OpenCV's). Distortion k1..k3 on the metric
-radius -> OpenCV k * cc^(2i); p1, p2 -> OpenCV (-p2, p1) * cc (y flipped, OpenCV's p1 multiplies 2xy in x); scx
-scales fx; a shear `she` has no OpenCV equivalent and is refused. OpenPTV distorts about the image centre,
-OpenCV about the principal point: with both distortion and xh, yh the conversion is checked over the image and
-refused past `MAX_CONVERSION_PX`.
+Conventions (liboptv `img_coord`, `flat_to_dist`, `distort_brown_affin`, `metric_to_pixel`, checked against the
+`optv` package itself in tests/cal/io/test_openptv.py): millimetres; the rotation is the one OpenPTV uses, built
+from the angles (omega, phi, kappa) of the .ori's second line, dm = Rx(omega) Ry(phi) Rz(kappa) (liboptv re-computes
+dm from the angles on reading; the printed matrix, 7 decimals, must agree with them to `MAX_DM_MISMATCH` or the file
+is refused as inconsistent); the OpenPTV camera frame has y up and looks along -z, so camera (OpenCV axes) =
+diag(1, -1, -1) · dm^T (X - X0); metric image coordinates x = -cc p_x / p_z + xh, y likewise + yh, OpenPTV pixel
+u = scx x / pix_x + imx / 2, v = -y / pix_y + imy / 2.
+
+Pixel origin: OpenPTV's pixel coordinates put the *corner* of the first pixel at 0 (its target recognition reports
+a blob centred on pixel column i at u = i + 0.5, and the principal point with xh = 0 is the geometric image centre
+imx / 2); OpenCV's (and bubblebox's) put the *centre* of the first pixel at 0. So bubblebox pixel = OpenPTV pixel
+- 0.5 in both axes: cx = (imx - 1) / 2 + scx xh / pix_x, cy = (imy - 1) / 2 - yh / pix_y.
+
+Distortion k1..k3 on the metric radius -> OpenCV k * cc^(2i); p1, p2 -> OpenCV (-p2, p1) * cc (y flipped, OpenCV's
+p1 multiplies 2xy in x); scx scales x only (fx = scx cc / pix_x), as liboptv's `correct_brown_affin` (used by its
+ray tracing and triangulation) has it; note that optv 0.3.2's forward `distort_brown_affine` / `image_coordinates`
+scales y by scx too, so for scx != 1 OpenPTV's own projection and back-projection disagree by (scx - 1) times the
+distance from the image centre -- this importer follows the back-projection. A shear `she` has no OpenCV equivalent
+and is refused. OpenPTV distorts about the image centre, OpenCV about the principal point: with both distortion and
+xh, yh the conversion is checked over the image and refused past `MAX_CONVERSION_PX`.
 
 Glass: the glass vector g (world, mm) puts the water-side glass surface on the plane g·X = |g|², the glass
 (thickness d) on the camera's side of it; in the camera frame the port normal is -dm^T g/|g| (into the water)
@@ -28,6 +40,7 @@ from bubblebox_cal.geometry.lenses.models import LensModel
 from bubblebox_cal.io.calibmar import CameraFileError
 
 MAX_CONVERSION_PX = 0.01
+MAX_DM_MISMATCH = 1e-5        # the .ori prints dm with 7 decimals
 _F = np.diag([1.0, -1.0, -1.0])
 
 
@@ -88,11 +101,16 @@ def read_openptv(ori, addpar=None, ptv_par=None, camera_index: int = 0) -> tuple
                            "it explicitly")
     v = _numbers(ori, 18)
     X0 = np.array(v[0:3])
-    dm = np.array(v[6:15]).reshape(3, 3)
+    dm_file = np.array(v[6:15]).reshape(3, 3)
+    dm = rotation_from_angles(*v[3:6])
     xh, yh, cc = v[15], v[16], v[17]
     g = np.array(v[18:21]) if len(v) >= 21 else np.zeros(3)
-    if abs(np.linalg.det(dm) - 1) > 1e-6 or np.abs(dm @ dm.T - np.eye(3)).max() > 1e-6:
+    if abs(np.linalg.det(dm_file) - 1) > 1e-6 or np.abs(dm_file @ dm_file.T - np.eye(3)).max() > 1e-6:
         raise OpenPTVError(f"{ori}: lines 3-5 are not a rotation matrix")
+    if np.abs(dm_file - dm).max() > MAX_DM_MISMATCH:
+        raise OpenPTVError(f"{ori}: the rotation matrix (lines 3-5) is not the one of the angles omega, phi, kappa "
+                           f"(line 2; OpenPTV uses the angles), differing by {np.abs(dm_file - dm).max():.2g}; "
+                           "fix the angles or the matrix")
     if cc == 0:
         raise OpenPTVError(f"{ori}: principal distance cc is 0")
     a = _numbers(addpar, 7) if addpar.is_file() else [0, 0, 0, 0, 0, 1, 0]
@@ -102,7 +120,9 @@ def read_openptv(ori, addpar=None, ptv_par=None, camera_index: int = 0) -> tuple
     par = read_ptv_par(ptv_par, camera_index)
     cc_abs = abs(cc)
     fx, fy = scx * cc_abs / par["pix_x"], cc_abs / par["pix_y"]
-    cx, cy = par["imx"] / 2 + scx * xh / par["pix_x"], par["imy"] / 2 - yh / par["pix_y"]
+    # OpenPTV pixel coordinates have the first pixel's corner at 0, OpenCV's its centre (module docstring)
+    cx = (par["imx"] - 1) / 2 + scx * xh / par["pix_x"]
+    cy = (par["imy"] - 1) / 2 - yh / par["pix_y"]
     dist = [k1 * cc_abs**2, k2 * cc_abs**4, -p2 * cc_abs, p1 * cc_abs, k3 * cc_abs**6]
     lens = LensModel("FULL_OPENCV", [fx, fy, cx, cy, dist[0], dist[1], dist[2], dist[3], dist[4], 0, 0, 0],
                      par["imx"], par["imy"])
@@ -123,6 +143,15 @@ def read_openptv(ori, addpar=None, ptv_par=None, camera_index: int = 0) -> tuple
     return Camera(lens, housing), world_from_camera
 
 
+def rotation_from_angles(omega: float, phi: float, kappa: float) -> np.ndarray:
+    """OpenPTV's dm (liboptv `rotation_matrix`): Rx(omega) Ry(phi) Rz(kappa)."""
+    co, so, cp, sp, ck, sk = np.cos(omega), np.sin(omega), np.cos(phi), np.sin(phi), np.cos(kappa), np.sin(kappa)
+    rx = np.array([[1, 0, 0], [0, co, -so], [0, so, co]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    rz = np.array([[ck, -sk, 0], [sk, ck, 0], [0, 0, 1]])
+    return rx @ ry @ rz
+
+
 def _check_conversion(lens, k, principal, par, where):
     """Max pixel difference of OpenPTV's own distortion and the converted OpenCV model over the image."""
     k1, k2, k3, p1, p2, scx = k
@@ -135,8 +164,8 @@ def _check_conversion(lens, k, principal, par, where):
     rad = k1 * r2 + k2 * r2**2 + k3 * r2**3
     x1 = x + x * rad + p1 * (r2 + 2 * x * x) + 2 * p2 * x * y
     y1 = y + y * rad + p2 * (r2 + 2 * y * y) + 2 * p1 * x * y
-    u = scx * x1 / par["pix_x"] + par["imx"] / 2
-    v = -y1 / par["pix_y"] + par["imy"] / 2
+    u = scx * x1 / par["pix_x"] + (par["imx"] - 1) / 2
+    v = -y1 / par["pix_y"] + (par["imy"] - 1) / 2
     d = np.c_[xf / cc, -yf / cc, np.ones_like(xf)]
     px = lens.project(d, check_image=False)[0]
     err = float(np.nanmax(np.hypot(px[:, 0] - u, px[:, 1] - v)))
@@ -146,4 +175,4 @@ def _check_conversion(lens, k, principal, par, where):
                            f"(> {MAX_CONVERSION_PX} px); bubblebox cannot hold it exactly")
 
 
-__all__ = ["OpenPTVError", "read_openptv", "read_ptv_par", "find_ptv_par"]
+__all__ = ["OpenPTVError", "read_openptv", "read_ptv_par", "find_ptv_par", "rotation_from_angles"]
