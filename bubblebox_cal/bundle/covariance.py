@@ -9,6 +9,9 @@ Coordinates (those of `calibration.adjustment.Adjustment.local_jacobian`):
 - `pose`: `rig_from_camera` moved by a small rotation about the rig axes through the camera centre,
   R' = exp([r]x) R (rx, ry, rz, rad), and a translation t' = t + (tx, ty, tz) (m).
 The target poses are nuisance parameters and are marginalised out (the camera block of the full covariance).
+A shared interface (`interface[cam0+cam1].*`, `--tie`) has no block: the calibration carries it into the tied
+cameras' `housing` parameters, correlated with their poses (`Adjustment.camera_covariance`; pass its
+`AdjustmentResult.camera_covariance` to `section`), so `perturbed_rig` moves the shared plane correctly.
 numpy only (the loader's dependencies): it is read on the box.
 """
 from __future__ import annotations

@@ -114,6 +114,9 @@ class AdjustmentResult:
     f_scale_px: float = 1.0
     robust_cost: float = float("nan")   # the solver's robust cost (sum of loss(r^2)/2 scaled), at the solution
     n_rejected_steps: int = 0           # trial steps outside a parameter's domain, turned back
+    # (names, covariance) of the camera parameters with each shared interface carried into the tied cameras'
+    # housing parameters (`Adjustment.camera_covariance`): what the bundle's calibration_covariance holds
+    camera_covariance: tuple[list[str], np.ndarray] | None = None
 
     def std_of(self, block_prefix: str) -> dict[str, float]:
         return {n: float(s) for n, s in zip(self.parameter_names, self.std) if n.startswith(block_prefix)}
@@ -474,7 +477,47 @@ class Adjustment:
             status=res.message if res is not None else "nothing to estimate",
             values=self.absolute_values(x), starts=self.absolute_values(self.x0),
             loss=getattr(self, "loss", "linear"), f_scale_px=getattr(self, "f_scale_px", 1.0),
-            robust_cost=float(res.cost) if res is not None else 0.0, n_rejected_steps=self.n_rejected_steps)
+            robust_cost=float(res.cost) if res is not None else 0.0, n_rejected_steps=self.n_rejected_steps,
+            camera_covariance=self.camera_covariance(x, cov))
+
+    def camera_covariance(self, x, cov) -> tuple[list[str], np.ndarray]:
+        """(names, covariance A cov A^T): the adjustment's covariance (local coordinates) with every shared
+        interface's parameters replaced by the tied cameras' own housing parameters (`housing[cam].normal_a`, ...,
+        the housing's `apply_update` delta around its value at `x`), which follow the interface and the camera's
+        pose: d housing_c = M_c d interface + P_c d pose_c, the same chain `local_jacobian` uses (M_c
+        `_interface_chain`; P_c the pose's effect on a plane fixed in the rig frame). A tied camera whose pose
+        is estimated gets its housing rows even when the interface is held fixed (its housing, in its own frame,
+        moves with the pose). Other parameters are passed through; target poses stay (the section drops them)."""
+        names = list(self.parameter_names)
+        cov = np.asarray(cov, float)
+        if not self.tied or cov.shape != (len(names), len(names)):
+            return names, cov
+        keep = [i for i, nm in enumerate(names) if not nm.startswith("interface[")]
+        rows = [np.eye(len(names))[i] for i in keep]
+        out = [names[i] for i in keep]
+        cam_poses = self.camera_poses_at(x)
+        cams = self.cameras_at(x, cam_poses)
+        for c in self.names:
+            key = self.tied.get(c)
+            if key is None:
+                continue
+            bi, bp = self._interface_block.get(key), self._pose_block.get(c)
+            h = cams[c].housing
+            T = cam_poses[c]
+            n_rig, _, _ = self.interface_at(x, key)
+            Bk = np.stack(tangent_basis(h.normal))
+            A = np.zeros((len(h.param_names), len(names)))
+            if bi is not None:
+                A[:, bi.start:bi.stop] = self._interface_chain(x, key, bi, T, Bk, False)
+            if bp is not None:
+                A[:2, bp.start:bp.start + 3] = Bk @ T[:3, :3].T @ _skew(n_rig[None])[0]
+                A[2, bp.start + 3:bp.stop] = -n_rig
+            for k, pn in enumerate(h.param_names):
+                if np.any(A[k]):
+                    rows.append(A[k])
+                    out.append(f"housing[{c}].{pn}")
+        A = np.array(rows)
+        return out, A @ cov @ A.T
 
     def absolute_values(self, x) -> list[float]:
         """Every parameter's absolute value at `x` (parameter order): lens parameters and poses as they are;

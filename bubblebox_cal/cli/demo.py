@@ -206,7 +206,7 @@ def _bundle_step(ctx) -> str:
                              source_name=ctx["water-session"]["session"])
     from bubblebox_cal.bundle.covariance import section as covariance_section
 
-    cov = covariance_section(r.parameter_names, r.covariance, rms_px=r.rms_px)
+    cov = covariance_section(*(r.camera_covariance or (r.parameter_names, r.covariance)), rms_px=r.rms_px)
     doc, path = build_bundle(rig, out=out / "bundle", water=float(ctx["vrig"].water_index), method="calibration",
                              calibration_covariance=cov,
                              observations=obs, board=parse_target(DEMO_TARGET), profile=profile,

@@ -70,7 +70,7 @@ def run(args) -> int:
 
     r = rep.result
     # the camera parameters' covariance, which `bundle import --rig result.json` carries into the bundle
-    cov = covariance.section(r.parameter_names, r.covariance, rms_px=r.rms_px)
+    cov = covariance.section(*(r.camera_covariance or (r.parameter_names, r.covariance)), rms_px=r.rms_px)
     extra = {covariance.FIELD: cov} if cov is not None else None
     if args.world_board is not None:
         r = rep.result
