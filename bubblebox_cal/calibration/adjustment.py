@@ -516,7 +516,7 @@ class Adjustment:
                 if np.any(A[k]):
                     rows.append(A[k])
                     out.append(f"housing[{c}].{pn}")
-        A = np.array(rows)
+        A = np.array(rows).reshape(len(rows), len(names))
         return out, A @ cov @ A.T
 
     def absolute_values(self, x) -> list[float]:
