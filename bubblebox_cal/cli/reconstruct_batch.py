@@ -45,7 +45,7 @@ def run(args) -> int:
     from pathlib import Path
 
     from bubblebox_cal.cli.reconstruct import bundle_and_options, summary_line, write_result
-    from bubblebox_cal.reconstruction import batch, cluster, cruise, vertical
+    from bubblebox_cal.reconstruction import batch, cluster, cruise, uncertainty, vertical
     from bubblebox_cal.reconstruction.outputs import merged_summary
     from bubblebox_cal.reconstruction.pipeline import with_world_fields
     from bubblebox_core.cli import emit
@@ -60,6 +60,9 @@ def run(args) -> int:
         raise InputError(f"--scheduler {args.scheduler!r}: give the scheduler's address, e.g. tcp://host:8786")
     world = vertical.world_frame(rig)   # refuses a bundle without a world frame before any work
     rig_world = rig.in_world(world["world_from_rig"])
+    # the error bars' calibration share, in the world frame, as `reconstruct` (reconstruct_bundle) makes it
+    calibration = (uncertainty.CalibrationCovariance.from_bundle(rig, world["world_from_rig"], options.cams)
+                   if options.error_bars and not options.mono else None)
     out = Path(args.out)
     if out.resolve() == Path(args.cruise_dir).resolve() or Path(args.cruise_dir).resolve() in out.resolve().parents:
         raise InputError(f"--out {out}: inside CRUISE_DIR; give an output folder outside the cruise's data")
@@ -90,7 +93,8 @@ def run(args) -> int:
 
     try:
         st = cluster.run_segments(jobs, store, rig_world, scheduler=args.scheduler, n_workers=args.workers_embedded,
-                                  progress=(lambda n: bar.update(n)) if bar else None, sequence_done=sequence_done)
+                                  progress=(lambda n: bar.update(n)) if bar else None, sequence_done=sequence_done,
+                                  calibration=calibration)
     finally:
         if bar:
             bar.close()

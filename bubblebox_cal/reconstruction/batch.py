@@ -184,10 +184,12 @@ def plan_sequence(root, rig_world, rig_identity: str, options, segment_frames: i
     return SequenceJob(root.name, root, plan, tasks)
 
 
-def merge(job: SequenceJob, store: SegmentStore, rig_world) -> dict:
+def merge(job: SequenceJob, store: SegmentStore, rig_world, calibration=None) -> dict:
     """The sequence's result from its stored segments: observations in frame order, tracked once over the whole
     sequence (`pipeline.link_frames`), as `pipeline.reconstruct` returns it (without its per-frame
-    "observations", which the output folder does not need: this also runs on a worker and travels back)."""
+    "observations", which the output folder does not need: this also runs on a worker and travels back).
+    `calibration`: the bundle's covariance in `rig_world`'s frame (`uncertainty.CalibrationCovariance`) for the
+    error bars' calibration share, as `reconstruct_bundle` passes it (None: that share is reported missing)."""
     t_of = dict(zip(job.plan.frames, job.plan.times))
     per_frame = []
     for task in job.tasks:
@@ -197,7 +199,7 @@ def merge(job: SequenceJob, store: SegmentStore, rig_world) -> dict:
                 f"{store.path(task)}: segment {task.name} is missing or unreadable (damaged storage?); delete the "
                 "file and rerun the same command: only that segment is computed again")
         per_frame += [(f, t_of[f], r) for f, r in res]
-    result = pipeline.link_frames(pipeline.cached_rig(rig_world), job.plan, per_frame)
+    result = pipeline.link_frames(pipeline.cached_rig(rig_world), job.plan, per_frame, calibration=calibration)
     result.pop("observations", None)
     return result
 

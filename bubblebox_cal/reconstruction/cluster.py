@@ -34,12 +34,13 @@ class BatchStats:
 
 def run_segments(jobs: list[SequenceJob], store: SegmentStore, rig_world, *, scheduler: str | None = None,
                  n_workers: int | None = None, progress=None, sequence_done=None,
-                 purpose: str = "reconstruct-batch", client=None) -> BatchStats:
+                 purpose: str = "reconstruct-batch", client=None, calibration=None) -> BatchStats:
     """Compute every segment of `jobs` not yet in `store` (on `client`'s cluster when given, else on the
     scheduler at `scheduler`, else on an embedded LocalCluster of `n_workers` processes), and track each
     sequence once it is complete. `progress(frames)` after each stored segment (and once for the reused ones);
     `sequence_done(job, result)` with each sequence's result (`batch.merge`), in the order they complete.
-    With every segment stored already no cluster is started: the sequences are tracked here."""
+    With every segment stored already no cluster is started: the sequences are tracked here. `calibration`:
+    the bundle's covariance for the error bars, passed to `batch.merge`."""
     t0 = time.monotonic()
     st = BatchStats(segments_total=sum(len(j.tasks) for j in jobs), scheduler=scheduler)
     pending = {}
@@ -54,7 +55,7 @@ def run_segments(jobs: list[SequenceJob], store: SegmentStore, rig_world, *, sch
     if not pending:
         for j in jobs:
             if sequence_done:
-                sequence_done(j, merge(j, store, rig_world))
+                sequence_done(j, merge(j, store, rig_world, calibration))
         st.wall_s = time.monotonic() - t0
         return st
     distributed = require_dask_distributed(purpose)
@@ -70,7 +71,8 @@ def run_segments(jobs: list[SequenceJob], store: SegmentStore, rig_world, *, sch
         ac = distributed.as_completed()
 
         def track(job):
-            fut = client.submit(merge, job, store, rig_world, key=f"bubblebox-track-{job.tasks[0].key}-{job.name}",
+            fut = client.submit(merge, job, store, rig_world, calibration,
+                                key=f"bubblebox-track-{job.tasks[0].key}-{job.name}",
                                 pure=False, priority=1 - order[job.name])
             links[fut] = job
             ac.add(fut)

@@ -276,7 +276,7 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
             vol = shape.ellipsoid_volume(h, h, v)
             placed_by.setdefault(j, []).append((i, Observation(centre_m=X[q], semi_axes_m=np.array([h, h, v]),
                                                                volume_m3=vol, volume_noprior_m3=vol, overlap=True,
-                                                               sized=False)))
+                                                               sized=False, first_view=c1)))
         for j in hits:
             placed = placed_by.get(j, [])
             if placed and len(placed) >= (1 if merged[c2][j] else 2):

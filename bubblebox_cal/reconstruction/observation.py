@@ -13,7 +13,8 @@ class Observation:
     centre_m (3,), semi_axes_m (3,: two horizontal, then vertical), volume_m3 (with the prior: a vertical
     symmetry axis), volume_noprior_m3 (largest vertical-axis ellipsoid inside both viewing cones).
     monocular: seen in one view only (`camera`; its depth is a guess, `ray` = (origin, direction) of its centre).
-    overlap: one silhouette of a pair merged in the other view (position from its chord, size not used).
+    overlap: one silhouette of a pair merged in the other view (position from its chord, size not used;
+    `first_view`: the camera of the clean silhouette, whose centre ray the position lies on).
     sized: its size may enter the bubble's volume. positioned: its centre is a 3D measurement.
     merged: a single-view silhouette that looks like two bubbles. shape_failed: the cone fit failed (no size).
     volume_moments_m3: the second-moment volume where the cone fit replaced it.
@@ -31,6 +32,7 @@ class Observation:
     sized: bool = True
     positioned: bool = True
     camera: str | None = None
+    first_view: str | None = None
     ray: tuple | None = None
     merged: bool = False
     shape_failed: bool = False

@@ -40,6 +40,8 @@ RIM_SAMPLES = 16
 # edge-location uncertainty (px) of a silhouette, persistent over a track (threshold, blur and pixelisation bias
 # the same bubble the same way in every frame); measured on the bubble simulator (docs/reconstruction-outputs.md)
 EDGE_SIGMA_PX = 0.03
+_FULL_REFIT = False
+GN_STEPS = 2     # Gauss-Newton steps from the nominal fit per principal direction (_responses)
 MEDIAN_EFFICIENCY = float(np.sqrt(np.pi / 2))   # standard error of a median / that of a mean (normal data)
 MISSING = ("the bundle carries no calibration covariance (`calibration_covariance`): the calibration share of "
            "every error bar (`*_std_calibration`, and so `*_std`) is NaN, not zero; rebuild the bundle from a "
@@ -186,7 +188,11 @@ def _line_ends(tr):
 class _Probe:
     """One bubble's pixels: the rim of its spheroid in both views, once where its representative observation
     is (for the size: the sized observation nearest the row's volume, which the median picks) and once at the
-    row's mean centre (for the mean position), and the pixels of the two ends of its z(t) line."""
+    row's mean centre of its clean observations (for the mean position), the pixels of the two ends of its
+    z(t) line, and the two centre pixels of each overlap observation (a centre on the chord of a merged
+    silhouette: triangulated from the clean view's centre pixel and the chord's midpoint, which lies on the
+    refractive epipolar curve of that pixel -- so it moves along the clean view's ray when the calibration
+    changes, not as a spheroid's centre does)."""
 
     def __init__(self, row, tr, rig, cams):
         use = [o for o in tr.obs if o.sized and not o.monocular] or [o for o in tr.obs if o.positioned]
@@ -197,13 +203,26 @@ class _Probe:
         self.ok = bool(np.isfinite(a_h * a_v) and a_h > 0 and a_v > 0 and ends is not None)
         if not self.ok:
             return
+        self.a_h, self.a_v = a_h, a_v
         self.dt = ends[1] - ends[0]
-        self.c0 = {"size": np.asarray(o.centre_m, float), "centre": np.asarray(row["mean_centre_m"], float)}
-        pts = np.vstack([ends[2], ends[3]])
-        self.rim = {"size": {}, "centre": {}}
-        self.ends = {}
+        ov = [ob for ob in tr.obs if ob.overlap and ob.first_view in cams]
+        clean = [np.asarray(ob.centre_m, float) for ob in tr.obs if not ob.overlap]
+        self.n = len(tr.obs)
+        self.n_clean = len(clean) if len(clean) + len(ov) == self.n else self.n
+        if self.n_clean < self.n:
+            ov = ov
+            cen = np.mean(clean, axis=0) if clean else np.asarray(row["mean_centre_m"], float)
+        else:
+            ov = []
+            cen = np.asarray(row["mean_centre_m"], float)
+        self.ov_first = np.array([cams.index(ob.first_view) for ob in ov], int)
+        self.c0 = {"size": np.asarray(o.centre_m, float), "centre": cen}
+        X_ov = np.array([ob.centre_m for ob in ov], float).reshape(-1, 3)
+        pts = np.vstack([ends[2], ends[3], X_ov])
+        self.px = {}
         m_px = []
         for cam in cams:
+            rims = []
             for key, c in self.c0.items():
                 px, valid = rig.project_valid(cam, c.reshape(1, 3))
                 if not valid[0]:
@@ -218,7 +237,7 @@ class _Probe:
                 if not v1.all():
                     self.ok = False
                     return
-                self.rim[key][cam] = rim
+                rims.append(rim)
                 if key == "size":   # the rim's length in metres over its length in pixels
                     m_px.append(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1))
                                 / max(np.sum(np.linalg.norm(np.diff(rim, axis=0), axis=1)), 1e-12))
@@ -226,63 +245,123 @@ class _Probe:
             if not v2.all():
                 self.ok = False
                 return
-            self.ends[cam] = e
+            self.px[cam] = np.vstack(rims + [e])
         self.m_per_px = float(np.mean(m_px))
 
 
-def _measure(rig, probes, cams):
-    """Per probe (volume, mean centre (3,), z at the two line ends) through `rig`; NaN where a fit fails. One
-    back-projection call per camera for all probes."""
-    live = [p for p in probes if p.ok]
-    out = np.full((len(probes), 6), np.nan)
-    if not live:
-        return out
-    n = RIM_SAMPLES
-    rays, ends = {}, {}
+def _rays(rig, live, cams):
+    """Each camera's rays (origins, directions), every live probe's pixels in one back-projection call."""
+    out = {}
     for cam in cams:
-        px = np.vstack([np.vstack([p.rim["size"][cam], p.rim["centre"][cam], p.ends[cam]]) for p in live])
-        o, d = rig.backproject(cam, px)
-        o, d = o.reshape(len(live), 2 * n + 2, 3), d.reshape(len(live), 2 * n + 2, 3)
-        rays[cam] = (o[:, :2 * n], d[:, :2 * n])
-        ends[cam] = (o[:, 2 * n:], d[:, 2 * n:])
-    a, b = cams
-    X, _, ok = triangulate_midpoint(ends[a][0].reshape(-1, 3), ends[a][1].reshape(-1, 3),
-                                    ends[b][0].reshape(-1, 3), ends[b][1].reshape(-1, 3))
-    Z = np.where(ok, X[:, 2], np.nan).reshape(len(live), 2)
-    vi = np.repeat(np.arange(len(cams)), n)
-    k = 0
-    for i, p in enumerate(probes):
-        if not p.ok:
-            continue
-        fits = {}
-        for j, key in enumerate(("size", "centre")):
-            O = np.vstack([rays[c][0][k, j * n:(j + 1) * n] for c in cams])
-            D = np.vstack([rays[c][1][k, j * n:(j + 1) * n] for c in cams])
-            fits[key] = shape.ellipsoid_from_rays(O, D, vi, p.c0[key], prior="vertical-axis", ambiguity=False)
-        # the size where the median's frame is; the mean centre as the pipeline's cone fit places centres (the
-        # tangent spheroid's centre); the z(t) line's ends triangulated (their pixels), for the rise speed
-        vol = fits["size"].volume_m3 if fits["size"].success else np.nan
-        cen = fits["centre"].centre_m if fits["centre"].success else np.full(3, np.nan)
-        out[i] = [vol, *cen, *Z[k]]
-        k += 1
+        o, d = rig.backproject(cam, np.vstack([p.px[cam] for p in live]))
+        out[cam] = (o, d)
     return out
+
+
+def _closest_on_first(o1, d1, o2, d2):
+    """The point of ray 1 nearest ray 2 (..., 3) (unit directions)."""
+    w = o1 - o2
+    b = np.sum(d1 * d2, -1)
+    den = np.maximum(1.0 - b * b, 1e-12)
+    s = (b * np.sum(d2 * w, -1) - np.sum(d1 * w, -1)) / den
+    return o1 + s[..., None] * d1
+
+
+def _responses(base, moved, live, cams):
+    """Linearised responses of every live probe to the rigs whose rays are `moved` (a list of K ray sets, as
+    `_rays` gives them), against the nominal rays `base`: (dlnV (K, L), d mean centre (K, L, 3), d slope
+    (K, L)). The spheroid's change is ONE Gauss-Newton step of the cone fit's own tangency problem
+    (`shape._spheroid_rj`, the batched fit's residuals and analytic Jacobian) from the nominal solution,
+    dx = -(J^T J)^-1 J^T (r_moved - r_nominal), every bubble, rim and direction in one batch; the z(t) line's
+    ends and the overlap centres are re-triangulated (exact, cheap)."""
+    n = RIM_SAMPLES
+    L, K = len(live), len(moved)
+    sizes = np.array([len(p.px[cams[0]]) for p in live])
+    start = np.r_[0, np.cumsum(sizes)[:-1]]
+    ri = start[:, None] + np.arange(2 * n)[None, :]                   # (L, 2n): size rim then centre rim
+    c0 = np.array([[p.c0["size"], p.c0["centre"]] for p in live]).reshape(2 * L, 3)
+    r0 = np.repeat([p.a_h for p in live], 2)
+    xl = np.zeros((2 * L, 5))
+    xl[:, 4] = np.repeat([np.log(p.a_v / p.a_h) for p in live], 2)
+
+    def rim_rays(rays):
+        O = np.stack([rays[c][0][ri] for c in cams], 2)               # (L, 2n, V, 3)
+        D = np.stack([rays[c][1][ri] for c in cams], 2)
+        O = O.reshape(L, 2, n, len(cams), 3).transpose(0, 1, 3, 2, 4).reshape(2 * L, len(cams) * n, 3)
+        D = D.reshape(L, 2, n, len(cams), 3).transpose(0, 1, 3, 2, 4).reshape(2 * L, len(cams) * n, 3)
+        return O, D
+
+    O0, D0 = rim_rays(base)
+    m = np.ones(O0.shape[:2])
+    res0, J = shape._spheroid_rj(O0, D0, m, xl, c0, r0)
+    JT = J.transpose(0, 2, 1)
+    G = np.linalg.pinv(JT @ J) @ JT                                    # (2L, 5, N)
+    OK = np.concatenate([rim_rays(rays)[0] for rays in moved])
+    DK = np.concatenate([rim_rays(rays)[1] for rays in moved])
+    t = lambda a: np.tile(a, (K,) + (1,) * (a.ndim - 1))             # noqa: E731
+    resK, _ = shape._spheroid_rj(OK, DK, t(m), t(xl), t(c0), t(r0))
+    dx = -(t(G) @ (resK - t(res0))[..., None])[..., 0]
+    # a second step, re-linearised: the centre moves by a few % of the radius per sigma, and the size's
+    # response to that is not linear enough for one step (one step: volume sigma off by up to 2x, two: < 1 %)
+    for _ in range(GN_STEPS - 1):
+        r1, J1 = shape._spheroid_rj(OK, DK, t(m), t(xl) + dx, t(c0), t(r0))
+        J1T = J1.transpose(0, 2, 1)
+        dx = dx - (np.linalg.pinv(J1T @ J1) @ (J1T @ r1[..., None]))[..., 0]
+    dx = dx.reshape(K, L, 2, 5)
+    if _FULL_REFIT:     # validation only (benchmarks): the batched LM to convergence instead of one step
+        c0K, r0K = t(c0) + t(r0)[:, None] * t(xl)[:, 0:3], t(r0)
+        xK, _ = shape._solve_spheroids(OK, DK, t(m), c0K, r0K)
+        x0K = t(xl)
+        dx = np.concatenate([xK[:, 0:3], xK[:, 3:] - x0K[:, 3:]], 1).reshape(K, L, 2, 5)
+    dlnV = 2.0 * dx[:, :, 0, 3] + dx[:, :, 0, 4]
+    dc_sph = r0[1::2][None, :, None] * dx[:, :, 1, 0:3]               # (K, L, 3)
+    # ends of the z(t) line: midpoint triangulation, as the pipeline places stereo centres from two pixels
+    a, b = cams[:2]
+    ei = (start + 2 * n)[:, None] + np.arange(2)[None, :]
+
+    def end_z(rays):
+        X, _, ok = triangulate_midpoint(rays[a][0][ei].reshape(-1, 3), rays[a][1][ei].reshape(-1, 3),
+                                        rays[b][0][ei].reshape(-1, 3), rays[b][1][ei].reshape(-1, 3))
+        return np.where(ok, X[:, 2], np.nan).reshape(L, 2)
+    z0 = end_z(base)
+    dt = np.array([p.dt for p in live])
+    dS = np.array([((end_z(rays) - z0) @ [-1.0, 1.0]) / dt for rays in moved])
+    # the mean centre: clean observations move as the spheroid's centre, overlap ones along their first ray
+    dC = dc_sph * np.array([p.n_clean / p.n for p in live])[None, :, None]
+    for j, p in enumerate(live):
+        if not len(p.ov_first):
+            continue
+        q = start[j] + 2 * n + 2 + np.arange(len(p.ov_first))
+
+        def ov_x(rays):
+            r = [(rays[c][0][q], rays[c][1][q]) for c in cams]
+            f = p.ov_first[:, None]
+            o1 = np.where(f == 0, r[0][0], r[1][0])
+            d1 = np.where(f == 0, r[0][1], r[1][1])
+            o2 = np.where(f == 0, r[1][0], r[0][0])
+            d2 = np.where(f == 0, r[1][1], r[0][1])
+            return _closest_on_first(o1, d1, o2, d2)
+        x0 = ov_x(base)
+        dC[:, j] += np.array([np.sum(ov_x(rays) - x0, axis=0) for rays in moved]) / p.n
+    return dlnV, dC, dS
 
 
 def calibration_terms(rows, probes, rig, cams, cal: CalibrationCovariance):
     """(per-row {quantity: sigma}, per-row volume change along each principal direction (N, K)) of the
-    stereo rows; NaN where a bubble cannot be probed. One-sided differences at one sigma (the geometric part
-    is smooth on that scale: central differences agree to < 1 % of sigma on the simulator's rig)."""
+    stereo rows; NaN where a bubble cannot be probed. Linearised at one sigma along each principal direction
+    (the rays are moved by the exact refractive rig so moved; the fit by one Gauss-Newton step)."""
     exact = _exact(rig)
-    base = _measure(exact, probes, cams)
     K = len(cal.S)
+    live_i = [i for i, p in enumerate(probes) if p.ok]
     dV = np.full((len(rows), K), np.nan)
     dX = np.full((len(rows), K, 3), np.nan)
     dS = np.full((len(rows), K), np.nan)
-    for k, s in enumerate(cal.S):
-        h = _measure(_cov.perturbed_rig(exact, cal.params, s, cal.frame_from_rig), probes, cams) - base
-        dV[:, k] = h[:, 0] / base[:, 0]                       # relative: applied to the row's own volume
-        dX[:, k] = h[:, 1:4]
-        dS[:, k] = np.array([(hh[5] - hh[4]) / p.dt if p.ok else np.nan for hh, p in zip(h, probes)])
+    if live_i:
+        live = [probes[i] for i in live_i]
+        base = _rays(exact, live, cams)
+        moved = [_rays(_cov.perturbed_rig(exact, cal.params, s, cal.frame_from_rig), live, cams) for s in cal.S]
+        a, b, c = _responses(base, moved, live, cams)
+        dV[live_i], dX[live_i], dS[live_i] = a.T, b.transpose(1, 0, 2), c.T
     out = []
     for i, r in enumerate(rows):
         rel = float(np.sqrt(np.sum(dV[i] ** 2)))

@@ -103,9 +103,10 @@ def test_calibration_sigma_predicts_the_errors_of_drawn_calibrations(sim):
     for q in QUANTITIES:
         x = np.asarray(ratio[q])
         assert len(x) >= 0.8 * len(H) * len(nom) and np.all(np.isfinite(x)), q
-        # known short-fall (docs/reconstruction-outputs.md): the mean y of a track
-        # with overlap observations (centres on the chord of a merged silhouette) moves more with the
-        # calibration than the clean-centre linearisation says (1.42 here; 1.16 over the tracks without)
+        # known short-fall (docs/reconstruction-outputs.md): the mean y of a track with overlap observations
+        # (centres on the chord of a merged silhouette): 1.42 here, dominated by one track (9 frames, 3 of them
+        # overlaps, |ratio| rms 3.6) whose chord midpoint slides along the moved epipolar curve, which the probe
+        # cannot see without the merged contour; 1.16 over the tracks without overlaps
         hi = 1.5 if q == "mean_y_m" else 1.25
         assert 0.8 <= np.std(x) <= hi, (q, np.std(x))
 

@@ -19,6 +19,7 @@ import pytest
 from bubblebox_cal.bundle import world
 from bubblebox_cal.bundle.format import make_bundle, with_validation, write_bundle
 from bubblebox_cal.cli import main
+from bubblebox_cal.reconstruction.uncertainty import QUANTITIES
 from bubblebox_cal.simulation.rig_file import load_rig, preset_path
 from bubblebox_core.errors import DASK_INSTALL
 
@@ -56,7 +57,7 @@ def cruise(tmp_path_factory):
     rig_file = _small_rig(d / "small.toml")
     vr = load_rig(rig_file)
     doc = make_bundle(vr.rig("water"), water=vr.water_index, method="test: true rig", operator="tester",
-                      world=world.section(np.eye(4), "nominal-rig-file"))
+                      world=world.section(np.eye(4), "nominal-rig-file"), calibration_covariance=_COVARIANCE)
     doc = with_validation(doc, {"verdict": "PASS", "reason": "test verdict", "checks": [],
                                 "validated_utc": "2026-01-01T00:00:00Z", "profile": {"name": "test"}})
     bundle = write_bundle(doc, d / "bundle.json")
@@ -72,8 +73,18 @@ def cruise(tmp_path_factory):
     return {"dir": d, "root": root, "bundle": bundle, "ref": ref, "rc": max(rcs.values())}
 
 
+# cam1's pose (0.2 mrad, 0.1 mm) and both port distances (50 um), uncorrelated: the error bars' calibration share
+_COVARIANCE = {"parameters": [{"camera": "cam1", "block": "pose", "name": n} for n in ("rx", "ry", "rz", "tx", "ty", "tz")]
+               + [{"camera": c, "block": "housing", "name": "distance"} for c in ("cam0", "cam1")],
+               "covariance": np.diag(np.square([2e-4] * 3 + [1e-4] * 3 + [5e-5] * 2)).tolist(), "source": "test"}
+
+
 def _assert_same_as_reference(cruise, out):
     for name in SEQS:
+        # the check covers the error bars' calibration share (the bundle's covariance reached the batch)
+        ref_rows = json.loads((cruise["ref"] / name / "bubbles.json").read_text())["bubbles"]
+        stereo = [r for r in ref_rows if not r["monocular"]]
+        assert stereo and all(r[f"{q}_std_calibration"] > 0 for r in stereo for q in QUANTITIES), name
         for f in ("bubbles.csv", "bubbles.json"):
             assert (out / name / f).read_bytes() == (cruise["ref"] / name / f).read_bytes(), (name, f)
         s = json.loads((out / name / "summary.json").read_text())
