@@ -98,6 +98,36 @@ def _mono_obs(rig, cam, det, scale, distance_m):
                        volume_noprior_m3=float(4 / 3 * np.pi * (ah * av) ** 1.5), monocular=True, camera=cam)
 
 
+def _chord_slide(poly, det, m, h_px=1.0):
+    """How the chord midpoint `m` of `poly` through `det` moves when the polyline shifts sideways: (unit
+    normal n (2,) of the polyline at m, dm/dn (2,) px per px), a secant over +-h_px (one-sided where the
+    shifted line misses the silhouette; zero slide where both miss). The error bars use it: a calibration
+    change moves the epipolar curve, and the midpoint slides along it (by whole lobes where the curve grazes
+    a merged pair) -- the overlap centre's depth follows."""
+    P = poly[np.all(np.isfinite(poly), 1)]
+    seg = np.diff(P, axis=0)
+    L = np.linalg.norm(seg, axis=1)
+    good = L > 0
+    if len(P) < 2 or not good.any():
+        return np.full(2, np.nan), np.full(2, np.nan)
+    u = np.clip(np.einsum("ij,ij->i", m - P[:-1], seg) / np.where(good, L * L, 1.0), 0.0, 1.0)
+    dist = np.linalg.norm(P[:-1] + u[:, None] * seg - m, axis=1)
+    k = int(np.argmin(np.where(good, dist, np.inf)))
+    t = seg[k] / L[k]
+    n = np.array([-t[1], t[0]])
+    mp, _ = _chord_midpoint(P + h_px * n, det)
+    mm, _ = _chord_midpoint(P - h_px * n, det)
+    if mp is not None and mm is not None:
+        s = (mp - mm) / (2.0 * h_px)
+    elif mp is not None:
+        s = (mp - m) / h_px
+    elif mm is not None:
+        s = (m - mm) / h_px
+    else:
+        s = n.copy()
+    return n, s
+
+
 def _chord_midpoint(poly, det, step_px=0.5):
     """Midpoint (px) of the part of polyline `poly` (D,2) inside the silhouette `det`, its length (px); None when
     the polyline misses it."""
@@ -249,12 +279,13 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
             continue
         cen1 = np.array([dets[c1][i].centre_px for i in free1])
         P = P12[free1] if P12 is not None else matching.epipolar_polylines(rig, c1, cen1, c2, depths)
-        hits = {}
+        hits, poly_of = {}, {}
         for k, i in enumerate(free1):
             for j in free2:
                 m, L = _chord_midpoint(P[k], dets[c2][j])
                 if m is not None:
                     hits.setdefault(j, []).append((i, m, L))
+                    poly_of[(j, i)] = k
         tries = [(j, i, m) for j, lst in hits.items() if len(lst) >= (1 if merged[c2][j] else 2)
                  for i, m, _ in lst]
         if not tries:
@@ -274,9 +305,11 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
             if not np.isfinite(h * v):
                 continue
             vol = shape.ellipsoid_volume(h, h, v)
+            m = tries[q][2]
+            chord = (np.asarray(dets[c1][i].centre_px, float), m, *_chord_slide(P[poly_of[(j, i)]], dets[c2][j], m))
             placed_by.setdefault(j, []).append((i, Observation(centre_m=X[q], semi_axes_m=np.array([h, h, v]),
                                                                volume_m3=vol, volume_noprior_m3=vol, overlap=True,
-                                                               sized=False, first_view=c1)))
+                                                               sized=False, first_view=c1, chord_px=chord)))
         for j in hits:
             placed = placed_by.get(j, [])
             if placed and len(placed) >= (1 if merged[c2][j] else 2):

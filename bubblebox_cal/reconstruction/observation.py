@@ -14,7 +14,9 @@ class Observation:
     symmetry axis), volume_noprior_m3 (largest vertical-axis ellipsoid inside both viewing cones).
     monocular: seen in one view only (`camera`; its depth is a guess, `ray` = (origin, direction) of its centre).
     overlap: one silhouette of a pair merged in the other view (position from its chord, size not used;
-    `first_view`: the camera of the clean silhouette, whose centre ray the position lies on).
+    `first_view`: the camera of the clean silhouette, whose centre ray the position lies on; `chord_px`: (that
+    silhouette's centre px, the chord's midpoint px in the other view, the epipolar curve's unit normal there,
+    the midpoint's motion per px of sideways shift of the curve) -- for the error bars).
     sized: its size may enter the bubble's volume. positioned: its centre is a 3D measurement.
     merged: a single-view silhouette that looks like two bubbles. shape_failed: the cone fit failed (no size).
     volume_moments_m3: the second-moment volume where the cone fit replaced it.
@@ -33,6 +35,7 @@ class Observation:
     positioned: bool = True
     camera: str | None = None
     first_view: str | None = None
+    chord_px: tuple | None = None
     ray: tuple | None = None
     merged: bool = False
     shape_failed: bool = False

@@ -205,20 +205,17 @@ class _Probe:
             return
         self.a_h, self.a_v = a_h, a_v
         self.dt = ends[1] - ends[0]
-        ov = [ob for ob in tr.obs if ob.overlap and ob.first_view in cams]
+        ov = [ob for ob in tr.obs if ob.overlap and ob.first_view in cams and ob.chord_px is not None
+              and np.all(np.isfinite(np.concatenate(ob.chord_px)))]
         clean = [np.asarray(ob.centre_m, float) for ob in tr.obs if not ob.overlap]
         self.n = len(tr.obs)
-        self.n_clean = len(clean) if len(clean) + len(ov) == self.n else self.n
-        if self.n_clean < self.n:
-            ov = ov
-            cen = np.mean(clean, axis=0) if clean else np.asarray(row["mean_centre_m"], float)
-        else:
-            ov = []
-            cen = np.asarray(row["mean_centre_m"], float)
-        self.ov_first = np.array([cams.index(ob.first_view) for ob in ov], int)
-        self.c0 = {"size": np.asarray(o.centre_m, float), "centre": cen}
-        X_ov = np.array([ob.centre_m for ob in ov], float).reshape(-1, 3)
-        pts = np.vstack([ends[2], ends[3], X_ov])
+        if not clean or len(clean) + len(ov) != self.n:   # overlaps not modelled: all move as the spheroid
+            ov, clean = [], [np.asarray(row["mean_centre_m"], float)] * self.n
+        self.n_clean = len(clean)
+        # (first view, other view, chord tuple) of each overlap observation
+        self.ov = [(ob.first_view, next(c for c in cams if c != ob.first_view), ob.chord_px) for ob in ov]
+        self.c0 = {"size": np.asarray(o.centre_m, float), "centre": np.mean(clean, axis=0)}
+        pts = np.vstack([ends[2], ends[3]])
         self.px = {}
         m_px = []
         for cam in cams:
@@ -267,7 +264,38 @@ def _closest_on_first(o1, d1, o2, d2):
     return o1 + s[..., None] * d1
 
 
-def _responses(base, moved, live, cams):
+def _overlap_moves(rig, rigs, ovs):
+    """The change (K, M, 3) of M overlap centres (`ovs`: (first view, other view, Observation.chord_px)) in each
+    moved rig: the clean view's centre pixel keeps its pixel, the moved epipolar curve of that pixel crosses
+    the merged silhouette a distance delta (along the curve's normal n) from the old midpoint, the midpoint
+    slides by delta dm/dn (measured on the silhouette by the frame stage), and the centre is where the ray of
+    the new midpoint meets the clean view's ray -- as the frame stage triangulates it."""
+    M = len(ovs)
+    p1 = np.array([c[0] for _, _, c in ovs])
+    m = np.array([c[1] for _, _, c in ovs])
+    n = np.array([c[2] for _, _, c in ovs])
+    sl = np.array([c[3] for _, _, c in ovs])
+    groups = {}
+    for q, (f, g, _) in enumerate(ovs):
+        groups.setdefault((f, g), []).append(q)
+
+    def centres(r):
+        X = np.full((M, 3), np.nan)
+        for (f, g), qs in groups.items():
+            qs = np.asarray(qs)
+            o1, d1 = r.backproject(f, p1[qs])
+            o2, d2 = r.backproject(g, m[qs])
+            Y = _closest_on_first(o1, d1, o2, d2)              # on the moved epipolar curve's ray
+            y, _ = r.project_valid(g, Y)
+            delta = np.sum((y - m[qs]) * n[qs], axis=1)
+            o3, d3 = r.backproject(g, m[qs] + delta[:, None] * sl[qs])
+            X[qs] = _closest_on_first(o1, d1, o3, d3)
+        return X
+    X0 = centres(rig)
+    return np.array([centres(r) - X0 for r in rigs])
+
+
+def _responses(base, moved, live, cams, base_rig, moved_rigs):
     """Linearised responses of every live probe to the rigs whose rays are `moved` (a list of K ray sets, as
     `_rays` gives them), against the nominal rays `base`: (dlnV (K, L), d mean centre (K, L, 3), d slope
     (K, L)). The spheroid's change is ONE Gauss-Newton step of the cone fit's own tangency problem
@@ -326,23 +354,15 @@ def _responses(base, moved, live, cams):
     z0 = end_z(base)
     dt = np.array([p.dt for p in live])
     dS = np.array([((end_z(rays) - z0) @ [-1.0, 1.0]) / dt for rays in moved])
-    # the mean centre: clean observations move as the spheroid's centre, overlap ones along their first ray
+    # the mean centre: clean observations move as the spheroid's centre, overlap ones as `_overlap_moves` says
     dC = dc_sph * np.array([p.n_clean / p.n for p in live])[None, :, None]
-    for j, p in enumerate(live):
-        if not len(p.ov_first):
-            continue
-        q = start[j] + 2 * n + 2 + np.arange(len(p.ov_first))
-
-        def ov_x(rays):
-            r = [(rays[c][0][q], rays[c][1][q]) for c in cams]
-            f = p.ov_first[:, None]
-            o1 = np.where(f == 0, r[0][0], r[1][0])
-            d1 = np.where(f == 0, r[0][1], r[1][1])
-            o2 = np.where(f == 0, r[1][0], r[0][0])
-            d2 = np.where(f == 0, r[1][1], r[0][1])
-            return _closest_on_first(o1, d1, o2, d2)
-        x0 = ov_x(base)
-        dC[:, j] += np.array([np.sum(ov_x(rays) - x0, axis=0) for rays in moved]) / p.n
+    who = [(j, ov) for j, p in enumerate(live) for ov in p.ov]
+    if who:
+        dX = _overlap_moves(base_rig, moved_rigs, [ov for _, ov in who])            # (K, M, 3)
+        jj = np.array([j for j, _ in who])
+        nn = np.array([live[j].n for j in jj], float)
+        for k in range(K):
+            np.add.at(dC[k], jj, dX[k] / nn[:, None])
     return dlnV, dC, dS
 
 
@@ -359,8 +379,9 @@ def calibration_terms(rows, probes, rig, cams, cal: CalibrationCovariance):
     if live_i:
         live = [probes[i] for i in live_i]
         base = _rays(exact, live, cams)
-        moved = [_rays(_cov.perturbed_rig(exact, cal.params, s, cal.frame_from_rig), live, cams) for s in cal.S]
-        a, b, c = _responses(base, moved, live, cams)
+        rigs = [_cov.perturbed_rig(exact, cal.params, s, cal.frame_from_rig) for s in cal.S]
+        moved = [_rays(r, live, cams) for r in rigs]
+        a, b, c = _responses(base, moved, live, cams, exact, rigs)
         dV[live_i], dX[live_i], dS[live_i] = a.T, b.transpose(1, 0, 2), c.T
     out = []
     for i, r in enumerate(rows):

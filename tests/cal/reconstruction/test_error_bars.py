@@ -103,12 +103,9 @@ def test_calibration_sigma_predicts_the_errors_of_drawn_calibrations(sim):
     for q in QUANTITIES:
         x = np.asarray(ratio[q])
         assert len(x) >= 0.8 * len(H) * len(nom) and np.all(np.isfinite(x)), q
-        # known short-fall (docs/reconstruction-outputs.md): the mean y of a track with overlap observations
-        # (centres on the chord of a merged silhouette): 1.42 here, dominated by one track (9 frames, 3 of them
-        # overlaps, |ratio| rms 3.6) whose chord midpoint slides along the moved epipolar curve, which the probe
-        # cannot see without the merged contour; 1.16 over the tracks without overlaps
-        hi = 1.5 if q == "mean_y_m" else 1.25
-        assert 0.8 <= np.std(x) <= hi, (q, np.std(x))
+        # mean y includes tracks with overlap observations (centres on the chord of a merged silhouette, whose
+        # midpoint slides along the moved epipolar curve: modelled since issue 19f, 1.42 before)
+        assert 0.8 <= np.std(x) <= 1.25, (q, np.std(x))
 
 
 def test_silhouette_sigma_predicts_the_errors_against_the_truth(sim):
