@@ -29,6 +29,7 @@ import dataclasses
 import numpy as np
 
 from bubblebox_cal.bundle import covariance as _cov
+from bubblebox_cal.geometry import poses
 from bubblebox_cal.geometry.ray_cache import CachedRig
 from bubblebox_cal.geometry.triangulation import triangulate_midpoint
 from bubblebox_cal.reconstruction import shape
@@ -156,19 +157,22 @@ def silhouette_terms(row, tr, probe, edge_sigma_px: float) -> dict:
 
 
 def _rim_points(c, a_h, a_v, p, n=RIM_SAMPLES):
-    """Points (n,3) of the rim of the vertical spheroid (centre c, semi-axes a_h, a_h, a_v) seen from p: where
-    the rays from p touch it (the polar plane of p meets the surface)."""
-    s = np.array([a_h, a_h, a_v])
+    """Points (B, n, 3) of the rims of vertical spheroids (centres c (B,3), semi-axes a_h, a_h, a_v (B,)) seen
+    from p (B,3): where the rays from p touch them (the polar plane of p meets the surface); valid (B,) where p
+    is outside."""
+    s = np.stack([a_h, a_h, a_v], 1)
     u = (p - c) / s                          # viewpoint in unit-sphere coordinates
-    uu = float(u @ u)
-    if not uu > 1.0:
-        return None
-    e1 = np.cross(u, [0.0, 0.0, 1.0] if abs(u[2]) < 0.9 * np.sqrt(uu) else [1.0, 0.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(u / np.sqrt(uu), e1)
+    uu = np.sum(u * u, 1)
+    ok = uu > 1.0
+    uu = np.where(ok, uu, 2.0)
+    ref = np.where((np.abs(u[:, 2]) < 0.9 * np.sqrt(uu))[:, None], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0])
+    e1 = np.cross(u, ref)
+    e1 /= np.maximum(np.linalg.norm(e1, axis=1), 1e-300)[:, None]
+    e2 = np.cross(u / np.sqrt(uu)[:, None], e1)
     th = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    y = u / uu + np.sqrt(1.0 - 1.0 / uu) * (np.cos(th)[:, None] * e1 + np.sin(th)[:, None] * e2)
-    return c + y * s
+    y = (u / uu[:, None])[:, None, :] + np.sqrt(1.0 - 1.0 / uu)[:, None, None] * (
+        np.cos(th)[None, :, None] * e1[:, None, :] + np.sin(th)[None, :, None] * e2[:, None, :])
+    return c[:, None, :] + y * s[:, None, :], ok
 
 
 def _line_ends(tr):
@@ -194,7 +198,7 @@ class _Probe:
     refractive epipolar curve of that pixel -- so it moves along the clean view's ray when the calibration
     changes, not as a spheroid's centre does)."""
 
-    def __init__(self, row, tr, rig, cams):
+    def __init__(self, row, tr, cams):
         use = [o for o in tr.obs if o.sized and not o.monocular] or [o for o in tr.obs if o.positioned]
         o = min(use, key=lambda ob: abs(ob.volume_m3 - row["volume_m3"]))
         ax = np.asarray(o.semi_axes_m, float)
@@ -215,44 +219,107 @@ class _Probe:
         # (first view, other view, chord tuple) of each overlap observation
         self.ov = [(ob.first_view, next(c for c in cams if c != ob.first_view), ob.chord_px) for ob in ov]
         self.c0 = {"size": np.asarray(o.centre_m, float), "centre": np.mean(clean, axis=0)}
-        pts = np.vstack([ends[2], ends[3]])
-        self.px = {}
-        m_px = []
+        self.pts = np.vstack([ends[2], ends[3]])
+
+
+def _prepare(probes, rig, cams):
+    """The pixels of every probe (`_Probe.px`, `m_per_px`), three projection calls per camera for all bubbles:
+    the centres, their rays' origins (the viewpoints in water), the rims and line ends."""
+    live = [p for p in probes if p.ok]
+    if not live:
+        return
+    L = len(live)
+    C = np.array([[p.c0["size"], p.c0["centre"]] for p in live]).reshape(2 * L, 3)
+    ah = np.repeat([p.a_h for p in live], 2)
+    av = np.repeat([p.a_v for p in live], 2)
+    for p in live:
+        p.px = {}
+    m_px = np.zeros((L, len(cams)))
+    for ci, cam in enumerate(cams):
+        px, valid = rig.project_valid(cam, C)
+        o, _ = rig.backproject(cam, np.where(valid[:, None], px, 0.0))
+        P, good = _rim_points(C, ah, av, np.where(valid[:, None], o, C + 1.0))
+        good &= valid
+        E = np.array([p.pts for p in live])                                   # (L, 2, 3)
+        allpts = np.concatenate([P.reshape(L, 2 * RIM_SAMPLES, 3), E], 1)     # (L, 2n + 2, 3)
+        pix, v = rig.project_valid(cam, allpts.reshape(-1, 3))
+        pix, v = pix.reshape(L, -1, 2), v.reshape(L, -1)
+        for j, p in enumerate(live):
+            if not (good[2 * j] and good[2 * j + 1] and v[j].all()):
+                p.ok = False
+                continue
+            p.px[cam] = pix[j]
+            Pj, rim = P[2 * j], pix[j, :RIM_SAMPLES]    # the size rim's length in metres over its length in px
+            m_px[j, ci] = (np.sum(np.linalg.norm(np.diff(Pj, axis=0), axis=1))
+                           / max(np.sum(np.linalg.norm(np.diff(rim, axis=0), axis=1)), 1e-12))
+    for j, p in enumerate(live):
+        if p.ok:
+            p.m_per_px = float(np.mean(m_px[j]))
+            # overlap observations: the clean view's centre pixel / the chord's midpoint, one per camera
+            for cam in cams:
+                extra = np.array([ch[0] if f == cam else ch[1] for f, _, ch in p.ov], float).reshape(-1, 2)
+                p.px[cam] = np.vstack([p.px[cam], extra])
+
+
+class _Backprojector:
+    """`Rig.backproject` of fixed pixels through many rigs that share camera and lens objects (what
+    `covariance.perturbed_rig` does for the blocks it does not move): the lens unprojection is done once per lens
+    object, the housing trace once per camera object, each rig only applies its pose. The same steps as
+    `Camera.backproject_valid` and `Rig.backproject` (NaN where invalid)."""
+
+    def __init__(self, pixels: dict):
+        self.px = pixels
+        self.lens: dict = {}
+        self.cam: dict = {}
+
+    def __call__(self, rig) -> dict:
+        out = {}
+        for name, px in self.px.items():
+            c = rig.cameras[name]
+            if id(c) not in self.cam:
+                if id(c.lens) not in self.lens:
+                    self.lens[id(c.lens)] = (c.lens, *c.lens.unproject(px))
+                _, dirs, valid = self.lens[id(c.lens)]
+                if c.housing is None:
+                    o, d, ok = np.zeros_like(dirs), dirs.copy(), valid
+                else:
+                    o, d, ok = c.housing.trace_out(dirs.copy())
+                    ok = valid & ok
+                o, d = o.copy(), d.copy()
+                o[~ok], d[~ok] = np.nan, np.nan
+                self.cam[id(c)] = (c, o, d)
+            _, o, d = self.cam[id(c)]
+            T = rig.rig_from_camera[name]
+            out[name] = (poses.transform(T, o), poses.rotate(T, d))
+        return out
+
+
+def _moved_rays(exact, live, cams, cal: CalibrationCovariance):
+    """(nominal rays, [rays moved by each principal direction]) of the live probes' pixels. Jacobian-based: the
+    rays' derivatives with respect to each camera parameter by a one-sigma step of that parameter alone (a
+    pose step re-uses the camera's rays, a housing step the lens unprojection: `_Backprojector`), combined
+    linearly per direction -- one unprojection per lens parameter instead of one per direction and camera."""
+    bp = _Backprojector({cam: np.vstack([p.px[cam] for p in live]) for cam in cams})
+    base = bp(exact)
+    sig = np.sqrt(np.sum(cal.S ** 2, axis=0))                     # sqrt(diag C) of the section's parameters
+    dO = {cam: np.zeros((len(sig),) + base[cam][0].shape) for cam in cams}
+    dD = {cam: np.zeros((len(sig),) + base[cam][1].shape) for cam in cams}
+    for q, sq in enumerate(sig):
+        if not sq > 0:
+            continue
+        # only that parameter (a zero delta of another block would still rebuild its lens or housing)
+        r = bp(_cov.perturbed_rig(exact, [cal.params[q]], [sq], cal.frame_from_rig))
         for cam in cams:
-            rims = []
-            for key, c in self.c0.items():
-                px, valid = rig.project_valid(cam, c.reshape(1, 3))
-                if not valid[0]:
-                    self.ok = False
-                    return
-                p, _ = rig.backproject(cam, px)
-                P = _rim_points(c, a_h, a_v, p[0])
-                if P is None:
-                    self.ok = False
-                    return
-                rim, v1 = rig.project_valid(cam, P)
-                if not v1.all():
-                    self.ok = False
-                    return
-                rims.append(rim)
-                if key == "size":   # the rim's length in metres over its length in pixels
-                    m_px.append(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1))
-                                / max(np.sum(np.linalg.norm(np.diff(rim, axis=0), axis=1)), 1e-12))
-            e, v2 = rig.project_valid(cam, pts)
-            if not v2.all():
-                self.ok = False
-                return
-            self.px[cam] = np.vstack(rims + [e])
-        self.m_per_px = float(np.mean(m_px))
-
-
-def _rays(rig, live, cams):
-    """Each camera's rays (origins, directions), every live probe's pixels in one back-projection call."""
-    out = {}
-    for cam in cams:
-        o, d = rig.backproject(cam, np.vstack([p.px[cam] for p in live]))
-        out[cam] = (o, d)
-    return out
+            dO[cam][q] = (r[cam][0] - base[cam][0]) / sq
+            dD[cam][q] = (r[cam][1] - base[cam][1]) / sq
+    moved = []
+    for srow in cal.S:
+        rays = {}
+        for cam in cams:
+            d = base[cam][1] + np.tensordot(srow, dD[cam], axes=1)
+            rays[cam] = (base[cam][0] + np.tensordot(srow, dO[cam], axes=1), d / np.linalg.norm(d, axis=-1)[..., None])
+        moved.append(rays)
+    return base, moved
 
 
 def _closest_on_first(o1, d1, o2, d2):
@@ -264,40 +331,59 @@ def _closest_on_first(o1, d1, o2, d2):
     return o1 + s[..., None] * d1
 
 
-def _overlap_moves(rig, rigs, ovs):
-    """The change (K, M, 3) of M overlap centres (`ovs`: (first view, other view, Observation.chord_px)) in each
-    moved rig: the clean view's centre pixel keeps its pixel, the moved epipolar curve of that pixel crosses
-    the merged silhouette a distance delta (along the curve's normal n) from the old midpoint, the midpoint
-    slides by delta dm/dn (measured on the silhouette by the frame stage), and the centre is where the ray of
-    the new midpoint meets the clean view's ray -- as the frame stage triangulates it."""
-    M = len(ovs)
-    p1 = np.array([c[0] for _, _, c in ovs])
-    m = np.array([c[1] for _, _, c in ovs])
-    n = np.array([c[2] for _, _, c in ovs])
-    sl = np.array([c[3] for _, _, c in ovs])
-    groups = {}
-    for q, (f, g, _) in enumerate(ovs):
-        groups.setdefault((f, g), []).append(q)
+def _overlap_moves(rig, base, moved, live, cams, start):
+    """The change (K, M, 3) of the live probes' M overlap centres in each moved rig (rays `moved`, as `_rays`
+    gives them; the pixels after each probe's rims and line ends: the clean view's centre pixel p1 in that view,
+    the chord's midpoint m in the other). The clean view's pixel keeps its pixel (ray 1 moves with the rig);
+    the moved epipolar curve of p1 crosses the merged silhouette delta px (along the curve's normal n) from m,
+    the midpoint slides by delta dm/dn (measured on the silhouette by the frame stage) and the centre is where
+    the new midpoint's ray meets ray 1 -- as the frame stage triangulates it. Linearised with the other view's
+    projection Jacobian at the nominal centre (one projection call per camera pair), no call per rig."""
+    n_px = 2 * RIM_SAMPLES + 2
+    who = [(start[j] + n_px + q, cams.index(f), cams.index(g), ch)
+           for j, p in enumerate(live) for q, (f, g, ch) in enumerate(p.ov)]
+    idx = np.array([w[0] for w in who])
+    fi = np.array([w[1] for w in who])
+    gi = np.array([w[2] for w in who])
+    nrm = np.array([w[3][2] for w in who], float)
+    sl = np.array([w[3][3] for w in who], float)
+    tan = np.stack([nrm[:, 1], -nrm[:, 0]], 1)
 
-    def centres(r):
-        X = np.full((M, 3), np.nan)
-        for (f, g), qs in groups.items():
-            qs = np.asarray(qs)
-            o1, d1 = r.backproject(f, p1[qs])
-            o2, d2 = r.backproject(g, m[qs])
-            Y = _closest_on_first(o1, d1, o2, d2)              # on the moved epipolar curve's ray
-            y, _ = r.project_valid(g, Y)
-            delta = np.sum((y - m[qs]) * n[qs], axis=1)
-            o3, d3 = r.backproject(g, m[qs] + delta[:, None] * sl[qs])
-            X[qs] = _closest_on_first(o1, d1, o3, d3)
-        return X
-    X0 = centres(rig)
-    return np.array([centres(r) - X0 for r in rigs])
+    def pick(rays, which):
+        o = np.stack([rays[c][0][idx] for c in cams])        # (V, M, 3)
+        d = np.stack([rays[c][1][idx] for c in cams])
+        r = np.arange(len(idx))
+        return o[which, r], d[which, r]
+
+    def feet(rays):
+        o1, d1 = pick(rays, fi)
+        o2, d2 = pick(rays, gi)
+        return _closest_on_first(o1, d1, o2, d2), _closest_on_first(o2, d2, o1, d1), d1
+    X0, _, _ = feet(base)
+    # the other view's projection Jacobian (2x3 per centre) at the nominal centre, central differences
+    h = 1e-6
+    Jg = np.zeros((len(idx), 2, 3))
+    steps = np.concatenate([np.eye(3), -np.eye(3)]) * h
+    for g in set(gi.tolist()):
+        q = np.flatnonzero(gi == g)
+        Q = (X0[q][:, None, :] + steps[None]).reshape(-1, 3)
+        y, _ = rig.project_valid(cams[g], Q)
+        y = y.reshape(len(q), 6, 2)
+        Jg[q] = ((y[:, :3] - y[:, 3:]) / (2 * h)).transpose(0, 2, 1)
+    out = []
+    for rays in moved:
+        Y1, Y2, d1 = feet(rays)
+        e = np.einsum("mij,mj->mi", Jg, Y1 - Y2)             # pi'(Y1) - m (pi'(Y2) = m)
+        delta = np.sum(e * nrm, 1)
+        rho = np.sum(tan * np.einsum("mij,mj->mi", Jg, d1), 1)    # px along the curve per metre along ray 1
+        lam = (delta * np.sum(sl * tan, 1) - np.sum(e * tan, 1)) / np.where(np.abs(rho) > 0, rho, np.nan)
+        out.append(Y1 + lam[:, None] * d1 - X0)
+    return np.array(out)
 
 
-def _responses(base, moved, live, cams, base_rig, moved_rigs):
+def _responses(base, moved, live, cams, base_rig):
     """Linearised responses of every live probe to the rigs whose rays are `moved` (a list of K ray sets, as
-    `_rays` gives them), against the nominal rays `base`: (dlnV (K, L), d mean centre (K, L, 3), d slope
+    `_moved_rays` gives them), against the nominal rays `base`: (dlnV (K, L), d mean centre (K, L, 3), d slope
     (K, L)). The spheroid's change is ONE Gauss-Newton step of the cone fit's own tangency problem
     (`shape._spheroid_rj`, the batched fit's residuals and analytic Jacobian) from the nominal solution,
     dx = -(J^T J)^-1 J^T (r_moved - r_nominal), every bubble, rim and direction in one batch; the z(t) line's
@@ -358,7 +444,7 @@ def _responses(base, moved, live, cams, base_rig, moved_rigs):
     dC = dc_sph * np.array([p.n_clean / p.n for p in live])[None, :, None]
     who = [(j, ov) for j, p in enumerate(live) for ov in p.ov]
     if who:
-        dX = _overlap_moves(base_rig, moved_rigs, [ov for _, ov in who])            # (K, M, 3)
+        dX = _overlap_moves(base_rig, base, moved, live, cams, start)                # (K, M, 3)
         jj = np.array([j for j, _ in who])
         nn = np.array([live[j].n for j in jj], float)
         for k in range(K):
@@ -378,10 +464,8 @@ def calibration_terms(rows, probes, rig, cams, cal: CalibrationCovariance):
     dS = np.full((len(rows), K), np.nan)
     if live_i:
         live = [probes[i] for i in live_i]
-        base = _rays(exact, live, cams)
-        rigs = [_cov.perturbed_rig(exact, cal.params, s, cal.frame_from_rig) for s in cal.S]
-        moved = [_rays(r, live, cams) for r in rigs]
-        a, b, c = _responses(base, moved, live, cams, exact, rigs)
+        base, moved = _moved_rays(exact, live, cams, cal)
+        a, b, c = _responses(base, moved, live, cams, exact)
         dV[live_i], dX[live_i], dS[live_i] = a.T, b.transpose(1, 0, 2), c.T
     out = []
     for i, r in enumerate(rows):
@@ -408,8 +492,9 @@ def add_error_bars(rows, tracks, rig, options, calibration: CalibrationCovarianc
     trs = _row_tracks(rows, tracks)
     n_dir = 0 if calibration is None else len(calibration.S)
     exact = _exact(rig)
-    probes = [_Probe(r, tr, exact, cams) if tr is not None and not r["monocular"] and not mono_mode else _NoProbe()
+    probes = [_Probe(r, tr, cams) if tr is not None and not r["monocular"] and not mono_mode else _NoProbe()
               for r, tr in zip(rows, trs)]
+    _prepare(probes, exact, cams)
     if calibration is not None and not mono_mode and n_dir:
         cal, dV = calibration_terms(rows, probes, rig, cams, calibration)
     elif calibration is not None and not mono_mode:     # a covariance of zero: the calibration is exact
