@@ -110,7 +110,7 @@ def spread(x) -> float:
     return float(np.std(x)) if len(x) > 2 else float("nan")
 
 
-def run(bubbles=30, frames=24, draws=12, seed=3, workdir=None, cov_scale=1.0, log=print):
+def run(bubbles=30, frames=24, draws=12, seed=3, workdir=None, cov_scale=1.0, log=print, repeat=3):
     work = Path(workdir or tempfile.mkdtemp(prefix="errbars-"))
     seq = work / "seq"
     if not (seq / "ground_truth" / "bubbles.json").exists():
@@ -122,13 +122,19 @@ def run(bubbles=30, frames=24, draws=12, seed=3, workdir=None, cov_scale=1.0, lo
     cov = example_covariance(rig, seed, cov_scale)
     params, C = covariance.parse(cov, rig)
     session = open_session(seq)
-    t0 = time.process_time()
-    nominal = reconstruct_bundle(load_bundle(bundle_of(rig, vr.water_index, cov, work / "nominal.json")), session)
-    t_nom = time.process_time() - t0
     from bubblebox_cal.reconstruction.options import ReconstructionOptions
-    t0 = time.process_time()
-    reconstruct_bundle(load_bundle(work / "nominal.json"), session, ReconstructionOptions(error_bars=False))
-    t_off = time.process_time() - t0
+    nb = load_bundle(bundle_of(rig, vr.water_index, cov, work / "nominal.json"))
+    reconstruct_bundle(nb, session, ReconstructionOptions(error_bars=False))     # warm-up (not timed)
+    # CPU time with and without error bars, interleaved, best of `repeat` each (the machine is shared)
+    t_nom, t_off = [], []
+    for _ in range(repeat):
+        t0 = time.process_time()
+        nominal = reconstruct_bundle(nb, session)
+        t_nom.append(time.process_time() - t0)
+        t0 = time.process_time()
+        reconstruct_bundle(nb, session, ReconstructionOptions(error_bars=False))
+        t_off.append(time.process_time() - t0)
+    t_nom, t_off = min(t_nom), min(t_off)
     w, V = np.linalg.eigh(C)
     L = V * np.sqrt(np.maximum(w, 0))
     rng = np.random.default_rng(seed + 100)
@@ -175,8 +181,9 @@ if __name__ == "__main__":
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--workdir")
     ap.add_argument("--figure")
+    ap.add_argument("--repeat", type=int, default=3, help="timed reconstructions with/without error bars (best of)")
     a = ap.parse_args()
-    res = run(a.bubbles, a.frames, a.draws, a.seed, a.workdir)
+    res = run(a.bubbles, a.frames, a.draws, a.seed, a.workdir, repeat=a.repeat)
     print(f"CPU s per reconstruction: {res['cpu_s_with_error_bars']:.2f} with error bars, "
           f"{res['cpu_s_without']:.2f} without")
     print(f"{'source':12s} " + " ".join(f"{q:>22s}" for q in QUANTITIES))
