@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import sys
 
-from bubblebox_core.arg_types import finite_float, number_in, positive_float
+from bubblebox_core.arg_types import finite_float, nonneg_float, number_in, positive_float
 
 HELP = "reconstruct 3D bubbles, rise speeds and gas flux from a stereo sequence with a calibration bundle"
 DESCRIPTION = """SEQUENCE is a session folder or two folders LEFT_DIR RIGHT_DIR of frames matched by file
@@ -64,9 +64,10 @@ def add_reconstruction_options(p):
                         "the back-projected silhouettes, ~15 %% faster per sequence)")
     p.add_argument("--no-error-bars", action="store_true",
                    help="skip the per-bubble standard deviations (the *_std columns; docs/reconstruction-outputs.md)")
-    p.add_argument("--edge-sigma-px", type=positive_float, default=0.03, metavar="PX",
-                   help="edge-location uncertainty of the silhouettes (px, persistent over a track) in the size "
-                        "error bars (default 0.03, measured on the bubble simulator; blurred footage: larger)")
+    p.add_argument("--edge-sigma-px", type=nonneg_float, default=0.0, metavar="PX",
+                   help="an extra edge-location uncertainty of the silhouettes (px, persistent over a track) in the "
+                        "size error bars, from your own validation (default 0: the size sigma comes from each "
+                        "track's data; the cone fit's size bias is not in it, docs/reconstruction-outputs.md)")
 
 
 def run(args) -> int:
@@ -185,5 +186,5 @@ def bundle_and_options(args):
                                     flux_plane_z_m=args.flux_plane_z_m, roi=roi, deblur=deblur,
                                     shape_method=args.shape, workers=args.workers,
                                     error_bars=not getattr(args, "no_error_bars", False),
-                                    edge_sigma_px=getattr(args, "edge_sigma_px", 0.03))
+                                    edge_sigma_px=getattr(args, "edge_sigma_px", 0.0))
     return rig, unvalidated, options

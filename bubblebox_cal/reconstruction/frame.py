@@ -264,6 +264,7 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
             if fit.success:   # the cone fit's spheroid; its centre is a 3D measurement too
                 o.centre_m, o.semi_axes_m, o.volume_m3 = fit.centre_m, fit.semi_axes_m, fit.volume_m3
                 o.volume_noprior_m3 = fit.volume_m3 * vol_np / vol
+                o.fit_rms_m, o.fit_rays = fit.rms_m, fit.n_rays
             else:             # no size from this pair (NaN + flag upstream, never the other method silently)
                 o.sized, o.shape_failed = False, True
         obs.append(o)

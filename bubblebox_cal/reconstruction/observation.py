@@ -19,7 +19,8 @@ class Observation:
     the midpoint's motion per px of sideways shift of the curve) -- for the error bars).
     sized: its size may enter the bubble's volume. positioned: its centre is a 3D measurement.
     merged: a single-view silhouette that looks like two bubbles. shape_failed: the cone fit failed (no size).
-    volume_moments_m3: the second-moment volume where the cone fit replaced it.
+    volume_moments_m3: the second-moment volume where the cone fit replaced it; fit_rms_m / fit_rays: the cone
+    fit's rms tangency residual (m) and number of rays (the error bars' edge-location scatter).
     epipolar_px / ray_gap_m (stereo pairs): distance of the second view's centre from the first view's
     refractive epipolar curve (px), and the distance between the two centre rays (m).
 
@@ -36,6 +37,8 @@ class Observation:
     camera: str | None = None
     first_view: str | None = None
     chord_px: tuple | None = None
+    fit_rms_m: float | None = None
+    fit_rays: int | None = None
     ray: tuple | None = None
     merged: bool = False
     shape_failed: bool = False

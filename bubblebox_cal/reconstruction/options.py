@@ -32,8 +32,9 @@ class ReconstructionOptions:
     epipolar_gate_px / max_ray_gap_m: a stereo pair's centre within this distance (px) of the other view's
         refractive epipolar curve, its two centre rays within this distance (m).
     error_bars: per-bubble standard deviations (`uncertainty.py`: calibration and silhouette shares); False
-        skips them (the `*_std*` columns are then absent). edge_sigma_px: the silhouettes' edge-location
-        uncertainty (px, persistent over a track) in the silhouette share of the size error bars.
+        skips them (the `*_std*` columns are then absent). edge_sigma_px: an extra edge-location
+        uncertainty (px, persistent over a track) in the silhouette share of the size error bars, from the
+        user's own validation (default 0: none; the share comes from each track's data).
     """
     cams: tuple = ("cam0", "cam1")
     fps: float | None = None
@@ -50,7 +51,7 @@ class ReconstructionOptions:
     epipolar_gate_px: float = 4.0
     max_ray_gap_m: float = 0.003
     error_bars: bool = True
-    edge_sigma_px: float = 0.03
+    edge_sigma_px: float = 0.0
 
     def __post_init__(self):
         object.__setattr__(self, "cams", tuple(self.cams))

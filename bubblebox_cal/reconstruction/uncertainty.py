@@ -1,23 +1,30 @@
 """Error bars per bubble: a standard deviation of each bubble's volume, equivalent diameter, mean position and
 rise speed from two sources, reported separately and combined (docs/reconstruction-outputs.md).
 
-- calibration: the bundle's `calibration_covariance` (`bundle.covariance`) propagated by re-running the
-  geometric part with the rig moved along each principal direction of the covariance (+-1 sigma, central
-  differences; linearised: sigma^2 = sum_k dq_k^2). Per bubble, its representative observation (the sized
-  one nearest the row's volume) is turned into silhouette pixels -- the rim of its spheroid seen from each
-  camera, projected through the exact refractive camera -- and those pixels are back-projected through each
-  moved rig and fitted again (`shape.ellipsoid_from_rays`, the cone fit's tangency problem); the mean centre
-  and the two ends of the fitted z(t) line are projected and triangulated again. What moves is the
-  calibration, the pixels stay: exactly the error a wrong calibration makes. The error is common to all
-  bubbles: the flux's calibration sigma sums each direction's volume changes over the bubbles before squaring
-  (fully correlated where they are), never divides by sqrt(N). Cost: (1 + 2K) fits per bubble (K <= the
-  number of camera parameters in the covariance), not per frame.
-- silhouette: the frame-to-frame scatter of the bubble's own per-frame estimates along its track (edge noise,
-  pixelisation, the fit's response to them): the row's volume is a median over n sized frames, so
-  sigma = sqrt(pi/2) s / sqrt(n) (s the sample standard deviation); positions and the z(t) slope from the
-  scatter of the path about its local straight line (each point against the interpolation of its neighbours,
-  so that a smooth zig-zag or acceleration is not counted as noise), sigma_mean = s / sqrt(n),
-  sigma_slope = s_z / sqrt(sum (t - mean t)^2).
+- calibration: the bundle's `calibration_covariance` (`bundle.covariance`) propagated linearly along each
+  principal direction of the covariance (one sigma; sigma^2 = sum_k dq_k^2). Per bubble, its representative
+  observation (the sized one nearest the row's volume) is turned into silhouette pixels -- the rim of its
+  spheroid seen from each camera, projected through the exact refractive camera -- once where that
+  observation is (size) and once at the mean of the clean centres (position); plus the pixels of the two ends
+  of the fitted z(t) line and, for each overlap observation, its two centre pixels. What moves is the
+  calibration, the pixels stay: exactly the error a wrong calibration makes. The moved rays are Jacobian-based
+  (`_moved_rays`: a one-sigma step of each camera parameter alone, pose steps re-using the camera's rays,
+  combined per direction); the spheroid's change is two Gauss-Newton steps of the cone fit's own tangency
+  problem (`shape._spheroid_rj`) from the nominal spheroid, every bubble and direction in one batch (agrees
+  with a full re-fit to < 0.5 %); line ends re-triangulated; an overlap centre (on the chord of a merged
+  silhouette) moves along the clean view's ray by the chord midpoint's slide along the moved epipolar curve
+  (`_overlap_moves`). The error is common to all bubbles: the flux's calibration sigma sums each direction's
+  volume changes over the bubbles before squaring (fully correlated where they are), never divides by
+  sqrt(N). Cost: a few % of the pipeline (docs/benchmarks.md "error-bars").
+- silhouette: from each track's own data -- the frame-to-frame scatter of the bubble's per-frame estimates
+  (edge noise, pixelisation, segmentation, the fit's response to them): the row's volume is a median over n
+  sized frames, so sigma = sqrt(pi/2) s / sqrt(n), s the sample standard deviation, at least the edge-location
+  scatter each frame's fit residuals give through (J^T J)^-1; positions and the z(t) slope from the scatter
+  of the path about its local straight line (each point against the interpolation of its neighbours, so that
+  a smooth zig-zag or acceleration is not counted as noise), sigma_mean = s / sqrt(n),
+  sigma_slope = s_z / sqrt(sum (t - mean t)^2). A bias of the size method (the same in every frame: on the
+  simulator the sizes of small or blurred bubbles come out small) is not noise: the data cannot show it and it
+  is not folded into sigma (docs/reconstruction-outputs.md, "Validation").
 
 A bundle without a covariance: the calibration term is NaN (and so is the combined sigma) and the summary
 says so; never zero. Single-view bubbles (depth guessed) get NaN everywhere: no error bar is honest there.
@@ -38,9 +45,9 @@ from bubblebox_cal.reconstruction import shape
 QUANTITIES = ("volume_m3", "equivalent_diameter_m", "rise_speed_m_s", "mean_x_m", "mean_y_m", "mean_z_m")
 SOURCES = ("calibration", "silhouette")
 RIM_SAMPLES = 16
-# edge-location uncertainty (px) of a silhouette, persistent over a track (threshold, blur and pixelisation bias
-# the same bubble the same way in every frame); measured on the bubble simulator (docs/reconstruction-outputs.md)
-EDGE_SIGMA_PX = 0.03
+# an extra edge-location uncertainty (px) persistent over a track, from the user's own validation; none by default
+# (the size sigma comes from the track's data; the cone fit's size bias is documented, not folded into sigma)
+EDGE_SIGMA_PX = 0.0
 _FULL_REFIT = False
 GN_STEPS = 2     # Gauss-Newton steps from the nominal fit per principal direction (_responses)
 MEDIAN_EFFICIENCY = float(np.sqrt(np.pi / 2))   # standard error of a median / that of a mean (normal data)
@@ -115,10 +122,12 @@ def _path_at(t, tc, Xc, k: int = 4) -> np.ndarray:
 
 
 def silhouette_terms(row, tr, probe, edge_sigma_px: float) -> dict:
-    """The silhouette share {quantity: sigma} of one stereo bubble: its track's frame-to-frame scatter (random
-    from frame to frame) and the edge-location term (persistent over the track: every silhouette edge of the
-    bubble placed `edge_sigma_px` too far out or in, which grows or shrinks each semi-axis a by that distance
-    at the bubble, dV/V = delta (2/a_h + 1/a_v))."""
+    """The silhouette share {quantity: sigma} of one stereo bubble, from its own data: the frame-to-frame scatter
+    of its per-frame estimates along the track, for sizes with the edge-location scatter of each frame's fit
+    (its residuals at the solution through (J^T J)^-1) as a floor; plus, when the user gives one, an extra
+    edge-location term `edge_sigma_px` persistent over the track (every silhouette edge of the bubble placed
+    that far out or in, dV/V = delta (2/a_h + 1/a_v)). A bias of the size method (the same in every frame) is
+    invisible to the data and not in sigma (docs/reconstruction-outputs.md)."""
     out = dict.fromkeys(QUANTITIES, np.nan)
     sized = [o for o in tr.obs if o.sized and not o.monocular]
     v = np.array([o.volume_m3 for o in sized], float)
@@ -128,9 +137,15 @@ def silhouette_terms(row, tr, probe, edge_sigma_px: float) -> dict:
     a_h, a_v = float(np.sqrt(abs(ax[0] * ax[1]))), float(ax[2])
     m_px = probe.m_per_px if probe is not None and probe.ok else np.nan
     edge = V * edge_sigma_px * m_px * (2.0 / a_h + 1.0 / a_v)
+    # the edge-location scatter of each sized frame from its own fit: sigma(ln V) = (rms / a_h) g^T(J^T J)^-1 g /
+    # sqrt(rays) (`_prepare`); a floor for the frame-to-frame scatter, which also sees segmentation changes
+    rr = np.array([(o.fit_rms_m, o.fit_rays) for o in sized if o.fit_rms_m is not None and o.fit_rays], float)
+    lnv = getattr(probe, "lnV_per_edge", np.nan) if probe is not None and probe.ok else np.nan
+    s_fit = V * float(np.sqrt(np.mean((lnv * rr[:, 0] / a_h) ** 2 / rr[:, 1]))) if len(rr) else np.nan
     if len(v) >= 3:
-        scatter = MEDIAN_EFFICIENCY * float(np.std(v, ddof=1)) / np.sqrt(len(v))
-        out["volume_m3"] = float(np.hypot(scatter, edge))
+        s_track = float(np.std(v, ddof=1))
+        s_frame = max(s_track, s_fit) if np.isfinite(s_fit) else s_track
+        out["volume_m3"] = float(np.hypot(MEDIAN_EFFICIENCY * s_frame / np.sqrt(len(v)), edge))
         out["equivalent_diameter_m"] = row["equivalent_diameter_m"] / 3.0 * out["volume_m3"] / V
     clean = [(t, o.centre_m) for t, o in zip(tr.times, tr.obs) if o.positioned and not o.overlap]
     if len(clean) >= 4 and all(o.positioned for o in tr.obs):
@@ -244,6 +259,11 @@ def _prepare(probes, rig, cams):
         allpts = np.concatenate([P.reshape(L, 2 * RIM_SAMPLES, 3), E], 1)     # (L, 2n + 2, 3)
         pix, v = rig.project_valid(cam, allpts.reshape(-1, 3))
         pix, v = pix.reshape(L, -1, 2), v.reshape(L, -1)
+        if ci == 0:
+            Ps, Os = P.reshape(L, 2, RIM_SAMPLES, 3)[:, 0], o[0::2]
+            rims_by_view = [(Ps, Os)]
+        else:
+            rims_by_view.append((P.reshape(L, 2, RIM_SAMPLES, 3)[:, 0], o[0::2]))
         for j, p in enumerate(live):
             if not (good[2 * j] and good[2 * j + 1] and v[j].all()):
                 p.ok = False
@@ -252,8 +272,23 @@ def _prepare(probes, rig, cams):
             Pj, rim = P[2 * j], pix[j, :RIM_SAMPLES]    # the size rim's length in metres over its length in px
             m_px[j, ci] = (np.sum(np.linalg.norm(np.diff(Pj, axis=0), axis=1))
                            / max(np.sum(np.linalg.norm(np.diff(rim, axis=0), axis=1)), 1e-12))
+    # the size fit's sensitivity to edge noise: g^T (J^T J)^-1 g of d ln V (g = (0, 0, 0, 2, 1)) for the rays of
+    # the size rims (from the viewpoints in water to the tangent points: tangent by construction), per ray
+    O = np.concatenate([np.repeat(Ov[:, None, :], RIM_SAMPLES, 1) for _, Ov in rims_by_view], 1)
+    D = np.concatenate([Pv - Ov[:, None, :] for Pv, Ov in rims_by_view], 1)
+    D /= np.maximum(np.linalg.norm(D, axis=2, keepdims=True), 1e-300)
+    c0 = np.array([p.c0["size"] for p in live])
+    r0 = np.array([p.a_h for p in live])
+    x0 = np.zeros((L, 5))
+    x0[:, 4] = np.log(np.array([p.a_v for p in live]) / r0)
+    with np.errstate(all="ignore"):
+        _, J = shape._spheroid_rj(np.nan_to_num(O), np.nan_to_num(D), np.ones(O.shape[:2]), x0, c0, r0)
+        JT = J.transpose(0, 2, 1)
+        g = np.array([0.0, 0.0, 0.0, 2.0, 1.0])
+        gCg = np.einsum("i,bij,j->b", g, np.linalg.pinv(JT @ J), g) * O.shape[1]
     for j, p in enumerate(live):
         if p.ok:
+            p.lnV_per_edge = float(np.sqrt(gCg[j]))     # sigma(ln V) = this * (edge sigma / a_h) / sqrt(rays)
             p.m_per_px = float(np.mean(m_px[j]))
             # overlap observations: the clean view's centre pixel / the chord's midpoint, one per camera
             for cam in cams:
@@ -532,15 +567,21 @@ def add_error_bars(rows, tracks, rig, options, calibration: CalibrationCovarianc
         "error_bars": {
             "calibration": ("missing" if calibration is None else
                             f"bundle covariance ({calibration.source}): {n_dir} principal directions of "
-                            f"{len(calibration.params)} camera parameters, +-1 sigma, geometric part re-run"),
+                            f"{len(calibration.params)} camera parameters, linearised (rays by one-sigma steps per parameter, "
+                            "the cone fit by Gauss-Newton steps)"),
             "calibration_available": calibration is not None,
-            "silhouette": "frame-to-frame scatter of the per-frame estimates along each track, plus an edge-"
-                          f"location uncertainty of {edge_px:g} px persistent over the track (sizes)",
+            "silhouette": "frame-to-frame scatter of the per-frame estimates along each track (sizes: at least "
+                          "the edge-location scatter of each frame's fit residuals)"
+                          + (f", plus an edge-location uncertainty of {edge_px:g} px persistent over the track"
+                             if edge_px else ""),
             "edge_sigma_px": edge_px,
             "bubbles_with_error_bars": n_with, "bubbles": len(rows),
             "flux_crossing_bubbles_without_error_bars": without,
             "not_included": ["the world frame's own uncertainty (up_sigma_deg)", "counting (Poisson) statistics "
-                             "of the flux", "the size method's model error (shape prior)"],
+                             "of the flux", "the size method's model error (shape prior)",
+                             "the cone fit's size bias (silhouettes of small or blurred bubbles come out small: "
+                             "about -0.07/d_mm^2 relative volume on sharp simulated images, -0.18/d_mm^2 with blur; "
+                             "docs/reconstruction-outputs.md)"],
         },
     }
     return fields

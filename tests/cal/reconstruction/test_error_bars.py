@@ -108,25 +108,35 @@ def test_calibration_sigma_predicts_the_errors_of_drawn_calibrations(sim):
         assert 0.8 <= np.std(x) <= 1.25, (q, np.std(x))
 
 
-def test_silhouette_sigma_predicts_the_errors_against_the_truth(sim):
-    """With the true calibration, (estimate - truth) / sigma_silhouette over the bubbles: its rms is within
-    0.5-1.6 for the volume, the diameter, the rise speed and the height (docs/reconstruction-outputs.md: the
-    sizes' errors are mostly the cone fit's bias, which is not noise; the 0.8-1.25 spread holds for the
-    calibration share); the combined sigma is the quadrature sum of the two shares."""
+def test_silhouette_sigma_against_the_truth(sim):
+    """With the true calibration, against the simulator's truth: (estimate - truth) / sigma_silhouette has an rms
+    within 0.5-1.6 for the rise speed and the height. The sizes' error is the cone fit's bias, not noise
+    (docs/reconstruction-outputs.md, "Validation"): the relative volume errors are mostly negative and grow as
+    1/d^2, far beyond the data-driven sigma -- reported as a bias, not folded into sigma. When the bias is
+    fixed this test fails on purpose: then update the docs and assert the 0.8-1.25 spread for sizes too.
+    The combined sigma is the quadrature sum of the two shares."""
     rows, truth = sim["nominal"]["rows"], sim["truth"]
     found = _associate(truth, rows)
-    ratio = {q: [] for q in ("volume_m3", "equivalent_diameter_m", "rise_speed_m_s", "mean_z_m")}
+    ratio = {q: [] for q in ("rise_speed_m_s", "mean_z_m")}
+    e, d, rel_sigma = [], [], []
     for i, k in found.items():
         r, b = rows[i], truth["bubbles"][k]
         z = np.mean([truth["per_frame"][f]["bubbles"][k]["centre_m"][2] for f in r["frames"]])
-        tv = {"volume_m3": b["volume_m3"], "equivalent_diameter_m": b["equivalent_diameter_m"],
-              "rise_speed_m_s": b["rise_speed_m_s"], "mean_z_m": z}
+        tv = {"rise_speed_m_s": b["rise_speed_m_s"], "mean_z_m": z}
         for q in ratio:
             ratio[q].append((_value(r, q) - tv[q]) / r[f"{q}_std_silhouette"])
+        for q in QUANTITIES:
             assert r[f"{q}_std"] == pytest.approx(math.hypot(r[f"{q}_std_silhouette"], r[f"{q}_std_calibration"]))
+        e.append(r["volume_m3"] / b["volume_m3"] - 1.0)
+        d.append(b["equivalent_diameter_m"] * 1e3)
+        rel_sigma.append(r["volume_m3_std_silhouette"] / r["volume_m3"])
     for q, x in ratio.items():
         rms = float(np.sqrt(np.mean(np.square(x))))
         assert len(x) >= 12 and 0.5 <= rms <= 1.6, (q, rms)
+    e, f, rel_sigma = np.array(e), 1.0 / np.square(d), np.array(rel_sigma)
+    k = float(f @ e / (f @ f))                      # e ~ k / d_mm^2
+    assert np.all(rel_sigma > 0) and np.mean(e < 0) >= 0.8 and -0.15 <= k <= -0.03, (k, e)
+    assert np.median(np.abs(e) / rel_sigma) > 2.0
 
 
 def test_flux_sigma_is_correlated_over_the_bubbles(sim):
