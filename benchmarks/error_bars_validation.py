@@ -110,12 +110,12 @@ def spread(x) -> float:
     return float(np.std(x)) if len(x) > 2 else float("nan")
 
 
-def run(bubbles=30, frames=24, draws=12, seed=3, workdir=None, cov_scale=1.0, log=print, repeat=3):
+def run(bubbles=30, frames=24, draws=12, seed=3, workdir=None, cov_scale=1.0, log=print, repeat=3, render=()):
     work = Path(workdir or tempfile.mkdtemp(prefix="errbars-"))
     seq = work / "seq"
     if not (seq / "ground_truth" / "bubbles.json").exists():
         assert main(["simulate-bubbles", "--rig", "bubblebox-flatport", "--bubbles", str(bubbles), "--frames",
-                     str(frames), "--seed", str(seed), "--out", str(seq), "--no-progress"]) == 0
+                     str(frames), "--seed", str(seed), "--out", str(seq), "--no-progress", *render]) == 0
     truth = json.loads((seq / "ground_truth" / "bubbles.json").read_text())
     vr = load_rig("bubblebox-flatport")
     rig = vr.rig("water")
@@ -147,7 +147,10 @@ def run(bubbles=30, frames=24, draws=12, seed=3, workdir=None, cov_scale=1.0, lo
     R = ratios(truth, nominal["rows"], drawn)
     table = {s: {q: {"spread": spread(v), "n": int(np.isfinite(np.asarray(v, float)).sum())}
                  for q, v in d.items()} for s, d in R.items()}
-    return {"table": table, "ratios": R, "cpu_s_with_error_bars": t_nom, "cpu_s_without": t_off,
+    E = [(r["volume_m3"] / truth["bubbles"][k]["volume_m3"] - 1.0, truth["bubbles"][k]["equivalent_diameter_m"] * 1e3)
+         for i, k in associate(truth, nominal["rows"]).items() for r in [nominal["rows"][i]]]
+    e, f = np.array([x[0] for x in E]), 1.0 / np.square([x[1] for x in E])
+    return {"size_rel_error": e.tolist(), "size_bias_k": float(np.median(e / f)), "table": table, "ratios": R, "cpu_s_with_error_bars": t_nom, "cpu_s_without": t_off,
             "bubbles": bubbles, "frames": frames, "draws": draws, "summary": nominal["summary"]}
 
 
@@ -182,13 +185,21 @@ if __name__ == "__main__":
     ap.add_argument("--workdir")
     ap.add_argument("--figure")
     ap.add_argument("--repeat", type=int, default=3, help="timed reconstructions with/without error bars (best of)")
+    ap.add_argument("--diameter-mm", help="simulate-bubbles --diameter-mm (another scene)")
+    ap.add_argument("--noise", help="simulate-bubbles --noise")
+    ap.add_argument("--exposure-s", help="simulate-bubbles --exposure-s (motion blur)")
     a = ap.parse_args()
-    res = run(a.bubbles, a.frames, a.draws, a.seed, a.workdir, repeat=a.repeat)
+    render = [x for k in ("diameter_mm", "noise", "exposure_s") if getattr(a, k) is not None
+              for x in (f"--{k.replace('_', '-')}", getattr(a, k))]
+    res = run(a.bubbles, a.frames, a.draws, a.seed, a.workdir, repeat=a.repeat, render=render)
     print(f"CPU s per reconstruction: {res['cpu_s_with_error_bars']:.2f} with error bars, "
           f"{res['cpu_s_without']:.2f} without")
     print(f"{'source':12s} " + " ".join(f"{q:>22s}" for q in QUANTITIES))
     for s, d in res["table"].items():
         print(f"{s:12s} " + " ".join(f"{d[q]['spread']:>14.2f} (n={d[q]['n']:4d})" for q in QUANTITIES))
+    e = np.asarray(res["size_rel_error"])
+    print(f"size bias (silhouette, vs truth): relative volume error mean {e.mean():+.4f}, median {np.median(e):+.4f}; "
+          f"e ~ k/d_mm^2 with k = median(e d^2) = {res['size_bias_k']:+.4f}")
     if a.figure:
         figure(res, a.figure)
         print(f"figure: {a.figure}")
