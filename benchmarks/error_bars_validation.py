@@ -110,7 +110,8 @@ def spread(x) -> float:
     return float(np.std(x)) if len(x) > 2 else float("nan")
 
 
-def run(bubbles=30, frames=24, draws=12, seed=3, workdir=None, cov_scale=1.0, log=print, repeat=3, render=()):
+def run(bubbles=30, frames=24, draws=12, seed=3, workdir=None, cov_scale=1.0, log=print, repeat=3, render=(),
+        design="random"):
     work = Path(workdir or tempfile.mkdtemp(prefix="errbars-"))
     seq = work / "seq"
     if not (seq / "ground_truth" / "bubbles.json").exists():
@@ -138,9 +139,17 @@ def run(bubbles=30, frames=24, draws=12, seed=3, workdir=None, cov_scale=1.0, lo
     w, V = np.linalg.eigh(C)
     L = V * np.sqrt(np.maximum(w, 0))
     rng = np.random.default_rng(seed + 100)
+    if design == "hadamard":    # balanced: delta_j = sum_k H_jk s_k has exactly the covariance C over the draws
+        from scipy.linalg import hadamard
+        _, S = covariance.principal_directions(params, C)
+        H = hadamard(1 << max(len(S) - 1, 0).bit_length())[:, :len(S)]
+        deltas = list(H @ S)
+    else:
+        deltas = [L @ rng.standard_normal(len(params)) for _ in range(draws)]
+    draws = len(deltas)
     drawn = []
-    for j in range(draws):
-        r2 = covariance.perturbed_rig(rig, params, L @ rng.standard_normal(len(params)))
+    for j, delta in enumerate(deltas):
+        r2 = covariance.perturbed_rig(rig, params, delta)
         b = bundle_of(r2, vr.water_index, cov, work / f"draw{j}.json")
         drawn.append(reconstruct_bundle(load_bundle(b), session)["rows"])
         log(f"draw {j + 1}/{draws}")
@@ -185,13 +194,16 @@ if __name__ == "__main__":
     ap.add_argument("--workdir")
     ap.add_argument("--figure")
     ap.add_argument("--repeat", type=int, default=3, help="timed reconstructions with/without error bars (best of)")
+    ap.add_argument("--design", choices=("random", "hadamard"), default="random",
+                    help="calibration draws: random from the covariance (--draws), or a balanced Hadamard design "
+                         "over its principal directions (16 draws here; the spread does not hang on luck)")
     ap.add_argument("--diameter-mm", help="simulate-bubbles --diameter-mm (another scene)")
     ap.add_argument("--noise", help="simulate-bubbles --noise")
     ap.add_argument("--exposure-s", help="simulate-bubbles --exposure-s (motion blur)")
     a = ap.parse_args()
     render = [x for k in ("diameter_mm", "noise", "exposure_s") if getattr(a, k) is not None
               for x in (f"--{k.replace('_', '-')}", getattr(a, k))]
-    res = run(a.bubbles, a.frames, a.draws, a.seed, a.workdir, repeat=a.repeat, render=render)
+    res = run(a.bubbles, a.frames, a.draws, a.seed, a.workdir, repeat=a.repeat, render=render, design=a.design)
     print(f"CPU s per reconstruction: {res['cpu_s_with_error_bars']:.2f} with error bars, "
           f"{res['cpu_s_without']:.2f} without")
     print(f"{'source':12s} " + " ".join(f"{q:>22s}" for q in QUANTITIES))
