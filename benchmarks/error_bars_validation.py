@@ -110,38 +110,56 @@ def spread(x) -> float:
     return float(np.std(x)) if len(x) > 2 else float("nan")
 
 
-def run(bubbles=30, frames=24, draws=12, seed=3, workdir=None, cov_scale=1.0, log=print):
+def run(bubbles=30, frames=24, draws=12, seed=3, workdir=None, cov_scale=1.0, log=print, repeat=3, render=(),
+        design="random"):
     work = Path(workdir or tempfile.mkdtemp(prefix="errbars-"))
     seq = work / "seq"
     if not (seq / "ground_truth" / "bubbles.json").exists():
         assert main(["simulate-bubbles", "--rig", "bubblebox-flatport", "--bubbles", str(bubbles), "--frames",
-                     str(frames), "--seed", str(seed), "--out", str(seq), "--no-progress"]) == 0
+                     str(frames), "--seed", str(seed), "--out", str(seq), "--no-progress", *render]) == 0
     truth = json.loads((seq / "ground_truth" / "bubbles.json").read_text())
     vr = load_rig("bubblebox-flatport")
     rig = vr.rig("water")
     cov = example_covariance(rig, seed, cov_scale)
     params, C = covariance.parse(cov, rig)
     session = open_session(seq)
-    t0 = time.process_time()
-    nominal = reconstruct_bundle(load_bundle(bundle_of(rig, vr.water_index, cov, work / "nominal.json")), session)
-    t_nom = time.process_time() - t0
     from bubblebox_cal.reconstruction.options import ReconstructionOptions
-    t0 = time.process_time()
-    reconstruct_bundle(load_bundle(work / "nominal.json"), session, ReconstructionOptions(error_bars=False))
-    t_off = time.process_time() - t0
+    nb = load_bundle(bundle_of(rig, vr.water_index, cov, work / "nominal.json"))
+    reconstruct_bundle(nb, session, ReconstructionOptions(error_bars=False))     # warm-up (not timed)
+    # CPU time with and without error bars, interleaved, best of `repeat` each (the machine is shared)
+    t_nom, t_off = [], []
+    for _ in range(repeat):
+        t0 = time.process_time()
+        nominal = reconstruct_bundle(nb, session)
+        t_nom.append(time.process_time() - t0)
+        t0 = time.process_time()
+        reconstruct_bundle(nb, session, ReconstructionOptions(error_bars=False))
+        t_off.append(time.process_time() - t0)
+    t_nom, t_off = min(t_nom), min(t_off)
     w, V = np.linalg.eigh(C)
     L = V * np.sqrt(np.maximum(w, 0))
     rng = np.random.default_rng(seed + 100)
+    if design == "hadamard":    # balanced: delta_j = sum_k H_jk s_k has exactly the covariance C over the draws
+        from scipy.linalg import hadamard
+        _, S = covariance.principal_directions(params, C)
+        H = hadamard(1 << max(len(S) - 1, 0).bit_length())[:, :len(S)]
+        deltas = list(H @ S)
+    else:
+        deltas = [L @ rng.standard_normal(len(params)) for _ in range(draws)]
+    draws = len(deltas)
     drawn = []
-    for j in range(draws):
-        r2 = covariance.perturbed_rig(rig, params, L @ rng.standard_normal(len(params)))
+    for j, delta in enumerate(deltas):
+        r2 = covariance.perturbed_rig(rig, params, delta)
         b = bundle_of(r2, vr.water_index, cov, work / f"draw{j}.json")
         drawn.append(reconstruct_bundle(load_bundle(b), session)["rows"])
         log(f"draw {j + 1}/{draws}")
     R = ratios(truth, nominal["rows"], drawn)
     table = {s: {q: {"spread": spread(v), "n": int(np.isfinite(np.asarray(v, float)).sum())}
                  for q, v in d.items()} for s, d in R.items()}
-    return {"table": table, "ratios": R, "cpu_s_with_error_bars": t_nom, "cpu_s_without": t_off,
+    E = [(r["volume_m3"] / truth["bubbles"][k]["volume_m3"] - 1.0, truth["bubbles"][k]["equivalent_diameter_m"] * 1e3)
+         for i, k in associate(truth, nominal["rows"]).items() for r in [nominal["rows"][i]]]
+    e, f = np.array([x[0] for x in E]), 1.0 / np.square([x[1] for x in E])
+    return {"size_rel_error": e.tolist(), "size_bias_k": float(np.median(e / f)), "table": table, "ratios": R, "cpu_s_with_error_bars": t_nom, "cpu_s_without": t_off,
             "bubbles": bubbles, "frames": frames, "draws": draws, "summary": nominal["summary"]}
 
 
@@ -175,13 +193,25 @@ if __name__ == "__main__":
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--workdir")
     ap.add_argument("--figure")
+    ap.add_argument("--repeat", type=int, default=3, help="timed reconstructions with/without error bars (best of)")
+    ap.add_argument("--design", choices=("random", "hadamard"), default="random",
+                    help="calibration draws: random from the covariance (--draws), or a balanced Hadamard design "
+                         "over its principal directions (16 draws here; the spread does not hang on luck)")
+    ap.add_argument("--diameter-mm", help="simulate-bubbles --diameter-mm (another scene)")
+    ap.add_argument("--noise", help="simulate-bubbles --noise")
+    ap.add_argument("--exposure-s", help="simulate-bubbles --exposure-s (motion blur)")
     a = ap.parse_args()
-    res = run(a.bubbles, a.frames, a.draws, a.seed, a.workdir)
+    render = [x for k in ("diameter_mm", "noise", "exposure_s") if getattr(a, k) is not None
+              for x in (f"--{k.replace('_', '-')}", getattr(a, k))]
+    res = run(a.bubbles, a.frames, a.draws, a.seed, a.workdir, repeat=a.repeat, render=render, design=a.design)
     print(f"CPU s per reconstruction: {res['cpu_s_with_error_bars']:.2f} with error bars, "
           f"{res['cpu_s_without']:.2f} without")
     print(f"{'source':12s} " + " ".join(f"{q:>22s}" for q in QUANTITIES))
     for s, d in res["table"].items():
         print(f"{s:12s} " + " ".join(f"{d[q]['spread']:>14.2f} (n={d[q]['n']:4d})" for q in QUANTITIES))
+    e = np.asarray(res["size_rel_error"])
+    print(f"size bias (silhouette, vs truth): relative volume error mean {e.mean():+.4f}, median {np.median(e):+.4f}; "
+          f"e ~ k/d_mm^2 with k = median(e d^2) = {res['size_bias_k']:+.4f}")
     if a.figure:
         figure(res, a.figure)
         print(f"figure: {a.figure}")
