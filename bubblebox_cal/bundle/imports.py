@@ -128,8 +128,8 @@ def world_section(rig, *, up=None, world_from_rig_file=None, rig_json=None, boar
     if board_view is not None:
         from bubblebox_cal.bundle.world_board import world_from_session
 
-        session, frame, board, mount = board_view
-        return world_from_session(rig, session, frame, board, mount)
+        session, frame, board, mount, *detection = board_view
+        return world_from_session(rig, session, frame, board, mount, detection=detection[0] if detection else None)
     if rig_json is not None:
         d = json.loads(Path(rig_json).read_text(encoding="utf-8"))
         if isinstance(d, dict) and isinstance(d.get("world"), dict) and d["world"].get("world_from_rig"):
@@ -145,8 +145,9 @@ def import_bundle(cameras: list[tuple[str | None, str]], rig_json=None, *, water
                   world_from_rig_file=None, world_board: tuple | None = None) -> dict:
     """cameras: [(name or None, camera file)] in rig order -> a sealed, NOT_VALIDATED bundle document.
 
-    The world frame (`world_section`): `up`, `world_from_rig_file`, `world_board` = (frame, board, mount) of
-    a reference view in `session`, or the one `rig_json` carries; unknown otherwise."""
+    The world frame (`world_section`): `up`, `world_from_rig_file`, `world_board` = (frame, board, mount[,
+    detection options of `views_from_session`]) of a reference view in `session`, or the one `rig_json`
+    carries; unknown otherwise."""
 
     if not cameras:
         raise BundleError("give at least one --camera file")

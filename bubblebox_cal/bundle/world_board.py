@@ -74,10 +74,12 @@ def world_from_views(rig, views, frame: int, board, mount: str, *, source_name: 
                                    "rig_from_board": rig_from_board.tolist()})
 
 
-def world_from_session(rig, session, frame: int, board, mount: str, *, progress: bool = False) -> dict:
-    """`world_from_views` on the board views detected in a session (cached detections are reused)."""
+def world_from_session(rig, session, frame: int, board, mount: str, *, progress: bool = False,
+                       detection: dict | None = None) -> dict:
+    """`world_from_views` on the board views detected in a session (cached detections are reused).
+    `detection`: keyword arguments of `views_from_session` (out = the detections file, detector, ...)."""
 
-    _, views = views_from_session(session, board, progress=progress)
+    _, views = views_from_session(session, board, progress=progress, **(detection or {}))
     return world_from_views(rig, views, frame, board, mount, source_name=str(session))
 
 

@@ -773,7 +773,7 @@ def default_detections_path(session: Session) -> Path:
 def detect_session(session, board, *, out: str | os.PathLike | None = None, workers: int | None = None,
                    resume: bool = True, progress: bool = True, cameras: list[str] | None = None,
                    settings: DetectorSettings | None = None, save_interval_s: float = 2.0,
-                   detector: str | None = None, report=None) -> Detections:
+                   detector: str | None = None, report=None, allow_turned: bool = False) -> Detections:
     """Detect `board` in every image of `session` (a Session, a session folder, one or two image folders).
 
     Writes the detections file `out` (default SESSION/detections.json) atomically every `save_interval_s`
@@ -782,6 +782,9 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
     detector, which carry no `detector` field). `workers`: processes (default: the available cores).
     `detector`: one of DETECTORS (overrides `settings.detector`). `report`: a callable given one line per
     image that is not used (rejected, not found, unreadable) with its reason, at the end (e.g. print to stderr).
+    `allow_turned`: keep views turned from the others' orientation (`settings.max_turn_deg` = 180, the check
+    off; `--allow-turned-boards`). That check is a session-level pass: changing it re-runs only that pass on
+    a resumed file, no image is detected again.
 
     A checkerboard spec that counts squares instead of inner corners is refused (DetectionError) as soon as
     the first images show the smaller board and none shows the spec's.
@@ -790,6 +793,8 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
     settings = settings or DetectorSettings()
     if detector:
         settings = dataclasses.replace(settings, detector=detector)
+    if allow_turned:
+        settings = dataclasses.replace(settings, max_turn_deg=180.0)
     check_detector(board, settings.detector)
     sess = _as_session(session)
     cams = list(cameras) if cameras else sess.cameras
@@ -816,12 +821,15 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
             det = Detections.load(out)
         except DetectionError:
             det = None
-        if det is not None and (det.board != board or det.settings != settings):
+        # max_turn_deg is the session-level orientation pass, not a per-image setting: it is redone below
+        if det is not None and (det.board != board or
+                                dataclasses.replace(det.settings, max_turn_deg=settings.max_turn_deg) != settings):
             raise DetectionError(f"{out}: made with target {det.board.spec} and settings "
                                  f"{det.settings.to_dict()}, not {board.spec} / {settings.to_dict()}; "
                                  "give another --out, or --no-resume to start over")
     if det is None:
         det = Detections(board, str(sess.root), {}, settings, path=out)
+    det.settings = settings
     tasks = []
     for c in cams:
         info = sess.camera_info(c)
@@ -909,8 +917,7 @@ def _orientation_pass(det: "Detections", settings: DetectorSettings) -> None:
                 r.update(status="rejected", reason_code="turned",
                          reason=f"the board's axes are turned {turned[k]:.0f}° from the other {len(angles) - 1} views' "
                                 f"(> {settings.max_turn_deg:g}°): a grid built from the border rows of a board held "
-                                "like the others; if the board really was turned, detect it with a separate "
-                                "session")
+                                "like the others; if the board really was turned, give --allow-turned-boards")
             elif r.get("reason_code") == "turned":
                 r.update(status="found")
                 r.pop("reason_code", None)

@@ -8,13 +8,16 @@ from bubblebox_core.session import open_session
 
 
 def views_from_session(session, board: Board, *, progress: bool = True, min_corners: int = 6,
-                       out=None, detector: str | None = None, report=None) -> tuple[list, list]:
+                       out=None, detector: str | None = None, report=None,
+                       allow_turned: bool = False) -> tuple[list, list]:
     """(session camera names, views) — detection results are cached in the detections file `out` (default the
     session's detections.json; the CLIs pass one in their output folder, never the user's image folder).
-    `detector`, `report`: as `detect_session` (`report` gets one line per image that is not used)."""
+    `detector`, `report`, `allow_turned`: as `detect_session` (`report` gets one line per image that is not
+    used)."""
 
     sess = open_session(session) if not hasattr(session, "cameras") else session
-    det = detect_session(sess, board, progress=progress, out=out, detector=detector, report=report)
+    det = detect_session(sess, board, progress=progress, out=out, detector=detector, report=report,
+                         allow_turned=allow_turned)
     X = board.corner_points()
     views = []
     for c in sess.cameras:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 
+from bubblebox_cal.cli.options import add_detector_argument
 from bubblebox_core.arg_types import nonneg_int, number_in, positive_float
 
 HELP = "calibration bundles: import from calibmar/bubblebox camera files, export to mrcal/OpenCV/calibmar, show"
@@ -48,6 +49,9 @@ def add_arguments(p):
     i.add_argument("--world-board-mount", choices=("plumb", "level"), default="plumb",
                    help="how the reference board was mounted (default plumb: vertical, rows horizontal, top up)")
     i.add_argument("--target", help="board spec of the reference view (with --world-board)")
+    i.add_argument("--detections", metavar="FILE", help="detections file of --session for --world-board, resumed if "
+                   "it exists (default: detections.json beside the bundle written; never into the session folder)")
+    add_detector_argument(i)
     i.add_argument("--force", action="store_true", help="overwrite an existing bundle")
     e = sub.add_parser("export", help="write mrcal .cameramodel, OpenCV FileStorage YAML or calibmar yaml",
                        description=EXPORT_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -88,6 +92,8 @@ def run(args) -> int:
         dest = Path(args.out) if args.out.endswith(".json") else Path(args.out) / "bundle.json"
         if dest.exists() and not args.force:
             raise InputError(f"{dest} exists; choose another --out or pass --force")
+        from bubblebox_cal.cli.options import detection_kwargs
+
         board = None
         if args.world_board is not None:
             if not args.target:
@@ -98,8 +104,10 @@ def run(args) -> int:
         doc = import_bundle(cams, args.rig, water_index=args.water_index, operator=args.operator,
                             notes=args.notes, session=args.session, up=args.up,
                             world_from_rig_file=args.world_from_rig,
-                            world_board=None if board is None else (args.world_board, board,
-                                                                    args.world_board_mount))
+                            world_board=None if board is None else (
+                                args.world_board, board, args.world_board_mount,
+                                {"out": Path(args.detections) if args.detections else dest.parent / "detections.json",
+                                 **detection_kwargs(args)}))
         f = write_bundle(doc, args.out)
         emit(args, {"bundle": str(f), "bundle_id": doc["bundle_id"], "sha256": doc["checksum"]["sha256"],
                     "verdict": doc["validation"]["verdict"], "cameras": [c["name"] for c in doc["rig"]["cameras"]],

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bubblebox_cal.cli.options import add_detector_argument
+
 HELP = "run the main job on the built-in virtual tank and print the verdict"
 
 # The Bubble Box corridor seen by the default cameras: from just behind the acrylic wall (0.106 m along the
@@ -24,6 +26,7 @@ CORRIDOR_RANGE_M = (0.110, 0.306)
 
 def add_arguments(p):
     p.add_argument("--out", default="demo-output", help="output folder (default: demo-output)")
+    add_detector_argument(p)
 
 
 def _caustic_step(default_name: str):
@@ -93,7 +96,7 @@ def _intrinsics_step(ctx) -> str:
     path = ctx["air-session"]["session"]
     sess = open_session(path)
     board = parse_target(DEMO_TARGET)
-    det = detect_session(sess, board, progress=not ctx.get("json"))
+    det = detect_session(sess, board, progress=not ctx.get("json"), **ctx.get("detection", {}))
     truth = load_ground_truth(path)["rig"]
     ctx["lens"], parts = {}, []
     for c in sess.cameras:
@@ -131,7 +134,7 @@ def _stereo_step(ctx) -> str:
         h = truth.cameras[c].housing  # design sizes and indices; the tilt and the distance are calibrated
         nominal[c] = Camera(ctx["lens"][c], FlatPort([0, 0, 1], round(h.distance, 3), h.layers, h.outer_index,
                                                      h.inner_index))
-    names, views = views_from_session(path, board, progress=not ctx.get("json"))
+    names, views = views_from_session(path, board, progress=not ctx.get("json"), **ctx.get("detection", {}))
     rep = calibrate_stereo(nominal, views, refine_housings=True, n_samples=50)
     ctx["stereo"], ctx["views"] = rep, views
     r = rep.result
@@ -366,7 +369,10 @@ def run(args) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise InputError(f"--out {out}: cannot create the output folder ({e.strerror})") from None
-    ctx = {"out": out, "json": getattr(args, "json", False)}
+    from bubblebox_cal.cli.options import detection_kwargs
+
+    # the demo's sessions are written inside --out, so their detections.json stay there too
+    ctx = {"out": out, "json": getattr(args, "json", False), "detection": detection_kwargs(args)}
     summary = []
     for name, fn in STEPS:
         t0 = time.perf_counter()

@@ -38,7 +38,8 @@ def run(args) -> int:
                          out=args.out, workers=args.workers, resume=not args.no_resume,
                          progress=not args.no_progress, cameras=args.camera,
                          settings=DetectorSettings(min_corners=args.min_corners, max_blur_px=args.max_blur,
-                                                  detector=args.detector))
+                                                  detector=args.detector),
+                         allow_turned=args.allow_turned_boards)
     counts = det.counts()
     lines = [f"{det.path}: {det.board.spec}"]
     if args.corners_vnl:

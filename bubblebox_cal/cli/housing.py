@@ -176,7 +176,7 @@ def run(args) -> int:
     from bubblebox_cal.calibration.session_views import views_from_session
     from bubblebox_cal.calibration.targets import load_target
     from bubblebox_cal.calibration.workflows import calibrate_housing
-    from bubblebox_cal.cli.options import print_problem
+    from bubblebox_cal.cli.options import detection_kwargs, print_problem
     from bubblebox_cal.geometry.camera import Camera
     from bubblebox_core.progress import progress_bar
 
@@ -186,7 +186,7 @@ def run(args) -> int:
     cam = Camera(cam.lens, h)
     det_path = Path(args.detections) if args.detections else Path(args.out) / "detections.json"
     names, views = views_from_session(args.session, board, progress=not (args.json or args.no_progress),
-                                      out=det_path, detector=args.detector, report=print_problem)
+                                      out=det_path, report=print_problem, **detection_kwargs(args))
     name = args.camera or names[0]
     views = [v for v in views if v.camera == name]
     bar = progress_bar(None, f"housing {name}: solve", "evaluations", disable=args.json or args.no_progress)

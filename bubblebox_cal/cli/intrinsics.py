@@ -48,6 +48,7 @@ def run(args) -> int:
     from pathlib import Path
 
     from bubblebox_cal.calibration.board_detection import detect_session, problem_lines
+    from bubblebox_cal.cli.options import detection_kwargs
     from bubblebox_cal.calibration.intrinsics import (
         CalibrationError,
         calibrate_intrinsics,
@@ -65,7 +66,7 @@ def run(args) -> int:
         require_mrcal("intrinsics --backend mrcal (the default; --backend opencv works without it)")
     det = detect_session(sess, args.target, out=args.detections or out / "detections.json",
                          workers=args.workers, progress=not args.no_progress, cameras=args.camera,
-                         detector=args.detector)
+                         **detection_kwargs(args))
     bad = det.unusable_images()
     doc = {"detections": str(det.path), "cameras": {}, "unusable_images": bad, "missing_files": det.missing}
     lines = [f"skipped {b['camera']} frame {b['frame']} ({b['file']}): {b['reason']}" for b in bad]

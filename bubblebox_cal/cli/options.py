@@ -14,6 +14,16 @@ def add_detector_argument(p) -> None:
                         "the classic detector on the raw image, then SB at full size, each found grid checked "
                         "before use; ChArUco targets: the ChArUco detector), classic, sb (SB, then its "
                         "exhaustive search), charuco")
+    p.add_argument("--allow-turned-boards", action="store_true",
+                   help="keep checkerboard views whose board is turned > 45 degrees in the image from the other "
+                        "views' (by default such a view is rejected as a grid made of the board's border rows "
+                        "when >= 80 %% of the camera's views agree on one orientation); give it when the board "
+                        "really was turned")
+
+
+def detection_kwargs(args) -> dict:
+    """The detection options every detecting command passes on (`detect_session` / `views_from_session`)."""
+    return {"detector": args.detector, "allow_turned": bool(getattr(args, "allow_turned_boards", False))}
 
 
 def print_problem(line: str) -> None:

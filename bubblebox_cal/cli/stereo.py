@@ -25,6 +25,8 @@ def add_arguments(p):
     p.add_argument("--world-board-mount", choices=("plumb", "level"), default="plumb",
                    help="how the reference board was mounted (default plumb: vertical, rows horizontal, top up)")
     p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--detections", help="detections file, resumed if it exists (default: OUT/detections.json; "
+                   "never into the session folder)")
     add_detector_argument(p)
 
 
@@ -38,6 +40,8 @@ def _phase_printer(prefix: str):
 
 
 def run(args) -> int:
+    from pathlib import Path
+
     import numpy as np
 
     from bubblebox_cal import load_camera
@@ -46,14 +50,15 @@ def run(args) -> int:
     from bubblebox_cal.calibration.session_views import views_from_session
     from bubblebox_cal.calibration.targets import load_target
     from bubblebox_cal.calibration.workflows import calibrate_stereo
-    from bubblebox_cal.cli.options import print_problem
+    from bubblebox_cal.cli.options import detection_kwargs, print_problem
     from bubblebox_cal.geometry.rig import Rig
 
     files = [f for f in args.cameras.split(",") if f]
     board = load_target(args.target)
     cams = [load_camera(f) for f in files]
-    names, views = views_from_session(args.session, board, progress=not args.json, detector=args.detector,
-                                      report=print_problem)
+    det_path = Path(args.detections) if args.detections else Path(args.out) / "detections.json"
+    names, views = views_from_session(args.session, board, progress=not args.json, out=det_path,
+                                      report=print_problem, **detection_kwargs(args))
     if len(names) != len(cams):
         raise InputError(f"the session has cameras {names} but --cameras gives {len(cams)} files")
     rep = calibrate_stereo(dict(zip(names, cams)), views, refine_housings=args.refine_housings,

@@ -19,6 +19,10 @@ def add_arguments(p):
     p.add_argument("--session", help="capture session (or image folders) showing the board to both cameras")
     p.add_argument("--target", help="board spec or board file, e.g. checkerboard:9x6:0.025")
     add_detector_argument(p)
+    p.add_argument("--detections", metavar="FILE",
+                   help="detections file of --session, resumed if it exists (default: detections.json beside the "
+                        "bundle written: --out's folder or the bundle's; with --no-write a temporary file that "
+                        "is not kept; never into the session folder)")
     p.add_argument("--observations", help="JSON {observations: {camera: {frame: {ids, pixels}}}, target?}")
     p.add_argument("--profile", help="thresholds profile (.json or .toml); default: the built-in profile")
     p.add_argument("--cameras", nargs=2, metavar=("A", "B"), help="the stereo pair to check (default: first two)")
@@ -184,9 +188,24 @@ def run(args) -> int:
     if args.observations:
         _check_ids(args.observations, obs, board)
     if args.session:
-        from bubblebox_cal.calibration.board_detection import detect_session, problem_lines
+        import tempfile
 
-        det = detect_session(args.session, board, progress=True, detector=args.detector)
+        from bubblebox_cal.calibration.board_detection import detect_session, problem_lines
+        from bubblebox_cal.cli.options import detection_kwargs
+
+        with tempfile.TemporaryDirectory(prefix="bubblebox-validate-") as tmp:
+            if args.detections:
+                det_path = Path(args.detections)
+            elif args.out:
+                det_path = (Path(args.out).parent if Path(args.out).suffix.lower() == ".json" else
+                            Path(args.out)) / "detections.json"
+            elif args.no_write:
+                det_path = Path(tmp) / "detections.json"  # a check that writes nothing: not kept
+            else:
+                det_path = f.parent / "detections.json"
+            det = detect_session(args.session, board, progress=True, out=det_path, **detection_kwargs(args))
+        if not args.detections and not args.out and args.no_write:
+            det.path = None
         obs = {c: det.observations(c) for c in det.camera_names}
         session_info = {"session": str(args.session), "detections": str(det.path) if det.path else None,
                         "counts": det.counts(), "unusable_images": det.unusable_images(),
