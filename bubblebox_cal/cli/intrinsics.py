@@ -48,13 +48,13 @@ def run(args) -> int:
     from pathlib import Path
 
     from bubblebox_cal.calibration.board_detection import detect_session, problem_lines
-    from bubblebox_cal.cli.options import detection_kwargs
     from bubblebox_cal.calibration.intrinsics import (
         CalibrationError,
         calibrate_intrinsics,
         normalize_model,
         write_outputs,
     )
+    from bubblebox_cal.cli.options import detection_kwargs
     from bubblebox_core.cli import emit
     from bubblebox_core.errors import require_mrcal
     from bubblebox_core.residuals import RMS_DEFINITION
