@@ -6,10 +6,12 @@
   "cameras": {"cam0": "cam0.yaml", "cam1": {"lens": {...}, "housing": {...}}},
   "images": [
     {"camera": "cam0", "frame": 0, "pixels": [[u, v], ...], "points": [[x, y, z], ...]},
-    {"camera": "cam1", "frame": 0, "pixels": [[u, v], ...], "points": [[x, y, z], ...]}
+    {"camera": "cam1", "frame": 0, "pixels": [[u, v], ...], "points": [[x, y, z], ...],
+     "image": "cam1/000000.png"}
   ]
 }
 ```
+`image` (optional): the image file the pixels come from; the findings (diagnostics) name it.
 `points` are in the target's own frame, metres (a 3D target made of several boards at known relative positions
 is one target); `pixels` in OpenCV's convention. Images of different cameras with the same `frame` were taken
 at the same instant (the target did not move between them). A camera is a path (relative to this file) to a
@@ -83,6 +85,17 @@ def load_correspondences(path) -> tuple[dict[str, Camera], list[View]]:
                                       f"cameras with the same frame were taken together), got {frame!r}")
         views.append(View(im["camera"], frame, X, px))
     return cameras, views
+
+
+def correspondence_labels(path) -> dict:
+    """{(camera, frame): "camera/frame (image file)"} for the images of a correspondence file that name their
+    `image` (the labels of `outputs.write_outputs`); images without one are left out."""
+    doc = read_versioned_json(Path(path), FORMAT, 1, error=CorrespondenceError, what="correspondence file")
+    out = {}
+    for im in doc.get("images") or []:
+        if isinstance(im, dict) and isinstance(im.get("image"), str) and im["image"]:
+            out[(im.get("camera"), im.get("frame"))] = f"{im.get('camera')}/{im.get('frame')} ({im['image']})"
+    return out
 
 
 def correspondences_document(cameras: dict[str, Camera], views: list[View]) -> dict:

@@ -2,9 +2,17 @@
 from __future__ import annotations
 
 from bubblebox_cal.calibration.adjustment import View
-from bubblebox_cal.calibration.board_detection import detect_session
+from bubblebox_cal.calibration.board_detection import Detections, detect_session
 from bubblebox_cal.calibration.targets import Board
 from bubblebox_core.session import open_session
+
+
+def detection_labels(path) -> dict:
+    """{(camera, frame): "camera/frame (image file)"} of a detections file: how findings name the images."""
+
+    det = Detections.load(path)
+    return {(c, int(f)): f"{c}/{f} ({r.get('file')})" for c in det.camera_names for f, r in det.results(c).items()
+            if r.get("file")}
 
 
 def views_from_session(session, board: Board, *, progress: bool = True, min_corners: int = 6,

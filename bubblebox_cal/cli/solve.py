@@ -19,7 +19,7 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from bubblebox_cal.calibration.correspondences import load_correspondences
+    from bubblebox_cal.calibration.correspondences import correspondence_labels, load_correspondences
     from bubblebox_cal.calibration.outputs import write_outputs
     from bubblebox_cal.calibration.workflows import solve_correspondences
 
@@ -29,7 +29,8 @@ def run(args) -> int:
     from bubblebox_core.html_report import file_input
 
     doc = write_outputs(rep, args.out, plots=not args.no_plots,
-                        inputs=[file_input(args.correspondences, "correspondences")])
+                        inputs=[file_input(args.correspondences, "correspondences")],
+                        labels=correspondence_labels(args.correspondences))
     lines = [f"solve: RMS {doc['rms_px']:.4f} px (residual length) over {len(views)} images -> {args.out}"]
     for n, p in doc["parameters"].items():
         lines.append(f"  {n:40s} {p['value']: .6g} ± {p['std']:.2g}")

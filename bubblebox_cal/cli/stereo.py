@@ -47,7 +47,7 @@ def run(args) -> int:
     from bubblebox_cal import load_camera
     from bubblebox_cal.bundle.world_board import world_from_views
     from bubblebox_cal.calibration.outputs import write_outputs
-    from bubblebox_cal.calibration.session_views import views_from_session
+    from bubblebox_cal.calibration.session_views import detection_labels, views_from_session
     from bubblebox_cal.calibration.targets import load_target
     from bubblebox_cal.calibration.workflows import calibrate_stereo
     from bubblebox_cal.cli.options import detection_kwargs, print_problem
@@ -77,7 +77,8 @@ def run(args) -> int:
     from bubblebox_core.html_report import file_input
 
     inputs = [file_input(s, "session") for s in args.session] + [file_input(args.target, "target")]
-    doc = write_outputs(rep, args.out, extra=extra, inputs=inputs + [file_input(f, "camera file") for f in files])
+    doc = write_outputs(rep, args.out, extra=extra, inputs=inputs + [file_input(f, "camera file") for f in files],
+                        labels=detection_labels(det_path))
     lines = [f"stereo: RMS {doc['rms_px']:.3f} px (residual length) over {len(views)} views -> {args.out}"]
     for k, T in rep.result.rig_from_camera.items():
         t = np.asarray(T)[:3, 3] * 1e3
