@@ -201,3 +201,116 @@ def turned_views(angles: dict, max_turn_deg: float, min_views: int = 5, consensu
     if np.mean(dev <= max_turn_deg / 2) < consensus:
         return {}
     return {k: float(d) for k, d in zip(keys, dev) if d > max_turn_deg}
+
+
+# --------------------------------------------------------------------------------------------- ChArUco
+# The same per-detection checks for ChArUco detections, where they apply: `geometry` (each detected corner
+# against the homography of the detected corners around it) and `contrast` (every solid square whose four
+# corners were detected against the white margins of its marker squares). `border` and `beyond` do not apply:
+# a ChArUco corner's id comes from the markers around it, not from counting rows, so a grid cannot slide onto
+# the paper's border. Neither does `turned`: the markers fix the board's orientation, so a view turned from
+# the others is a board that really was turned (ChArUco views are partial and spun on purpose), never a grid
+# of border rows; its in-image angle is recorded (`axis_angle_deg`) but not rejected.
+
+def charuco_geometry_residuals(board, ids: np.ndarray, px: np.ndarray) -> np.ndarray:
+    """Per detected corner: distance (squares) from the homography of the other detected corners at most 2
+    rows and 2 columns away (leave-one-out, as `geometry_residuals`); NaN where fewer than 6 are detected."""
+    import cv2
+
+    ids = np.asarray(ids, int)
+    obj = board.corner_points()[ids, :2] / board.square_size
+    r, c = np.divmod(ids, board.inner_x)
+    out = np.full(len(ids), np.nan)
+    for i in range(len(ids)):
+        nb = np.flatnonzero((np.abs(r - r[i]) <= 2) & (np.abs(c - c[i]) <= 2))
+        nb = nb[nb != i]
+        if nb.size < 6 or len(np.unique(r[nb])) < 2 or len(np.unique(c[nb])) < 2:
+            continue
+        H, _ = cv2.findHomography(obj[nb], px[nb], 0)
+        if H is None:
+            out[i] = np.inf
+            continue
+        q = cv2.perspectiveTransform(np.array([obj[i], obj[i] + [1, 0], obj[i] + [0, 1]]).reshape(-1, 1, 2),
+                                     H).reshape(-1, 2)
+        sq = min(np.linalg.norm(q[1] - q[0]), np.linalg.norm(q[2] - q[0]))
+        out[i] = np.linalg.norm(q[0] - px[i]) / max(sq, 1e-9)
+    return out
+
+
+def charuco_solid_squares(board, marker_centres: np.ndarray) -> np.ndarray:
+    """(k, 2) (row, column) of the board's squares that carry no marker (the solid black ones), from the
+    markers' centres in the board frame (m)."""
+    s = board.square_size
+    has = np.zeros((board.squares_y, board.squares_x), bool)
+    mc = np.floor(np.asarray(marker_centres, float).reshape(-1, 2) / s).astype(int)
+    has[np.clip(mc[:, 1], 0, board.squares_y - 1), np.clip(mc[:, 0], 0, board.squares_x - 1)] = True
+    return np.argwhere(~has)
+
+
+def check_charuco(gray: np.ndarray, board, ids: np.ndarray, px: np.ndarray, solid: np.ndarray,
+                  settings) -> tuple[str | None, str | None, dict]:
+    """(reason code or None, reason or None, metrics) for a ChArUco detection (ids ascending, px (n, 2)).
+
+    `solid`: `charuco_solid_squares`. Codes: "geometry", "contrast". Metrics: max_residual_sq,
+    min_square_contrast (fraction of the black-to-margin range), squares_checked, axis_angle_deg."""
+    import cv2
+
+    ids = np.asarray(ids, int)
+    px = np.asarray(px, float)
+    metrics: dict = {}
+    res = charuco_geometry_residuals(board, ids, px)
+    if np.isfinite(res).any() or np.isinf(res).any():
+        worst = int(np.nanargmax(res))
+        metrics["max_residual_sq"] = round(float(res[worst]), 4)
+        if res[worst] > settings.max_residual_sq:
+            return ("geometry", f"corner {int(ids[worst])} is {res[worst]:.2f} squares off the homography of the "
+                    f"detected corners around it (> {settings.max_residual_sq:g}): a corner interpolated or "
+                    "refined onto something else (glare, an occluder, a marker edge)", metrics)
+    if len(ids) >= 4:
+        H, _ = cv2.findHomography(board.corner_points()[ids, :2], px, 0)
+        if H is not None:
+            d = cv2.perspectiveTransform(np.array([[[0.0, 0.0]], [[board.square_size, 0.0]]]), H).reshape(2, 2)
+            metrics["axis_angle_deg"] = round(float(np.degrees(np.arctan2(*(d[1] - d[0])[::-1]))), 2)
+    # solid squares whose 4 corners are detected: square (r, c) has the inner corners (r-1..r, c-1..c)
+    nx = board.inner_x
+    where = {int(k): i for i, k in enumerate(ids)}
+    quads, sides_ok = [], []
+    for r, c in np.asarray(solid, int).reshape(-1, 2):
+        if not (1 <= r <= board.squares_y - 2 and 1 <= c <= board.squares_x - 2):
+            continue
+        k = [(r - 1) * nx + (c - 1), (r - 1) * nx + c, r * nx + (c - 1), r * nx + c]
+        if all(q in where for q in k):
+            quads.append([px[where[q]] for q in k])  # p00, p01 (x + 1), p10 (y + 1), p11
+            sides_ok.append((r, c))
+    metrics["squares_checked"] = len(quads)
+    if not quads:
+        return None, None, metrics
+    quads = np.asarray(quads)  # (k, 4, 2)
+    margin = (board.square_size - board.marker_size) / (2 * board.square_size)  # white margin, squares
+    unit = np.array([[0, 0], [1, 0], [0, 1], [1, 1]], np.float32)
+    f = np.array([0.3, 0.5, 0.7])
+    a, b = np.meshgrid(f, f)
+    inner_pts = np.stack([a.ravel(), b.ravel()], axis=1)
+    o = -margin / 2  # just outside each side, in the middle of the neighbouring marker square's margin
+    outer_pts = np.concatenate([np.stack([f, np.full(3, o)], 1), np.stack([f, np.full(3, 1 - o)], 1),
+                                np.stack([np.full(3, o), f], 1), np.stack([np.full(3, 1 - o), f], 1)])
+    black, white = [], []
+    for q in quads:
+        Hq = cv2.getPerspectiveTransform(unit, q.astype(np.float32))
+        pts = cv2.perspectiveTransform(np.concatenate([inner_pts, outer_pts]).reshape(-1, 1, 2), Hq).reshape(-1, 2)
+        v = _sample(gray, pts.reshape(-1, 1, 2))  # one value per point
+        black.append(np.nanmedian(v[:9]) if np.isfinite(v[:9]).any() else np.nan)
+        white.append(np.nanmedian(v[9:]) if np.isfinite(v[9:]).any() else np.nan)
+    black, white = np.asarray(black), np.asarray(white)
+    span = float(np.nanmedian(white) - np.nanmedian(black))
+    if not np.isfinite(span) or span <= 0:
+        return ("contrast", "the solid squares between the detected corners are not darker than the markers' white "
+                "margins: the corners are not on this board's squares", metrics)
+    local = (white - black) / span
+    metrics["min_square_contrast"] = round(float(np.nanmin(local)), 4)
+    if np.nanmin(local) < settings.min_square_contrast:
+        r, c = sides_ok[int(np.nanargmin(local))]
+        return ("contrast", f"square (row {r}, column {c}) has contrast {np.nanmin(local):.2f} of the board's range "
+                f"against its markers' white margins (< {settings.min_square_contrast:g}): not a checker square "
+                "(glare, a reflection, an occluder)", metrics)
+    return None, None, metrics

@@ -156,12 +156,19 @@ class _Detector:
             cb = board.cv2_board()
             cp = cv2.aruco.CharucoParameters()
             cp.tryRefineMarkers = True
+            # OpenCV's own marker check (one homography over the whole board) drops every corner of a board
+            # seen through a wide-angle lens or a dome; the layout, geometry and contrast checks here are local
+            cp.checkMarkers = False
             dp = cv2.aruco.DetectorParameters()
             dp.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
             self.cv_board = cb
             self.detector = cv2.aruco.CharucoDetector(cb, cp, dp)
             self.marker_obj = {int(i): np.asarray(c, float).reshape(4, 3)
                                for i, c in zip(np.asarray(cb.getIds()).reshape(-1), cb.getObjPoints())}
+            from bubblebox_cal.calibration.board_checks import charuco_solid_squares
+
+            self.solid = charuco_solid_squares(board, np.array([m[:, :2].mean(axis=0)
+                                                                for m in self.marker_obj.values()]))
 
     def detect(self, path: Path) -> dict:
         import cv2
@@ -179,8 +186,7 @@ class _Detector:
         if self.board.kind == "checkerboard":
             ids, px, reason, extra = self._checkerboard(gray)
         else:
-            ids, px, reason = self._charuco(gray)
-            extra = {"detector": "charuco"} | ({"reason_code": "layout"} if reason and px is not None else {})
+            ids, px, reason, extra = self._charuco(gray)
         if px is None:
             q = image_quality(gray)
             hint = reason or "no board found"
@@ -322,18 +328,21 @@ class _Detector:
                 f"board; checkerboard specs count inner corners: use --target {fixed}")
 
     def _charuco(self, gray):
+        """(ids, px, reason or None, extra fields: detector, reason_code, checks)."""
+        from bubblebox_cal.calibration.board_checks import check_charuco
 
+        mode = {"detector": "charuco"}
         corners, ids, mcorners, mids = self.detector.detectBoard(gray)
         nm = 0 if mids is None else len(mids)
         if ids is None or len(ids) == 0:
             if nm >= 4:
                 if self._markers_fit_layout(mcorners, mids):
                     return None, None, (f"{nm} markers seen and they fit the board, but no ChArUco corner could "
-                                        "be interpolated: the view is too oblique or the squares too small")
+                                        "be interpolated: the view is too oblique or the squares too small"), mode
                 return None, None, (f"{nm} markers seen but no ChArUco corners interpolated: the markers do not "
                                     "fit the spec's layout (rows/columns swapped, wrong dictionary or "
-                                    "wrong marker size?)")
-            return None, None, "no ChArUco markers found" if nm == 0 else f"only {nm} markers found"
+                                    "wrong marker size?)"), mode
+            return None, None, "no ChArUco markers found" if nm == 0 else f"only {nm} markers found", mode
         ids = np.asarray(ids).reshape(-1).astype(int)
         px = np.asarray(corners, float).reshape(-1, 2)
         order = np.argsort(ids)
@@ -346,7 +355,10 @@ class _Detector:
         keep = (local * margin >= self.settings.min_gap_px) & _consistent_with_neighbours(self.board, ids, px)
         ids, px = ids[keep], px[keep]
         reason = self._check_layout(ids, px, mcorners, mids)
-        return ids, px, reason
+        if reason:
+            return ids, px, reason, mode | {"reason_code": "layout"}
+        code, reason, metrics = check_charuco(gray, self.board, ids, px, self.solid, self.settings)
+        return ids, px, reason, mode | {"checks": metrics} | ({"reason_code": code} if code else {})
 
     def _markers_fit_layout(self, mcorners, mids) -> bool:
         """True if one homography maps the spec's marker corners onto the detected ones (within 3 % of the

@@ -206,6 +206,34 @@ def test_detect_cli_names_every_rejected_image(tmp_path, capsys):
     assert frame == 5 and status == "rejected" and "turned" in reason
 
 
+def test_allow_turned_boards_keeps_a_really_turned_board(tmp_path, capsys):
+    """The turned check off (--allow-turned-boards): the board really turned 90° is used, with its true
+    corners; a file made without the option is resumed (only the session-level pass is redone)."""
+    import json
+
+    from bubblebox_cal.cli import main
+
+    Hs = [_homography((5 * k - 10, 8 - 4 * k, 3 * k), (0.05 * (k - 2), 0.0, 1.0 + 0.06 * k)) for k in range(5)]
+    Hs.append(_homography((10, 5, 90), (0.0, 0.0, 1.1)))
+    d, truth = _folder(tmp_path, Hs)
+    out = tmp_path / "d.json"
+    det = detect_session(d, BOARD, out=out, workers=1, progress=False)
+    assert det.results("cam0")[5]["reason_code"] == "turned"
+    assert "--allow-turned-boards" in det.results("cam0")[5]["reason"]
+    rc = main(["detect", str(d), "--target", BOARD.spec, "--out", str(out), "--workers", "1", "--no-progress",
+               "--allow-turned-boards", "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert rc == 0 and doc["counts"]["cam0"]["found"] == 6 and doc["problems"]["cam0"] == []
+    again = Detections.load(out)
+    assert again.settings.max_turn_deg == 180
+    r = again.results("cam0")[5]
+    px = np.asarray(r["pixels"])
+    assert r["status"] == "found" and "reason_code" not in r
+    assert min(np.abs(px - truth[5]).max(), np.abs(px - truth[5][::-1]).max()) < 0.5
+    # and back: without the option the same file rejects it again, nothing re-detected
+    assert detect_session(d, BOARD, out=out, workers=1, progress=False).results("cam0")[5]["reason_code"] == "turned"
+
+
 def test_spec_counting_squares_is_refused(tmp_path):
     Hs = [_homography((5 * k, -5 * k, 2 * k), (0.0, 0.0, 1.0 + 0.1 * k)) for k in range(4)]
     d, _ = _folder(tmp_path, Hs)
