@@ -213,8 +213,12 @@ def turned_views(angles: dict, max_turn_deg: float, min_views: int = 5, consensu
 # of border rows; its in-image angle is recorded (`axis_angle_deg`) but not rejected.
 
 def charuco_geometry_residuals(board, ids: np.ndarray, px: np.ndarray) -> np.ndarray:
-    """Per detected corner: distance (squares) from the homography of the other detected corners at most 2
-    rows and 2 columns away (leave-one-out, as `geometry_residuals`); NaN where fewer than 6 are detected."""
+    """Per detected corner: distance (squares) from the homography of the other detected corners around it
+    (leave-one-out): the 8 nearest (1 row and column away) when at least 6 of them are detected, else those at
+    most 2 rows and columns away; NaN where fewer than 6. With all 8 nearest, or 10 of the farther ones,
+    detected the prediction is a quadratic fit of them (it follows lens distortion: through the gopro-tank preset's wide-angle lens a
+    homography of the 8 true corners around a true corner misses it by 0.10 squares, the 5 x 5 patch of
+    `geometry_residuals` by 0.18)."""
     import cv2
 
     ids = np.asarray(ids, int)
@@ -222,9 +226,12 @@ def charuco_geometry_residuals(board, ids: np.ndarray, px: np.ndarray) -> np.nda
     r, c = np.divmod(ids, board.inner_x)
     out = np.full(len(ids), np.nan)
     for i in range(len(ids)):
-        nb = np.flatnonzero((np.abs(r - r[i]) <= 2) & (np.abs(c - c[i]) <= 2))
-        nb = nb[nb != i]
-        if nb.size < 6 or len(np.unique(r[nb])) < 2 or len(np.unique(c[nb])) < 2:
+        for reach in (1, 2):
+            nb = np.flatnonzero((np.abs(r - r[i]) <= reach) & (np.abs(c - c[i]) <= reach))
+            nb = nb[nb != i]
+            if nb.size >= 6 and len(np.unique(r[nb])) >= 2 and len(np.unique(c[nb])) >= 2:
+                break
+        else:
             continue
         H, _ = cv2.findHomography(obj[nb], px[nb], 0)
         if H is None:
@@ -233,7 +240,12 @@ def charuco_geometry_residuals(board, ids: np.ndarray, px: np.ndarray) -> np.nda
         q = cv2.perspectiveTransform(np.array([obj[i], obj[i] + [1, 0], obj[i] + [0, 1]]).reshape(-1, 1, 2),
                                      H).reshape(-1, 2)
         sq = min(np.linalg.norm(q[1] - q[0]), np.linalg.norm(q[2] - q[0]))
-        out[i] = np.linalg.norm(q[0] - px[i]) / max(sq, 1e-9)
+        pred = q[0]
+        if (reach == 1 and nb.size == 8) or (reach == 2 and nb.size >= 10):
+            d = obj[nb] - obj[i]
+            A = np.column_stack([np.ones(nb.size), d[:, 0], d[:, 1], d[:, 0] ** 2, d[:, 0] * d[:, 1], d[:, 1] ** 2])
+            pred = np.linalg.lstsq(A, px[nb], rcond=None)[0][0]  # the fit at the corner itself (d = 0)
+        out[i] = np.linalg.norm(pred - px[i]) / max(sq, 1e-9)
     return out
 
 

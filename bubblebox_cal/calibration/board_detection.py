@@ -156,9 +156,6 @@ class _Detector:
             cb = board.cv2_board()
             cp = cv2.aruco.CharucoParameters()
             cp.tryRefineMarkers = True
-            # OpenCV's own marker check (one homography over the whole board) drops every corner of a board
-            # seen through a wide-angle lens or a dome; the layout, geometry and contrast checks here are local
-            cp.checkMarkers = False
             dp = cv2.aruco.DetectorParameters()
             dp.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
             self.cv_board = cb
