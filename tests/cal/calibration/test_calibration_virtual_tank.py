@@ -49,6 +49,8 @@ def test_stereo_cli_on_a_rendered_flatport_session(tmp_path):
         assert abs(h["distance"] - ht.distance) < 0.3e-3
         assert np.degrees(np.arccos(min(1.0, np.dot(h["normal"], ht.normal)))) < 0.2
     assert (out / "cam1.camera.json").exists() and (out / "residuals_cam0.png").exists()
+    # the detections go into --out, never into the user's session folder (issue 21)
+    assert (out / "detections.json").exists() and not (sess / "detections.json").exists()
     # the camera parameters' covariance travels into result.json and through `bundle import --rig` into the
     # bundle (issue 19: the reconstruction's error bars): the pose block of cam1 and the housings, with the
     # standard deviations the adjustment reports for them
