@@ -846,8 +846,12 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
         cam["width"], cam["height"] = info.width, info.height
         for rec in sess.frames(c):
             done = cam["images"].get(rec.frame)
+            # results of an earlier detector without the checks are redone: checkerboards without `detector`,
+            # ChArUco views found without `checks` (before check_charuco)
+            unchecked = ("detector" not in done if board.kind == "checkerboard" else
+                         done.get("status") == "found" and "checks" not in done) if done is not None else True
             if done is not None and done.get("status") in FINISHED and done.get("file") == rec.path.name and \
-                    (board.kind != "checkerboard" or "detector" in done or done.get("wrong_size")):
+                    (not unchecked or done.get("wrong_size")):
                 continue
             tasks.append((c, rec.frame, str(rec.path)))
     n_workers = workers or len(os.sched_getaffinity(0))

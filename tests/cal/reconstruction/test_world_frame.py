@@ -56,6 +56,8 @@ def tank(tmp_path_factory):
 def _validated(tank, out, *extra):
     assert main(tank["imp"] + ["--out", str(out), *extra]) == 0
     assert main(["validate", str(out), "--session", str(tank["session"]), "--target", SPEC]) == 0
+    # bundle import --world-board and validate keep their detections beside the bundle, never in the session
+    assert not (tank["session"] / "detections.json").exists() and (out / "detections.json").exists()
     return out
 
 
