@@ -101,14 +101,27 @@ def run(args) -> int:
             from bubblebox_cal.calibration.targets import load_target
 
             board = load_target(args.target)
-        doc = import_bundle(cams, args.rig, water_index=args.water_index, operator=args.operator,
-                            notes=args.notes, session=args.session, up=args.up,
-                            world_from_rig_file=args.world_from_rig,
-                            world_board=None if board is None else (
-                                args.world_board, board, args.world_board_mount,
-                                {"out": Path(args.detections) if args.detections else dest.parent / "detections.json",
-                                 **detection_kwargs(args)}))
-        f = write_bundle(doc, args.out)
+        import shutil
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="bubblebox-import-") as tmp:
+            # default detections file: beside the bundle, once the bundle is written (a refused import writes
+            # nothing); detected in a temporary file until then, resumed from the one beside the bundle
+            beside = dest.parent / "detections.json"
+            det_path = Path(args.detections) if args.detections else Path(tmp) / "detections.json"
+            if not args.detections and board is not None and beside.exists():
+                shutil.copyfile(beside, det_path)
+            doc = import_bundle(cams, args.rig, water_index=args.water_index, operator=args.operator,
+                                notes=args.notes, session=args.session, up=args.up,
+                                world_from_rig_file=args.world_from_rig,
+                                world_board=None if board is None else (
+                                    args.world_board, board, args.world_board_mount,
+                                    {"out": det_path, **detection_kwargs(args)}))
+            f = write_bundle(doc, args.out)
+            if not args.detections and board is not None and det_path.exists():
+                from bubblebox_core.atomic import atomic_write_bytes
+
+                atomic_write_bytes(beside, det_path.read_bytes())
         emit(args, {"bundle": str(f), "bundle_id": doc["bundle_id"], "sha256": doc["checksum"]["sha256"],
                     "verdict": doc["validation"]["verdict"], "cameras": [c["name"] for c in doc["rig"]["cameras"]],
                     "world": doc["world"]},
