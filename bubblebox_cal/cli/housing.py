@@ -2,13 +2,16 @@
 from __future__ import annotations
 
 from bubblebox_cal.cli.options import add_detector_argument
+from bubblebox_cal.cli.selection import add_selection_arguments, parameter_lines
 from bubblebox_core.arg_types import nonneg_float, number_in, positive_float
 from bubblebox_core.cli import emit
 
 HELP = "calibrate a camera's housing (flat-port normal + distance, or dome centre) from underwater views"
 DESCRIPTION = """Housing calibration (the calibmar workflow): the in-air lens is given (--intrinsics, a camera file),
-the housing is estimated from underwater views of the board through the full refractive model. Glass thickness
-and indices are held fixed. Writes cam0.yaml (calibmar), cam0.camera.json, result.json, residuals PNG and the
+the housing is estimated from underwater views of the board through the full refractive model. What is
+estimated: --estimate minus --fix, groups or result.json names (default `housing`: flat normal + distance, or
+the dome centre; e.g. `--estimate housing,housing[cam0].thickness_0 --fix housing[cam0].distance`). Indices are
+always held fixed. Writes cam0.yaml (calibmar), cam0.camera.json, result.json, residuals PNG and the
 detections (DIR/detections.json unless --detections; never into the image folder). Also fits the best
 perspective model to the same detections and says which to trust.
 
@@ -52,7 +55,9 @@ def add_arguments(p):
                    help="dome: inner radius, m (required unless the --intrinsics file has a dome)")
     p.add_argument("--dome-centre", "--dome-center", dest="dome_centre", metavar="X:Y:Z", default=None,
                    help="dome: starting dome centre in the camera frame, m (default: the file's, else 0:0:0)")
-    p.add_argument("--estimate-intrinsics", action="store_true", help="estimate the lens jointly")
+    p.add_argument("--estimate-intrinsics", action="store_true", help="estimate the lens jointly (= adding "
+                   "`intrinsics` to --estimate)")
+    add_selection_arguments(p, default="housing", ties=False)
     p.add_argument("--no-progress", action="store_true", help="no progress lines")
     p.add_argument("--out", required=True, help="output folder")
     add_detector_argument(p)
@@ -191,8 +196,8 @@ def run(args) -> int:
     views = [v for v in views if v.camera == name]
     bar = progress_bar(None, f"housing {name}: solve", "evaluations", disable=args.json or args.no_progress)
     try:
-        rep = calibrate_housing(cam, views, lens_params=cam.lens.param_names if args.estimate_intrinsics else (),
-                                progress=bar)
+        estimate = args.estimate + (",intrinsics" if args.estimate_intrinsics else "")
+        rep = calibrate_housing(cam, views, estimate=estimate, fix=args.fix, loss=args.loss, progress=bar)
     finally:
         bar.close()
     from bubblebox_cal.calibration.board_detection import Detections
@@ -207,8 +212,7 @@ def run(args) -> int:
     h = rep.result.cameras[name].housing
     lines = [f"housing ({args.port}) of {name}: RMS {doc['rms_px']:.3f} px (residual length) over {len(views)} "
              f"views -> {args.out}"]
-    for n, p in doc["parameters"].items():
-        lines.append(f"  {n:36s} {p['value']: .6g} ± {p['std']:.2g}")
+    lines += parameter_lines(doc)
     if args.port == "flat":
         lines.append(f"  normal {np.round(h.normal, 6).tolist()}, distance {h.distance * 1e3:.3f} mm")
     else:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from bubblebox_cal.cli.options import add_detector_argument
+from bubblebox_cal.cli.selection import add_selection_arguments, ties_of
 from bubblebox_core.arg_types import nonneg_int
 from bubblebox_core.cli import emit
 from bubblebox_core.errors import InputError
@@ -10,15 +11,20 @@ HELP = "calibrate rig_from_camera of a stereo rig (optionally refining the housi
 DESCRIPTION = """Wide-baseline stereo extrinsics through the full refractive models: synchronized views of one board
 (ChArUco partial views are fine), each camera's model with its housing as starting values (--cameras, camera
 files in session camera order). The first camera is the rig frame. Writes cam<k>.yaml (calibmar, with the pose of
-cam<k> in cam0's frame), cam<k>.camera.json, result.json (rms_px, parameters with standard deviations,
-rig_from_camera 4x4 per camera, triangulation uncertainty at the corridor centre) and residual PNGs."""
+cam<k> in cam0's frame), cam<k>.camera.json, result.json (rms_px, absolute parameter values with start and
+standard deviation, rig_from_camera per camera, rig_from_target per frame, triangulation uncertainty at the
+corridor centre — a warning instead for parallel cameras) and residual PNGs. What is estimated: --estimate minus
+--fix (default `pose`, + `housing` with --refine-housings; names as result.json spells them, docs/calibration.md);
+--tie cam0,cam1 shares one flat interface between cameras (estimated once, in the rig frame)."""
 
 
 def add_arguments(p):
     p.add_argument("session", nargs="+", help="session folder, or two folders LEFT_DIR RIGHT_DIR")
     p.add_argument("--target", required=True, help="board spec")
     p.add_argument("--cameras", required=True, help="comma-separated camera files, in session camera order")
-    p.add_argument("--refine-housings", action="store_true", help="estimate the housings jointly")
+    p.add_argument("--refine-housings", action="store_true", help="estimate the housings jointly (= adding "
+                   "`housing` to --estimate)")
+    add_selection_arguments(p, default="pose")
     p.add_argument("--world-board", type=nonneg_int, metavar="VIEW", help="frame index of a reference board view in the "
                    "session (board hung plumb or laid level at the world origin): result.json gains the world "
                    "frame (world_from_rig, +z up), which `bundle import --rig result.json` carries into the bundle")
@@ -61,8 +67,10 @@ def run(args) -> int:
                                       report=print_problem, **detection_kwargs(args))
     if len(names) != len(cams):
         raise InputError(f"the session has cameras {names} but --cameras gives {len(cams)} files")
+    estimate = args.estimate + (",housing" if args.refine_housings else "")
     rep = calibrate_stereo(dict(zip(names, cams)), views, refine_housings=args.refine_housings,
-                           log=None if args.json else _phase_printer("stereo"))
+                           log=None if args.json else _phase_printer("stereo"), estimate=estimate, fix=args.fix,
+                           ties=ties_of(args), loss=args.loss)
     from bubblebox_cal.bundle import covariance
 
     r = rep.result
@@ -83,7 +91,8 @@ def run(args) -> int:
     for k, T in rep.result.rig_from_camera.items():
         t = np.asarray(T)[:3, 3] * 1e3
         lines.append(f"  rig_from_{k}: t = [{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] mm")
-    lines.append(f"  triangulation std at the corridor centre: {rep.triangulation_std_m * 1e3:.4f} mm")
+    if rep.triangulation_std_m is not None:
+        lines.append(f"  triangulation std at the corridor centre: {rep.triangulation_std_m * 1e3:.4f} mm")
     if extra and "world" in extra:
         w = extra["world"]
         lines.append(f"  world frame from board view {args.world_board} ({args.world_board_mount}): up in rig "
