@@ -45,19 +45,19 @@ starts=()
 for c in "${cams[@]}"; do
   name=$(basename "$c" .camera.json)
   # shellcheck disable=SC2086  # HOUSING_ARGS is a list of options
-  # the water detections are shared with the stereo step (which reads WATER/detections.json)
+  # the water detections are shared with the stereo step, in OUT_DIR (never in the session folder)
   "$CAL" housing "$WATER" --target "$TARGET" --intrinsics "$c" --port "$PORT" --camera "$name" $HOUSING_ARGS \
-    --detections "$WATER/detections.json" --out "$OUT/housing-$name"
+    --detections "$OUT/water-detections.json" --out "$OUT/housing-$name"
   starts+=("$OUT/housing-$name/$name.camera.json")
 done
 
 echo "== 4/5 stereo (rig_from_camera, housings refined jointly)"
 "$CAL" stereo "$WATER" --target "$TARGET" --cameras "$(IFS=,; echo "${starts[*]}")" --refine-housings \
-  ${WORLD[@]+"${WORLD[@]}"} --out "$OUT/stereo"
+  ${WORLD[@]+"${WORLD[@]}"} --detections "$OUT/water-detections.json" --out "$OUT/stereo"
 [ ${#WORLD[@]} -gt 0 ] || echo "note: no WORLD_VIEW given: the bundle will have no world frame (reconstruct --up auto)"
 
 echo "== 5/5 bundle + validation (k-fold cross-validation included)"
 "$CAL" bundle import $(for c in "$OUT"/stereo/cam*.camera.json; do printf -- '--camera %s ' "$c"; done) \
   --rig "$OUT/stereo/result.json" --out "$OUT/bundle"
-"$CAL" validate "$OUT/bundle" --session "$WATER" --target "$TARGET" --kfold 4
+"$CAL" validate "$OUT/bundle" --session "$WATER" --target "$TARGET" --detections "$OUT/water-detections.json" --kfold 4
 echo "tank calibration PASSED: $OUT/bundle (deploy with procedures/deploy.sh)"
