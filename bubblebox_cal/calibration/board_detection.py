@@ -846,12 +846,10 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
         cam["width"], cam["height"] = info.width, info.height
         for rec in sess.frames(c):
             done = cam["images"].get(rec.frame)
-            # results of an earlier detector without the checks are redone: checkerboards without `detector`,
-            # ChArUco views found without `checks` (before check_charuco)
-            unchecked = ("detector" not in done if board.kind == "checkerboard" else
-                         done.get("status") == "found" and "checks" not in done) if done is not None else True
+            # ChArUco results without `checks` (before check_charuco, or made by another tool and given with
+            # --detections) are kept: corners a user feeds in are not thrown away (--no-resume checks them)
             if done is not None and done.get("status") in FINISHED and done.get("file") == rec.path.name and \
-                    (not unchecked or done.get("wrong_size")):
+                    (board.kind != "checkerboard" or "detector" in done or done.get("wrong_size")):
                 continue
             tasks.append((c, rec.frame, str(rec.path)))
     n_workers = workers or len(os.sched_getaffinity(0))

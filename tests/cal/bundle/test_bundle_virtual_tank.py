@@ -38,14 +38,17 @@ def test_flatport_session_validates_the_true_rig_only(tmp_path):
     assert v["data"]["triangulated"] >= 100
     assert max(c["value"] for c in v["checks"] if c["name"] == "reprojection_rms_px") < 0.2
     assert load_bundle(good).verdict == "PASS"
+    # the detections beside the bundle validated, never in the session folder (issue 21)
+    assert (tmp_path / "detections.json").exists() and not (s / "detections.json").exists()
     T = rig.rig_from_camera["cam1"].copy()
     T[:3, :3] = T[:3, :3] @ rot([0, 1, 0], 0.5)
-    bad = tmp_path / "rotated.json"
+    bad = tmp_path / "b" / "rotated.json"
     write_bundle(make_bundle(Rig(rig.cameras, {"cam0": rig.rig_from_camera["cam0"], "cam1": T}), water=n,
                              method="test"), bad)
-    r = validate(bad, "--session", s, "--target", BOARD)
+    r = validate(bad, "--session", s, "--target", BOARD, "--no-write")
     v = json.loads(r.stdout)
     assert r.returncode == 1 and v["verdict"] == "FAIL"
+    assert sorted(p.name for p in bad.parent.iterdir()) == ["rotated.json"]  # --no-write: nothing written
     failed = {c["name"] for c in v["checks"] if c["status"] == "FAIL"}
     assert {"reprojection_rms_px", "scale_error"} <= failed
     assert np.isfinite(v["checks"][0]["value"])
