@@ -162,6 +162,10 @@ class _Detector:
             self.detector = cv2.aruco.CharucoDetector(cb, cp, dp)
             self.marker_obj = {int(i): np.asarray(c, float).reshape(4, 3)
                                for i, c in zip(np.asarray(cb.getIds()).reshape(-1), cb.getObjPoints())}
+            from bubblebox_cal.calibration.board_checks import charuco_solid_squares
+
+            self.solid = charuco_solid_squares(board, np.array([m[:, :2].mean(axis=0)
+                                                                for m in self.marker_obj.values()]))
 
     def detect(self, path: Path) -> dict:
         import cv2
@@ -179,8 +183,7 @@ class _Detector:
         if self.board.kind == "checkerboard":
             ids, px, reason, extra = self._checkerboard(gray)
         else:
-            ids, px, reason = self._charuco(gray)
-            extra = {"detector": "charuco"} | ({"reason_code": "layout"} if reason and px is not None else {})
+            ids, px, reason, extra = self._charuco(gray)
         if px is None:
             q = image_quality(gray)
             hint = reason or "no board found"
@@ -322,18 +325,21 @@ class _Detector:
                 f"board; checkerboard specs count inner corners: use --target {fixed}")
 
     def _charuco(self, gray):
+        """(ids, px, reason or None, extra fields: detector, reason_code, checks)."""
+        from bubblebox_cal.calibration.board_checks import check_charuco
 
+        mode = {"detector": "charuco"}
         corners, ids, mcorners, mids = self.detector.detectBoard(gray)
         nm = 0 if mids is None else len(mids)
         if ids is None or len(ids) == 0:
             if nm >= 4:
                 if self._markers_fit_layout(mcorners, mids):
                     return None, None, (f"{nm} markers seen and they fit the board, but no ChArUco corner could "
-                                        "be interpolated: the view is too oblique or the squares too small")
+                                        "be interpolated: the view is too oblique or the squares too small"), mode
                 return None, None, (f"{nm} markers seen but no ChArUco corners interpolated: the markers do not "
                                     "fit the spec's layout (rows/columns swapped, wrong dictionary or "
-                                    "wrong marker size?)")
-            return None, None, "no ChArUco markers found" if nm == 0 else f"only {nm} markers found"
+                                    "wrong marker size?)"), mode
+            return None, None, "no ChArUco markers found" if nm == 0 else f"only {nm} markers found", mode
         ids = np.asarray(ids).reshape(-1).astype(int)
         px = np.asarray(corners, float).reshape(-1, 2)
         order = np.argsort(ids)
@@ -346,7 +352,10 @@ class _Detector:
         keep = (local * margin >= self.settings.min_gap_px) & _consistent_with_neighbours(self.board, ids, px)
         ids, px = ids[keep], px[keep]
         reason = self._check_layout(ids, px, mcorners, mids)
-        return ids, px, reason
+        if reason:
+            return ids, px, reason, mode | {"reason_code": "layout"}
+        code, reason, metrics = check_charuco(gray, self.board, ids, px, self.solid, self.settings)
+        return ids, px, reason, mode | {"checks": metrics} | ({"reason_code": code} if code else {})
 
     def _markers_fit_layout(self, mcorners, mids) -> bool:
         """True if one homography maps the spec's marker corners onto the detected ones (within 3 % of the
@@ -773,7 +782,7 @@ def default_detections_path(session: Session) -> Path:
 def detect_session(session, board, *, out: str | os.PathLike | None = None, workers: int | None = None,
                    resume: bool = True, progress: bool = True, cameras: list[str] | None = None,
                    settings: DetectorSettings | None = None, save_interval_s: float = 2.0,
-                   detector: str | None = None, report=None) -> Detections:
+                   detector: str | None = None, report=None, allow_turned: bool = False) -> Detections:
     """Detect `board` in every image of `session` (a Session, a session folder, one or two image folders).
 
     Writes the detections file `out` (default SESSION/detections.json) atomically every `save_interval_s`
@@ -782,6 +791,9 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
     detector, which carry no `detector` field). `workers`: processes (default: the available cores).
     `detector`: one of DETECTORS (overrides `settings.detector`). `report`: a callable given one line per
     image that is not used (rejected, not found, unreadable) with its reason, at the end (e.g. print to stderr).
+    `allow_turned`: keep views turned from the others' orientation (`settings.max_turn_deg` = 180, the check
+    off; `--allow-turned-boards`). That check is a session-level pass: changing it re-runs only that pass on
+    a resumed file, no image is detected again.
 
     A checkerboard spec that counts squares instead of inner corners is refused (DetectionError) as soon as
     the first images show the smaller board and none shows the spec's.
@@ -790,6 +802,8 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
     settings = settings or DetectorSettings()
     if detector:
         settings = dataclasses.replace(settings, detector=detector)
+    if allow_turned:
+        settings = dataclasses.replace(settings, max_turn_deg=180.0)
     check_detector(board, settings.detector)
     sess = _as_session(session)
     cams = list(cameras) if cameras else sess.cameras
@@ -816,12 +830,15 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
             det = Detections.load(out)
         except DetectionError:
             det = None
-        if det is not None and (det.board != board or det.settings != settings):
+        # max_turn_deg is the session-level orientation pass, not a per-image setting: it is redone below
+        if det is not None and (det.board != board or
+                                dataclasses.replace(det.settings, max_turn_deg=settings.max_turn_deg) != settings):
             raise DetectionError(f"{out}: made with target {det.board.spec} and settings "
                                  f"{det.settings.to_dict()}, not {board.spec} / {settings.to_dict()}; "
                                  "give another --out, or --no-resume to start over")
     if det is None:
         det = Detections(board, str(sess.root), {}, settings, path=out)
+    det.settings = settings
     tasks = []
     for c in cams:
         info = sess.camera_info(c)
@@ -829,6 +846,8 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
         cam["width"], cam["height"] = info.width, info.height
         for rec in sess.frames(c):
             done = cam["images"].get(rec.frame)
+            # ChArUco results without `checks` (before check_charuco, or made by another tool and given with
+            # --detections) are kept: corners a user feeds in are not thrown away (--no-resume checks them)
             if done is not None and done.get("status") in FINISHED and done.get("file") == rec.path.name and \
                     (board.kind != "checkerboard" or "detector" in done or done.get("wrong_size")):
                 continue
@@ -909,8 +928,7 @@ def _orientation_pass(det: "Detections", settings: DetectorSettings) -> None:
                 r.update(status="rejected", reason_code="turned",
                          reason=f"the board's axes are turned {turned[k]:.0f}° from the other {len(angles) - 1} views' "
                                 f"(> {settings.max_turn_deg:g}°): a grid built from the border rows of a board held "
-                                "like the others; if the board really was turned, detect it with a separate "
-                                "session")
+                                "like the others; if the board really was turned, give --allow-turned-boards")
             elif r.get("reason_code") == "turned":
                 r.update(status="found")
                 r.pop("reason_code", None)

@@ -54,6 +54,7 @@ def run(args) -> int:
         normalize_model,
         write_outputs,
     )
+    from bubblebox_cal.cli.options import detection_kwargs
     from bubblebox_core.cli import emit
     from bubblebox_core.errors import require_mrcal
     from bubblebox_core.residuals import RMS_DEFINITION
@@ -65,7 +66,7 @@ def run(args) -> int:
         require_mrcal("intrinsics --backend mrcal (the default; --backend opencv works without it)")
     det = detect_session(sess, args.target, out=args.detections or out / "detections.json",
                          workers=args.workers, progress=not args.no_progress, cameras=args.camera,
-                         detector=args.detector)
+                         **detection_kwargs(args))
     bad = det.unusable_images()
     doc = {"detections": str(det.path), "cameras": {}, "unusable_images": bad, "missing_files": det.missing}
     lines = [f"skipped {b['camera']} frame {b['frame']} ({b['file']}): {b['reason']}" for b in bad]

@@ -24,7 +24,7 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from bubblebox_cal.calibration.correspondences import load_correspondences
+    from bubblebox_cal.calibration.correspondences import correspondence_labels, load_correspondences
     from bubblebox_cal.calibration.outputs import write_outputs
     from bubblebox_cal.calibration.workflows import solve_correspondences
 
@@ -33,7 +33,8 @@ def run(args) -> int:
     from bubblebox_core.html_report import file_input
 
     doc = write_outputs(rep, args.out, plots=not args.no_plots,
-                        inputs=[file_input(args.correspondences, "correspondences")])
+                        inputs=[file_input(args.correspondences, "correspondences")],
+                        labels=correspondence_labels(args.correspondences))
     lines = [f"solve: RMS {doc['rms_px']:.4f} px (residual length) over {len(views)} images -> {args.out}"]
     lines += parameter_lines(doc)
     lines.append(f"  verdict: {doc['verdict']}")

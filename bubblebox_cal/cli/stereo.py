@@ -31,6 +31,8 @@ def add_arguments(p):
     p.add_argument("--world-board-mount", choices=("plumb", "level"), default="plumb",
                    help="how the reference board was mounted (default plumb: vertical, rows horizontal, top up)")
     p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--detections", help="detections file, resumed if it exists (default: OUT/detections.json; "
+                   "never into the session folder)")
     add_detector_argument(p)
 
 
@@ -44,22 +46,25 @@ def _phase_printer(prefix: str):
 
 
 def run(args) -> int:
+    from pathlib import Path
+
     import numpy as np
 
     from bubblebox_cal import load_camera
     from bubblebox_cal.bundle.world_board import world_from_views
     from bubblebox_cal.calibration.outputs import write_outputs
-    from bubblebox_cal.calibration.session_views import views_from_session
+    from bubblebox_cal.calibration.session_views import detection_labels, views_from_session
     from bubblebox_cal.calibration.targets import load_target
     from bubblebox_cal.calibration.workflows import calibrate_stereo
-    from bubblebox_cal.cli.options import print_problem
+    from bubblebox_cal.cli.options import detection_kwargs, print_problem
     from bubblebox_cal.geometry.rig import Rig
 
     files = [f for f in args.cameras.split(",") if f]
     board = load_target(args.target)
     cams = [load_camera(f) for f in files]
-    names, views = views_from_session(args.session, board, progress=not args.json, detector=args.detector,
-                                      report=print_problem)
+    det_path = Path(args.detections) if args.detections else Path(args.out) / "detections.json"
+    names, views = views_from_session(args.session, board, progress=not args.json, out=det_path,
+                                      report=print_problem, **detection_kwargs(args))
     if len(names) != len(cams):
         raise InputError(f"the session has cameras {names} but --cameras gives {len(cams)} files")
     estimate = args.estimate + (",housing" if args.refine_housings else "")
@@ -80,7 +85,8 @@ def run(args) -> int:
     from bubblebox_core.html_report import file_input
 
     inputs = [file_input(s, "session") for s in args.session] + [file_input(args.target, "target")]
-    doc = write_outputs(rep, args.out, extra=extra, inputs=inputs + [file_input(f, "camera file") for f in files])
+    doc = write_outputs(rep, args.out, extra=extra, inputs=inputs + [file_input(f, "camera file") for f in files],
+                        labels=detection_labels(det_path))
     lines = [f"stereo: RMS {doc['rms_px']:.3f} px (residual length) over {len(views)} views -> {args.out}"]
     for k, T in rep.result.rig_from_camera.items():
         t = np.asarray(T)[:3, 3] * 1e3
