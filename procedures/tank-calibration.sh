@@ -14,7 +14,8 @@
 # HOUSING_ARGS (environment): the nominal housing dimensions in metres for `bubblebox-cal housing`; default for
 # a flat port "--distance 0.02 --glass-thickness 0.01" (the Bubble Box port design); a dome needs them, e.g.
 # HOUSING_ARGS="--dome-radius 0.05 --glass-thickness 0.008".
-# Steps: caustic check -> intrinsics per camera -> housings + stereo -> validation -> bundle in OUT_DIR/bundle.
+# Steps: intrinsics per camera -> housings -> caustic check of each housing -> stereo -> validation -> bundle in
+# OUT_DIR/bundle.
 # Exits non-zero at the first failing step; the bundle is written only when validation passes.
 set -euo pipefail
 [ $# -ge 3 ] || { sed -n '2,16p' "$0"; exit 2; }
@@ -37,10 +38,7 @@ cams=()
 for f in "$OUT"/intrinsics/*/*.camera.json; do cams+=("$f"); done
 [ ${#cams[@]} -ge 2 ] || { echo "need two calibrated cameras in $OUT/intrinsics" >&2; exit 1; }
 
-echo "== 2/5 caustic check (is a perspective model enough for this housing?)"
-for c in "${cams[@]}"; do "$CAL" caustic-check "$c" --range 0.10:0.31 --plot "$OUT/caustic-$(basename "$c" .camera.json).png" || true; done
-
-echo "== 3/5 housings (one camera at a time, in-air lens held fixed)"
+echo "== 2/5 housings (one camera at a time, in-air lens held fixed)"
 starts=()
 for c in "${cams[@]}"; do
   name=$(basename "$c" .camera.json)
@@ -49,6 +47,11 @@ for c in "${cams[@]}"; do
   "$CAL" housing "$WATER" --target "$TARGET" --intrinsics "$c" --port "$PORT" --camera "$name" $HOUSING_ARGS \
     --detections "$OUT/water-detections.json" --out "$OUT/housing-$name"
   starts+=("$OUT/housing-$name/$name.camera.json")
+done
+
+echo "== 3/5 caustic check of the calibrated housings (is a perspective model enough for them? informative)"
+for c in "${starts[@]}"; do
+  "$CAL" caustic-check "$c" --range 0.10:0.31 --plot "$OUT/caustic-$(basename "$c" .camera.json).png" || true
 done
 
 echo "== 4/5 stereo (rig_from_camera, housings refined jointly)"
