@@ -233,6 +233,16 @@ class _Probe:
         self.n_clean = len(clean)
         # (first view, other view, chord tuple) of each overlap observation
         self.ov = [(ob.first_view, next(c for c in cams if c != ob.first_view), ob.chord_px) for ob in ov]
+        # the rise speed is the least-squares slope of z(t) over the positioned observations, sum_i w_i z_i:
+        # (time, weight w_i) of each modelled overlap observation, whose height moves as `_overlap_moves` says,
+        # not as the line's (a track ending on overlaps, as issue 20's touching-bubble splitting and longer
+        # tracks make common, had its rise speed's calibration share underestimated up to 5x)
+        pos = [(t, ob) for t, ob in zip(tr.times, tr.obs) if ob.positioned]
+        tp = np.array([t for t, _ in pos], float)
+        wp = (tp - tp.mean()) / np.sum((tp - tp.mean()) ** 2)
+        w_of = {id(ob): (t, w) for (t, ob), w in zip(pos, wp)}
+        self.t0 = ends[0]
+        self.ov_tw = [w_of.get(id(ob), (np.nan, 0.0)) for ob in ov]
         self.c0 = {"size": np.asarray(o.centre_m, float), "centre": np.mean(clean, axis=0)}
         self.pts = np.vstack([ends[2], ends[3]])
 
@@ -484,6 +494,15 @@ def _responses(base, moved, live, cams, base_rig):
         nn = np.array([live[j].n for j in jj], float)
         for k in range(K):
             np.add.at(dC[k], jj, dX[k] / nn[:, None])
+        # the slope sum_i w_i dz_i: the line's end changes stand for every positioned observation moving as a
+        # clean centre on the line (dz0 + (dz1 - dz0)(t - t0)/dt; sum w_i = 0, sum w_i t_i = 1); an overlap
+        # observation's height moves by its own dz instead
+        tw = np.array([tw for p in live for tw in p.ov_tw], float)            # (M, 2)
+        t0 = np.array([live[j].t0 for j in jj])
+        for k, rays in enumerate(moved):
+            dz = end_z(rays) - z0                                               # (L, 2)
+            lin = dz[jj, 0] + (dz[jj, 1] - dz[jj, 0]) * (tw[:, 0] - t0) / dt[jj]
+            np.add.at(dS[k], jj, tw[:, 1] * (dX[k][:, 2] - lin))
     return dlnV, dC, dS
 
 
