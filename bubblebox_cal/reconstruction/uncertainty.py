@@ -121,14 +121,15 @@ def _path_at(t, tc, Xc, k: int = 4) -> np.ndarray:
     return c[0] + c[1] * t
 
 
-def silhouette_terms(row, tr, probe, edge_sigma_px: float) -> dict:
-    """The silhouette share {quantity: sigma} of one stereo bubble, from its own data: the frame-to-frame scatter
+def silhouette_terms(row, tr, probe, edge_sigma_px: float) -> tuple[dict, list[str]]:
+    """(the silhouette share {quantity: sigma}, why some are NaN [reasons]) of one stereo bubble, from its own data: the frame-to-frame scatter
     of its per-frame estimates along the track, for sizes with the edge-location scatter of each frame's fit
     (its residuals at the solution through (J^T J)^-1) as a floor; plus, when the user gives one, an extra
     edge-location term `edge_sigma_px` persistent over the track (every silhouette edge of the bubble placed
     that far out or in, dV/V = delta (2/a_h + 1/a_v)). A bias of the size method (the same in every frame) is
     invisible to the data and not in sigma (docs/reconstruction-outputs.md)."""
     out = dict.fromkeys(QUANTITIES, np.nan)
+    why = []
     sized = [o for o in tr.obs if o.sized and not o.monocular]
     v = np.array([o.volume_m3 for o in sized], float)
     v = v[np.isfinite(v)]
@@ -147,8 +148,18 @@ def silhouette_terms(row, tr, probe, edge_sigma_px: float) -> dict:
         s_frame = max(s_track, s_fit) if np.isfinite(s_fit) else s_track
         out["volume_m3"] = float(np.hypot(MEDIAN_EFFICIENCY * s_frame / np.sqrt(len(v)), edge))
         out["equivalent_diameter_m"] = row["equivalent_diameter_m"] / 3.0 * out["volume_m3"] / V
+    else:
+        why.append(f"silhouette share of the sizes: {len(v)} sized stereo frames (3 needed for a scatter)")
     clean = [(t, o.centre_m) for t, o in zip(tr.times, tr.obs) if o.positioned and not o.overlap]
-    if len(clean) >= 4 and all(o.positioned for o in tr.obs):
+    if not all(o.positioned for o in tr.obs):
+        why.append("silhouette share of the position and rise speed: a single-view (unpositioned) centre in the track")
+    elif len(clean) < 4:
+        # the centres' noise is measured on the clean ones only (an overlap centre's own error is what is
+        # measured against them); with fewer than 4 there is no scatter to measure, and a guess would not be
+        # the bubble's own (issue 20's touching-bubble tracks: most frames on a merged silhouette)
+        why.append(f"silhouette share of the position and rise speed: {len(clean)} clean stereo centres of "
+                   f"{len(tr.obs)} frames (4 needed for a scatter; the others on merged silhouettes)")
+    else:
         tc = np.array([c[0] for c in clean])
         Xc = np.array([c[1] for c in clean], float)
         sz = float(_interp_scatter(tc, Xc[:, 2:3])[0])
@@ -168,7 +179,7 @@ def silhouette_terms(row, tr, probe, edge_sigma_px: float) -> dict:
         t = np.asarray(tr.times, float)
         w = (t - t.mean()) / np.sum((t - t.mean()) ** 2)       # the least-squares slope's weights
         out["rise_speed_m_s"] = float(np.sqrt(np.sum(w ** 2 * sig[:, 2] ** 2)))
-    return out
+    return out, why
 
 
 def _rim_points(c, a_h, a_v, p, n=RIM_SAMPLES):
@@ -559,15 +570,28 @@ def add_error_bars(rows, tracks, rig, options, calibration: CalibrationCovarianc
     n_with = 0
     edge_px = float(getattr(options, "edge_sigma_px", EDGE_SIGMA_PX))
     for r, tr, c, pr in zip(rows, trs, cal, probes):
-        sil = (silhouette_terms(r, tr, pr, edge_px) if tr is not None and not r["monocular"] and not mono_mode
-               else dict.fromkeys(QUANTITIES, np.nan))
-        if r["monocular"] or mono_mode:
-            c = dict.fromkeys(QUANTITIES, np.nan)
+        if mono_mode or r["monocular"]:
+            why = ["monocular mode (depth guessed)" if mono_mode else "single-view bubble (depth guessed)"]
+            sil = c = dict.fromkeys(QUANTITIES, np.nan)
+        elif tr is None:
+            why, sil = ["the row does not match its track"], dict.fromkeys(QUANTITIES, np.nan)
+        else:
+            sil, why = silhouette_terms(r, tr, pr, edge_px)
+            if calibration is None:
+                why.append("calibration share: no calibration_covariance in the bundle")
+            elif not pr.ok:
+                why.append("calibration share: the bubble could not be probed (its rim or path leaves a view)")
         for q in QUANTITIES:
             a, b = float(c[q]), float(sil[q])
             r[f"{q}_std"] = float(np.hypot(a, b))   # NaN when either share is
             r[f"{q}_std_calibration"] = a
             r[f"{q}_std_silhouette"] = b
+        for share, d in (("calibration", c), ("silhouette", sil)):
+            bad = [q for q in QUANTITIES if not np.isfinite(d[q])]
+            if bad and not any(w.startswith(share) or "depth guessed" in w or "track" in w for w in why):
+                why.append(f"{share} share of {', '.join(bad)}: not computable")
+        # every NaN in the error bars of a row is explained here ("" when there is none)
+        r["error_bars_missing"] = "; ".join(why)
         n_with += bool(np.isfinite(r["volume_m3_std"]))
     # the flux: bubbles crossing the plane; calibration shares summed per direction (correlated)
     idx = [i for i, r in enumerate(rows) if r["crossing_time_s"] is not None] if crossing is None else crossing

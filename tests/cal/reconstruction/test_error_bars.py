@@ -114,7 +114,10 @@ def test_silhouette_sigma_against_the_truth(sim):
     (docs/reconstruction-outputs.md, "Validation"): the relative volume errors are mostly negative and grow as
     1/d^2, far beyond the data-driven sigma -- reported as a bias, not folded into sigma. When the bias is
     fixed this test fails on purpose: then update the docs and assert the 0.8-1.25 spread for sizes too.
-    The combined sigma is the quadrature sum of the two shares."""
+    The combined sigma is the quadrature sum of the two shares; where a share cannot be formed honestly it is
+    NaN, so is the combined sigma, and the row's `error_bars_missing` says which share and why (here: a track
+    with fewer than 4 clean stereo centres, the rest on merged silhouettes, has no position / rise-speed
+    scatter of its own -- docs/reconstruction-outputs.md); every other stereo row has all its error bars."""
     rows, truth = sim["nominal"]["rows"], sim["truth"]
     found = _associate(truth, rows)
     ratio = {q: [] for q in ("rise_speed_m_s", "mean_z_m")}
@@ -123,13 +126,24 @@ def test_silhouette_sigma_against_the_truth(sim):
         r, b = rows[i], truth["bubbles"][k]
         z = np.mean([truth["per_frame"][f]["bubbles"][k]["centre_m"][2] for f in r["frames"]])
         tv = {"rise_speed_m_s": b["rise_speed_m_s"], "mean_z_m": z}
-        for q in ratio:
-            ratio[q].append((_value(r, q) - tv[q]) / r[f"{q}_std_silhouette"])
+        clean = r["n_frames"] - r["overlap_frames"]
         for q in QUANTITIES:
-            assert r[f"{q}_std"] == pytest.approx(math.hypot(r[f"{q}_std_silhouette"], r[f"{q}_std_calibration"]))
+            sil, cal = r[f"{q}_std_silhouette"], r[f"{q}_std_calibration"]
+            assert math.isfinite(cal) and cal > 0, (q, r["id"])
+            if math.isfinite(sil):
+                assert r[f"{q}_std"] == pytest.approx(math.hypot(sil, cal))
+            else:
+                # the documented rule: NaN with the reason, only for position / rise speed of such a track
+                assert math.isnan(r[f"{q}_std"]) and q in ("rise_speed_m_s", "mean_x_m", "mean_y_m", "mean_z_m")
+                assert clean < 4 and f"{clean} clean stereo centres" in r["error_bars_missing"], r
         e.append(r["volume_m3"] / b["volume_m3"] - 1.0)
         d.append(b["equivalent_diameter_m"] * 1e3)
         rel_sigma.append(r["volume_m3_std_silhouette"] / r["volume_m3"])
+        if not math.isfinite(r["mean_z_m_std_silhouette"]):
+            continue
+        assert r["error_bars_missing"] == "", r["error_bars_missing"]
+        for q in ratio:
+            ratio[q].append((_value(r, q) - tv[q]) / r[f"{q}_std_silhouette"])
     for q, x in ratio.items():
         rms = float(np.sqrt(np.mean(np.square(x))))
         assert len(x) >= 12 and 0.5 <= rms <= 1.6, (q, rms)
