@@ -244,6 +244,20 @@ class FlatPort:
         """Points in the outer medium (N,3, camera frame, m) -> (unit directions from the projection centre
         (N,3), valid (N,)). Invalid (NaN, False): the point is not beyond the last surface (inside the port or
         behind the camera), unreachable (total internal reflection), or non-finite."""
+        from bubblebox_cal.geometry.housings import _flat_kernel  # lazy: numba's import is ~0.3 s
+
+        P = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3))
+        hs, ns = self._media()
+        n_out = self.outer_index
+        dirs = np.empty((P.shape[0], 3))
+        valid = np.empty(P.shape[0], bool)
+        _flat_kernel.solve_in(P, np.ascontiguousarray(self.normal), self.total_depth, np.array(hs, float),
+                              np.array(ns, float), n_out, min([self.inner_index, n_out] + [i for _, i in self.layers]),
+                              min(ns + [n_out]), self.inner_index, 60, 4e-16, dirs, valid)
+        return dirs, valid
+
+    def _solve_in_numpy(self, points: np.ndarray):
+        """`solve_in` in whole-array numpy (the reference the compiled kernel is tested against)."""
         P = np.asarray(points, float).reshape(-1, 3)
         block = 1 << 15
         if P.shape[0] <= block:

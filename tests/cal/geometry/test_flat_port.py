@@ -425,3 +425,31 @@ def test_refract_at_one_plane_obeys_snell_like_the_general_law():
             assert np.all((t[ok] @ normal) * side > 0)
             sin_i = np.linalg.norm(np.cross(d[3:], n), axis=1)
             assert np.array_equal(ok[3:], sin_i * n1 / n2 <= 1)
+
+
+@pytest.mark.parametrize("inner", [1.0, 1.1])
+@pytest.mark.parametrize("name", list(STACKS))
+def test_compiled_projection_equals_the_numpy_newton(name, inner):
+    """`solve_in` (numba kernel, point blocks, per-block stopping) and the whole-array numpy Newton
+    (`_solve_in_numpy`, written separately) agree to a few ulp on the directions and exactly on validity,
+    across the hard cases: on the axis, grazing, far, inside the port, behind the camera, TIR, NaN / inf, more
+    points than one block and a partial last block."""
+    p = STACKS[name]
+    port = FlatPort(p.normal, p.distance, p.layers, p.outer_index, inner)
+    rng = np.random.default_rng(7)
+    P = np.c_[rng.normal(0.0, 1.0, (3001, 2)), rng.uniform(-0.2, 3.0, 3001)]
+    P[:12] = [[0, 0, 1], [np.nan, 0, 1], [np.inf, 0, 1], [0, 0, np.inf], [1e6, 0, 0.5], [0, 0, 0.0],
+              [1e-30, 0, 1], [3, 0, port.total_depth + 1e-3], [-2, 1e-9, 0.1], [0, 0, -1], [0, -np.inf, 2],
+              [5e3, 5e3, 1e3]]
+    P[12:15] = port.normal * (port.total_depth + np.array([[0.0], [1e-12], [0.5]]))
+    with np.errstate(invalid="ignore", over="ignore"):   # the numpy reference meets the NaN / inf rows as such
+        d0, v0 = port._solve_in_numpy(P)
+    d1, v1 = port.solve_in(P)
+    assert np.array_equal(v0, v1)
+    assert 0.5 < v1.mean() < 1 and not v1[[1, 2, 3, 5, 9, 10]].any()
+    assert np.isnan(d1[~v1]).all() and np.isfinite(d1[v1]).all()
+    tight = v1.copy()
+    tight[11] = False   # 7 km off at grazing incidence: the root is ill-conditioned, both stop within ~1e-10
+    assert np.abs(d1[tight] - d0[tight]).max() < 1e-13
+    assert np.abs(d1[v1] - d0[v1]).max() < 1e-9
+    assert np.allclose(np.linalg.norm(d1[v1], axis=1), 1.0, atol=1e-14, rtol=0)
