@@ -14,7 +14,6 @@ import math
 import numba
 import numpy as np
 
-
 _BLOCK = 256   # points per block: the block's work arrays stay in L1, its loops vectorize (SIMD sqrt / div)
 
 
