@@ -520,7 +520,15 @@ def _distort(m: LensModel, xy: np.ndarray, want_jacobian: bool, want_dist_jacobi
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         if m.is_fisheye:
             return _distort_fisheye(d, xy, want_jacobian, want_dist_jacobian)
-        k1, k2, p1, p2, k3, k4, k5, k6 = d
+        k1, k2, p1, p2, k3, k4, k5, k6 = (float(v) for v in d)
+        if not want_dist_jacobian:
+            from bubblebox_cal.geometry.lenses import _distort_kernel  # lazy: numba's import is ~0.3 s
+
+            out = np.empty((n, 2))
+            J = np.empty((n, 2, 2)) if want_jacobian else np.empty((0, 2, 2))
+            _distort_kernel.distort(np.ascontiguousarray(xy, dtype=float), k1, k2, p1, p2, k3, k4, k5, k6,
+                                    want_jacobian, out, J)
+            return out, (J if want_jacobian else None), None
         r2 = x * x + y * y
         a = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
         b = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))

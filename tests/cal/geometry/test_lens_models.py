@@ -347,3 +347,23 @@ def test_pinhole_projection_equals_the_general_path(check_image):
         if check_image:
             assert np.all((px[ok] >= -0.5) & (px[ok] <= [1919.5, 1199.5]))
         assert ok.sum() > 500 and (~ok).sum() > 300
+
+
+@pytest.mark.parametrize("name", ["SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV"])
+def test_compiled_distortion_equals_the_numpy_expressions(name):
+    """The numba distortion kernel (taken without the distortion-coefficient Jacobian) and the numpy
+    expressions (taken with it) give the same distorted points and 2x2 Jacobians, NaN / inf rows included."""
+    from bubblebox_cal.geometry.lenses.models import _distort
+
+    m = lens(name)
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-0.9, 0.9, (1001, 2))
+    xy[:4] = [[np.nan, 0.1], [np.inf, 0.0], [0.0, 0.0], [1e200, 1e200]]
+    with np.errstate(all="ignore"):
+        ref, J_ref, _ = _distort(m, xy, want_jacobian=True, want_dist_jacobian=True)
+    out, J, Jd = _distort(m, xy, want_jacobian=True)
+    out2, J2, _ = _distort(m, xy, want_jacobian=False)
+    assert Jd is None and J2 is None
+    np.testing.assert_allclose(out, ref, rtol=1e-15, atol=0)
+    np.testing.assert_array_equal(out2, out)
+    np.testing.assert_allclose(J, J_ref, rtol=1e-14, atol=1e-15)
