@@ -213,6 +213,40 @@ class CachedRig:
     def backproject(self, name: str, pixels: np.ndarray):
         """(N,2) pixels of camera `name` -> (origins (N,3), unit directions (N,3)) in the rig frame, as
         `Rig.backproject` (NaN where invalid)."""
+        from bubblebox_cal.geometry import _ray_cache_kernel  # lazy: numba's import is ~0.3 s
+
+        px = np.ascontiguousarray(np.asarray(pixels, float).reshape(-1, 2))
+        t = self._table(name)
+        bil = self.subpixel == "bilinear"
+        # the tiles this call reads: each whole pixel's, and (bilinear) the four neighbours' of each sub-pixel
+        with np.errstate(invalid="ignore"):
+            inside = (px[:, 0] >= 0) & (px[:, 0] <= t.w - 1) & (px[:, 1] >= 0) & (px[:, 1] <= t.h - 1)
+            r = np.rint(px)
+            whole = (r[:, 0] == px[:, 0]) & (r[:, 1] == px[:, 1]) & inside
+        keys = t.keys(r[whole, 0].astype(np.int64), r[whole, 1].astype(np.int64))
+        if bil:
+            k = np.flatnonzero(inside & ~whole)
+            u0 = np.minimum(np.floor(px[k, 0]).astype(np.int64), t.w - 2)
+            v0 = np.minimum(np.floor(px[k, 1]).astype(np.int64), t.h - 2)
+            keys = np.concatenate([keys, t.keys(u0, v0), t.keys(u0 + 1, v0 + 1), t.keys(u0 + 1, v0),
+                                   t.keys(u0, v0 + 1)])
+        if len(keys):
+            t.ensure(keys)
+        o = np.empty((len(px), 3))
+        d = np.empty((len(px), 3))
+        status = np.empty(len(px), np.int8)
+        _ray_cache_kernel.serve(px, t._pool, t._slot, t.tile, t.ntx, t.w, t.h, bil, o, d, status)
+        self.bilinear_served += int(np.count_nonzero(status == 1))
+        rest = np.flatnonzero(status == 2)
+        if len(rest):
+            if len(rest) > MEMO_MAX_BATCH:
+                o[rest], d[rest] = self.rig.backproject(name, px[rest])
+            else:
+                self._memo_rays(name, px, rest, o, d)
+        return o, d
+
+    def _backproject_numpy(self, name: str, pixels: np.ndarray):
+        """`backproject` in whole-array numpy (the reference the compiled look-up is tested against)."""
         px = np.asarray(pixels, float).reshape(-1, 2)
         t = self._table(name)
         with np.errstate(invalid="ignore"):

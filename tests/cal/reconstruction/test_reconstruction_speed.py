@@ -208,3 +208,31 @@ def test_bilinear_sub_pixel_rays_against_the_exact_camera_model(rig_name):
                                rtol=0, atol=1e-13)
     with pytest.raises(ValueError, match="subpixel"):
         CachedRig(rig, subpixel="nearest")
+
+
+@pytest.mark.parametrize("subpixel", ["bilinear", "exact"])
+def test_compiled_cached_rays_equal_the_numpy_look_up(subpixel):
+    """The numba look-up of CachedRig.backproject and the whole-array numpy one (`_backproject_numpy`) give the
+    same rays (to the ulp) on whole pixels, sub-pixels, the image border, outside the image and NaN input;
+    the counters agree."""
+    from bubblebox_cal.geometry.ray_cache import CachedRig
+    from bubblebox_cal.simulation.rig_file import load_rig
+
+    rig = load_rig("bubblebox-flatport").rig("water")
+    a, b = CachedRig(rig, subpixel=subpixel), CachedRig(rig, subpixel=subpixel)
+    rng = np.random.default_rng(5)
+    # two corners of the image (a few tiles to fill: the test stays cheap)
+    px = np.r_[np.c_[rng.uniform(-3, 40, 800), rng.uniform(990, 1027, 800)],
+               np.c_[rng.uniform(990, 1027, 800), rng.uniform(-3, 40, 800)],
+               np.c_[rng.integers(-2, 40, 300), rng.integers(990, 1026, 300)].astype(float),
+               [[0, 1023], [1023, 0], [1023, 0.5], [0.5, 1023], [np.nan, 3], [5, np.inf], [1023.2, 4], [0, 0]]]
+    for _ in range(2):   # tiles filled on the first call, read on the second
+        o0, d0 = a._backproject_numpy("cam0", px)
+        o1, d1 = b.backproject("cam0", px)
+        assert np.array_equal(np.isnan(o0), np.isnan(o1)) and np.array_equal(np.isnan(d0), np.isnan(d1))
+        ok = np.isfinite(d0[:, 0])
+        assert ok.mean() > 0.9
+        np.testing.assert_allclose(o1[ok], o0[ok], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(d1[ok], d0[ok], rtol=0, atol=1e-15)
+    assert a.bilinear_served == b.bilinear_served and a.memo_misses == b.memo_misses
+    assert a.tiles_computed == b.tiles_computed
