@@ -545,8 +545,8 @@ def _contour_frames(contours, samples):
 
 def _spheroid_rj(o, d, m, x, c0, r0):
     """`_residuals_jacobian` of the vertical-axis prior (metric weights 1: the start is a sphere) for B
-    bubbles at once: o, d (B, N, 3), mask m (B, N) (0 for padding), x (B, 5), c0 (B, 3), r0 (B,) ->
-    residuals (B, N), Jacobian (B, N, 5)."""
+    bubbles at once: o, d (B, N, 3), mask m (B, N) (0 for padding: residual and Jacobian rows 0), x (B, 5),
+    c0 (B, 3), r0 (B,) -> residuals (B, N), Jacobian (B, N, 5)."""
     v = (o - (c0 + r0[:, None] * x[:, 0:3])[:, None, :]) / r0[:, None, None]
     Dg = np.exp(-2.0 * x[:, [3, 3, 4]])[:, None, :]
     dD = d * Dg
@@ -559,10 +559,30 @@ def _spheroid_rj(o, d, m, x, c0, r0):
     J[..., 0:3] = -Dw * g[..., None]
     J[..., 3] = -(Dw[..., 0] * w[..., 0] + Dw[..., 1] * w[..., 1]) * g
     J[..., 4] = -Dw[..., 2] * w[..., 2] * g
+    pad = m == 0   # padding (invalid rays: o = d = 0 give 0/0): no residual, no Jacobian
+    if pad.any():
+        J[pad] = 0.0
+        return np.where(pad, 0.0, (delta - 1.0) * m), J
     return (delta - 1.0) * m, J
 
 
 def _solve_spheroids(o, d, m, c0, r0, *, tol: float = 1e-8, max_iter: int = 100, lam0: float = 1e-3):
+    """`_solve_spheroids_numpy` in compiled code, bubble by bubble (`_shape_kernel`): same algorithm, same
+    minimum to rounding -> (x (B, 5), converged (B,))."""
+    from bubblebox_cal.reconstruction import _shape_kernel  # lazy: numba's import is ~0.3 s
+
+    B = len(o)
+    x = np.empty((B, 5))
+    conv = np.empty(B, bool)
+    if B:
+        _shape_kernel.solve_spheroids(np.ascontiguousarray(o, dtype=float), np.ascontiguousarray(d, dtype=float),
+                                      np.ascontiguousarray(m, dtype=float), np.ascontiguousarray(c0, dtype=float),
+                                      np.ascontiguousarray(r0, dtype=float), float(tol), int(max_iter),
+                                      float(lam0), x, conv)
+    return x, conv
+
+
+def _solve_spheroids_numpy(o, d, m, c0, r0, *, tol: float = 1e-8, max_iter: int = 100, lam0: float = 1e-3):
     """Levenberg-Marquardt (Marquardt's diagonal scaling, the 5x5 normal equations of every bubble solved
     together) of the vertical-spheroid tangency problem from the sphere of radius r0 at c0 -> (x (B, 5),
     converged (B,)). Converges to the minimum scipy's MINPACK LM finds (same residuals, same analytic

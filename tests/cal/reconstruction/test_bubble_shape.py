@@ -442,3 +442,41 @@ def test_silhouette_axes_batch_equals_one_by_one(rigs):
         h1, v1, u1 = shape.silhouette_axes(rig, c, px, x)
         assert h == pytest.approx(h1, rel=1e-12) and v == pytest.approx(v1, rel=1e-12)
         np.testing.assert_allclose(u, u1, atol=1e-15)
+
+
+def _spheroid_silhouette_rays(c, ah, av, n=48):
+    """Orthographic silhouette rays of the vertical spheroid (ah, ah, av) at c seen along x and along y."""
+    phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    o1 = c + np.c_[np.full(n, -1.0), ah * np.cos(phi), av * np.sin(phi)]
+    o2 = c + np.c_[ah * np.cos(phi), np.full(n, -1.0), av * np.sin(phi)]
+    return np.r_[o1, o2], np.r_[np.tile([1.0, 0, 0], (n, 1)), np.tile([0, 1.0, 0], (n, 1))]
+
+
+def test_compiled_spheroid_solve_equals_the_numpy_batch_and_the_truth():
+    """The pipeline's spheroid LM (numba, bubble by bubble) and the numpy batch (`_solve_spheroids_numpy`)
+    reach the constructed spheroids (tangent rays of known semi-axes) with the same convergence flags, also
+    with padded rows (an invalid ray, o = d = 0, weight 0): they used to turn the residuals NaN, and the
+    bubble came back as the starting sphere flagged converged."""
+    rng = np.random.default_rng(2)
+    truth = [(np.array([0.01, -0.02, 0.3]), 0.002, 0.0015), (np.array([-0.03, 0.01, 0.25]), 0.0031, 0.0024),
+             (np.array([0.0, 0.02, 0.35]), 0.0012, 0.0011)]
+    O, D, M = [], [], []
+    for b, (c, ah, av) in enumerate(truth):
+        o, d = _spheroid_silhouette_rays(c, ah, av)
+        m = np.ones(len(o))
+        if b != 1:
+            pad = rng.choice(len(o), 3, replace=False)
+            o[pad], d[pad], m[pad] = 0.0, 0.0, 0.0
+        O.append(o), D.append(d), M.append(m)
+    O, D, M = np.stack(O), np.stack(D), np.stack(M)
+    c0 = np.stack([c + 2e-4 for c, _, _ in truth])
+    r0 = np.array([0.9 * ah for _, ah, _ in truth])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x0, ok0 = shape._solve_spheroids_numpy(O, D, M, c0, r0)
+    x1, ok1 = shape._solve_spheroids(O, D, M, c0, r0)
+    assert ok0.all() and ok1.all()
+    np.testing.assert_allclose(x1, x0, rtol=0, atol=1e-7)
+    for x in (x0, x1):
+        for (c, ah, av), xb, cb, rb in zip(truth, x, c0, r0):
+            np.testing.assert_allclose(cb + rb * xb[:3], c, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(rb * np.exp(xb[[3, 4]]), [ah, av], rtol=1e-7)
