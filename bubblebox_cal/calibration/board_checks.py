@@ -326,3 +326,42 @@ def check_charuco(gray: np.ndarray, board, ids: np.ndarray, px: np.ndarray, soli
                 f"against its markers' white margins (< {settings.min_square_contrast:g}): not a checker square "
                 "(glare, a reflection, an occluder)", metrics)
     return None, None, metrics
+
+
+def charuco_marker_prediction_errors(board, ids: np.ndarray, px: np.ndarray, marker_obj: dict,
+                                     mcorners, mids) -> tuple[np.ndarray, np.ndarray]:
+    """Per detected ChArUco corner: (distance in px from the position predicted by the detected corner quads
+    of the markers that touch it, rms px residual of that prediction's fit). The prediction is one homography
+    (board frame to image) of the touching markers' 4 or 8 corners; its residual measures how well the marker
+    corners themselves are located (it grows with blur on large squares and with lens distortion). The marker corners are found by the marker detector, independently of the corner refinement, so a
+    refined corner that slid along the thin white gap between two markers shows up here even though it stays
+    consistent with its neighbours. NaN where no touching marker was detected."""
+    import cv2
+
+    ids = np.asarray(ids, int)
+    n = len(ids)
+    err_px, fit_rms = np.full(n, np.nan), np.full(n, np.nan)
+    if mids is None or n == 0:
+        return err_px, fit_rms
+    s = board.square_size
+    quads = {int(i): np.asarray(c, float).reshape(4, 2) for i, c in zip(np.asarray(mids).reshape(-1), mcorners)
+             if int(i) in marker_obj}
+    if not quads:
+        return err_px, fit_rms
+    mid = np.array(list(quads))
+    centres = np.array([marker_obj[i][:, :2].mean(axis=0) for i in mid])
+    obj = board.corner_points()[ids, :2]
+    for k in range(n):
+        touch = mid[np.linalg.norm(centres - obj[k], axis=1) < 0.8 * s]  # the diagonal markers, 0.71 squares away
+        if touch.size == 0:
+            continue
+        src = np.concatenate([marker_obj[i][:, :2] for i in touch])
+        dst = np.concatenate([quads[i] for i in touch])
+        H, _ = cv2.findHomography(src, dst, 0)
+        if H is None:
+            continue
+        pred = cv2.perspectiveTransform(obj[k].reshape(1, 1, 2), H).reshape(2)
+        fit = cv2.perspectiveTransform(src.reshape(-1, 1, 2), H).reshape(-1, 2)
+        err_px[k] = float(np.linalg.norm(pred - px[k]))
+        fit_rms[k] = float(np.sqrt(np.mean(np.sum((fit - dst) ** 2, axis=1))))
+    return err_px, fit_rms

@@ -50,6 +50,9 @@ class DetectorSettings:
     max_blur_px: float = 3.0
     max_marker_error: float = 0.05  # ChArUco: marker corners vs the board's layout, in squares
     min_gap_px: float = 2.0  # ChArUco: smallest white gap (px) between a corner and the marker edges
+    # ChArUco: a corner farther (px) than this, and than 1.4 times the rms fit residual, from the position its touching
+    # markers' corner quads predict is dropped
+    max_marker_offset_px: float = 0.8
     detector: str = "auto"
     max_residual_sq: float = 0.1
     min_square_contrast: float = 0.25
@@ -326,7 +329,7 @@ class _Detector:
 
     def _charuco(self, gray):
         """(ids, px, reason or None, extra fields: detector, reason_code, checks)."""
-        from bubblebox_cal.calibration.board_checks import check_charuco
+        from bubblebox_cal.calibration.board_checks import charuco_marker_prediction_errors, check_charuco
 
         mode = {"detector": "charuco"}
         corners, ids, mcorners, mids = self.detector.detectBoard(gray)
@@ -351,10 +354,19 @@ class _Detector:
         # edges (no detector separates them): drop them, and mis-detected corners
         keep = (local * margin >= self.settings.min_gap_px) & _consistent_with_neighbours(self.board, ids, px)
         ids, px = ids[keep], px[keep]
+        # a corner that slid along the thin white gap between two markers (very oblique views) stays consistent
+        # with its neighbours; the quads of its touching markers, found independently of cornerSubPix, predict
+        # where it really is: drop (not move) the corners too far from that prediction
+        # (the limit grows with the residual of the markers' own fit: on large, blurred squares or through a
+        # wide-angle lens the marker corners predict less precisely)
+        off, fit_rms = charuco_marker_prediction_errors(self.board, ids, px, self.marker_obj, mcorners, mids)
+        slid = off > np.maximum(self.settings.max_marker_offset_px, 1.4 * fit_rms)  # NaN (no marker) is kept
+        ids, px = ids[~slid], px[~slid]
         reason = self._check_layout(ids, px, mcorners, mids)
         if reason:
             return ids, px, reason, mode | {"reason_code": "layout"}
         code, reason, metrics = check_charuco(gray, self.board, ids, px, self.solid, self.settings)
+        metrics["marker_dropped"] = int(slid.sum())
         return ids, px, reason, mode | {"checks": metrics} | ({"reason_code": code} if code else {})
 
     def _markers_fit_layout(self, mcorners, mids) -> bool:
@@ -847,9 +859,12 @@ def detect_session(session, board, *, out: str | os.PathLike | None = None, work
         for rec in sess.frames(c):
             done = cam["images"].get(rec.frame)
             # ChArUco results without `checks` (before check_charuco, or made by another tool and given with
-            # --detections) are kept: corners a user feeds in are not thrown away (--no-resume checks them)
+            # --detections) are kept: corners a user feeds in are not thrown away (--no-resume checks them).
+            # Ours with `checks` but no `checks.marker_dropped` predate the per-corner marker check: redone.
             if done is not None and done.get("status") in FINISHED and done.get("file") == rec.path.name and \
-                    (board.kind != "checkerboard" or "detector" in done or done.get("wrong_size")):
+                    (board.kind != "checkerboard" or "detector" in done or done.get("wrong_size")) and \
+                    (board.kind == "checkerboard" or not isinstance(done.get("checks"), dict)
+                     or "marker_dropped" in done["checks"]):
                 continue
             tasks.append((c, rec.frame, str(rec.path)))
     n_workers = workers or len(os.sched_getaffinity(0))
