@@ -331,7 +331,8 @@ def check_charuco(gray: np.ndarray, board, ids: np.ndarray, px: np.ndarray, soli
 def charuco_marker_prediction_errors(board, ids: np.ndarray, px: np.ndarray, marker_obj: dict,
                                      mcorners, mids) -> tuple[np.ndarray, np.ndarray]:
     """Per detected ChArUco corner: (distance in px from the position predicted by the detected corner quads
-    of the markers that touch it, rms px residual of that prediction's fit). The prediction is one homography
+    of the markers that touch it, less the median such offset of its neighbours; rms px residual of that
+    prediction's fit). The prediction is one homography
     (board frame to image) of the touching markers' 4 or 8 corners; its residual measures how well the marker
     corners themselves are located (it grows with blur on large squares and with lens distortion). The marker corners are found by the marker detector, independently of the corner refinement, so a
     refined corner that slid along the thin white gap between two markers shows up here even though it stays
@@ -340,7 +341,7 @@ def charuco_marker_prediction_errors(board, ids: np.ndarray, px: np.ndarray, mar
 
     ids = np.asarray(ids, int)
     n = len(ids)
-    err_px, fit_rms = np.full(n, np.nan), np.full(n, np.nan)
+    err_px, fit_rms, off = np.full(n, np.nan), np.full(n, np.nan), np.full((n, 2), np.nan)
     if mids is None or n == 0:
         return err_px, fit_rms
     s = board.square_size
@@ -362,6 +363,13 @@ def charuco_marker_prediction_errors(board, ids: np.ndarray, px: np.ndarray, mar
             continue
         pred = cv2.perspectiveTransform(obj[k].reshape(1, 1, 2), H).reshape(2)
         fit = cv2.perspectiveTransform(src.reshape(-1, 1, 2), H).reshape(-1, 2)
-        err_px[k] = float(np.linalg.norm(pred - px[k]))
+        off[k] = px[k] - pred
         fit_rms[k] = float(np.sqrt(np.mean(np.sum((fit - dst) ** 2, axis=1))))
+    # the markers' prediction is biased by lens distortion (and by blur on their L-shaped corners) the same way
+    # for neighbouring corners: compare each corner's offset with the median offset of the corners within 1.5
+    # squares (at least 2 of them), so only an offset of its own counts
+    has = np.flatnonzero(np.isfinite(off[:, 0]))
+    for k in has:
+        nb = has[(np.linalg.norm(obj[has] - obj[k], axis=1) < 1.5 * s) & (has != k)]
+        err_px[k] = float(np.linalg.norm(off[k] - (np.median(off[nb], axis=0) if nb.size >= 2 else 0.0)))
     return err_px, fit_rms

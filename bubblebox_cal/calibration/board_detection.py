@@ -50,8 +50,8 @@ class DetectorSettings:
     max_blur_px: float = 3.0
     max_marker_error: float = 0.05  # ChArUco: marker corners vs the board's layout, in squares
     min_gap_px: float = 2.0  # ChArUco: smallest white gap (px) between a corner and the marker edges
-    # ChArUco: a corner farther (px) than this, and than 1.4 times the rms fit residual, from the position its touching
-    # markers' corner quads predict is dropped
+    # ChArUco: a corner farther (px) than this, and than 1.5 x the fit's rms residual, from the position its
+    # touching markers' corner quads predict (relative to its neighbours' offsets) is dropped
     max_marker_offset_px: float = 0.8
     detector: str = "auto"
     max_residual_sq: float = 0.1
@@ -360,7 +360,7 @@ class _Detector:
         # (the limit grows with the residual of the markers' own fit: on large, blurred squares or through a
         # wide-angle lens the marker corners predict less precisely)
         off, fit_rms = charuco_marker_prediction_errors(self.board, ids, px, self.marker_obj, mcorners, mids)
-        slid = off > np.maximum(self.settings.max_marker_offset_px, 1.4 * fit_rms)  # NaN (no marker) is kept
+        slid = off > np.maximum(self.settings.max_marker_offset_px, 1.5 * fit_rms)  # NaN (no marker) is kept
         ids, px = ids[~slid], px[~slid]
         reason = self._check_layout(ids, px, mcorners, mids)
         if reason:
