@@ -113,3 +113,50 @@ def test_rendered_charuco_sessions_no_wrong_corner_no_false_rejection(tmp_path, 
             elif r.get("reason_code") in ("geometry", "contrast"):
                 assert err.max() > 1.0, (cam, fr["frame"], r["reason"])
     assert used >= 6  # OpenCV interpolates no corner in some oblique views (docs/detections-format.md)
+
+
+def test_dome_preset_corners_that_slid_along_the_marker_gap_are_dropped_not_moved(tmp_path):
+    """bubblebox-deepsea (dome) in water, seed 3: in very oblique views cornerSubPix slides a few corners 1-3 px
+    along the thin white gap between two markers, consistently with their neighbours. The per-corner marker
+    check drops them: every corner used is within 1 px of the renderer's truth, the drops are recorded in
+    `checks.marker_dropped`, and the corners kept are exactly those of a run without the check (dropped, not
+    moved). A file from before the check (no `marker_dropped`) is detected again on resume."""
+    import json
+
+    spec = "charuco:10x7:0.020:0.015:DICT_5X5_100"
+    sess = tmp_path / "s"
+    simulate_session(sess, load_rig("bubblebox-deepsea"), parse_target(spec), 6, seed=3, supersample=1,
+                     medium="water", progress=False, durable=False)
+    gt = load_ground_truth(sess)
+    off = detect_session(sess, spec, out=tmp_path / "off.json", workers=1, progress=False,
+                         settings=DetectorSettings(max_marker_offset_px=1e9))
+    det = detect_session(sess, spec, out=tmp_path / "d.json", workers=1, progress=False)
+    wrong_before = dropped = found = 0
+    for fr in gt["frames"]:
+        for cam, c in fr["cameras"].items():
+            r, r0 = det.results(cam).get(fr["frame"]), off.results(cam).get(fr["frame"])
+            if r0 is not None and r0["status"] == "found":
+                ids0 = np.asarray(r0["ids"], int)
+                wrong_before += int((np.linalg.norm(np.asarray(r0["pixels"]) - c["corners_px"][ids0], axis=1) > 1).sum())
+            if r is None or r["status"] != "found":
+                continue
+            found += 1
+            ids = np.asarray(r["ids"], int)
+            err = np.linalg.norm(np.asarray(r["pixels"]) - c["corners_px"][ids], axis=1)
+            assert err.max() < 1.0, (cam, fr["frame"], err.max())
+            dropped += r["checks"]["marker_dropped"]
+            assert r0["status"] == "found"
+            keep = np.isin(ids0 := np.asarray(r0["ids"], int), ids)
+            assert len(ids0) - keep.sum() == r["checks"]["marker_dropped"]
+            np.testing.assert_allclose(np.asarray(r0["pixels"])[keep], r["pixels"], atol=1e-9)
+    assert wrong_before >= 2 and dropped >= wrong_before and found >= 10
+    # resume: results of ours with `checks` but no `marker_dropped` predate the check and are redone
+    d = json.loads((tmp_path / "off.json").read_text())
+    d["settings"].pop("max_marker_offset_px")  # a file from before the check has no such setting
+    for cam in d["cameras"].values():
+        for r in cam["images"].values():
+            (r.get("checks") or {}).pop("marker_dropped", None)
+    (tmp_path / "old.json").write_text(json.dumps(d))
+    redone = detect_session(sess, spec, out=tmp_path / "old.json", workers=1, progress=False)
+    assert all("marker_dropped" in r["checks"] for cam in redone.camera_names
+               for r in redone.results(cam).values() if r["status"] == "found")
