@@ -25,7 +25,8 @@ def run_cell(cell, root: Path) -> dict:
     t0 = time.process_time()
     rig, truth = M.render(cell, seq)
     t1 = time.process_time()
-    res = pipeline.reconstruct(rig, open_session(seq), cams=M.CAMS)
+    res = pipeline.reconstruct(rig, open_session(seq), cams=M.CAMS,
+                               backlight_half_angle_deg=M.backlight_deg(cell))
     t2 = time.process_time()
     ev = M.evaluate(truth, res["summary"], res["rows"])
     ev.update(cell=cell.name, frames=cell.frames, render_cpu_s=t1 - t0, reconstruct_cpu_s=t2 - t1,

@@ -68,6 +68,13 @@ def scene(cell: Cell):
     return bub, frames
 
 
+def backlight_deg(cell: Cell):
+    """The back-light's angular radius (deg) a user of this rig would give (`--backlight-deg`): the physical
+    shadings' light; None for the textures (no optics, no halo)."""
+    sh = S.SHADINGS[APPEARANCES[cell.appearance][0]]
+    return math.degrees(sh.backlight_half_angle_rad) if sh.kind == "physical" else None
+
+
 def render(cell: Cell, out: Path, *, supersample: int = 2):
     """Render a cell into session `out`. Returns (rig in water, truth)."""
     vr = load_rig(RIG)

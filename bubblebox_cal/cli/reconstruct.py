@@ -67,6 +67,11 @@ def add_reconstruction_options(p):
     p.add_argument("--edge-sigma-px", type=positive_float, default=0.03, metavar="PX",
                    help="edge-location uncertainty of the silhouettes (px, persistent over a track) in the size "
                         "error bars (default 0.03, measured on the bubble simulator; blurred footage: larger)")
+    p.add_argument("--backlight-deg",
+                   type=number_in(float, 0.0, 89.0, low_open=True, what="--backlight-deg"), default=None, metavar="DEG",
+                   help="angular radius of the back-light seen from the bubbles (deg; a diffuser of radius r at "
+                        "distance D: atan(r/D)): sizes are corrected for the bright grazing-reflection halo it "
+                        "puts on the bubbles' outline (x 1/cos(DEG/2); docs/reconstruction.md). Default: none")
 
 
 def run(args) -> int:
@@ -185,5 +190,6 @@ def bundle_and_options(args):
                                     flux_plane_z_m=args.flux_plane_z_m, roi=roi, deblur=deblur,
                                     shape_method=args.shape, workers=args.workers,
                                     error_bars=not getattr(args, "no_error_bars", False),
-                                    edge_sigma_px=getattr(args, "edge_sigma_px", 0.03))
+                                    edge_sigma_px=getattr(args, "edge_sigma_px", 0.03),
+                                    backlight_half_angle_deg=getattr(args, "backlight_deg", None))
     return rig, unvalidated, options

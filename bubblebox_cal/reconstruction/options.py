@@ -35,6 +35,9 @@ class ReconstructionOptions:
     error_bars: per-bubble standard deviations (`uncertainty.py`: calibration and silhouette shares); False
         skips them (the `*_std*` columns are then absent). edge_sigma_px: the silhouettes' edge-location
         uncertainty (px, persistent over a track) in the silhouette share of the size error bars.
+    backlight_half_angle_deg: the back-light's angular radius seen from the bubbles (deg; a diffuser of radius
+        r at distance D: atan(r / D)); the sizes are corrected for the grazing-reflection halo it puts on the
+        bubbles' outline (`halo.py`: x 1 / cos(alpha / 2) in size). None: no correction.
     """
     cams: tuple = ("cam0", "cam1")
     fps: float | None = None
@@ -53,6 +56,7 @@ class ReconstructionOptions:
     max_ray_gap_m: float = 0.003
     error_bars: bool = True
     edge_sigma_px: float = 0.03
+    backlight_half_angle_deg: float | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "cams", tuple(self.cams))

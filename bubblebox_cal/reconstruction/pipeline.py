@@ -11,7 +11,7 @@ import dataclasses
 import numpy as np
 
 from bubblebox_cal.geometry.ray_cache import CachedRig
-from bubblebox_cal.reconstruction import detection, uncertainty, vertical
+from bubblebox_cal.reconstruction import detection, halo, uncertainty, vertical
 from bubblebox_cal.reconstruction import tracks as _tracks
 from bubblebox_cal.reconstruction.frame import reconstruct_frame
 from bubblebox_cal.reconstruction.observation import Observation
@@ -131,6 +131,7 @@ def link_frames(rig, plan: FramePlan, per_frame, *, calibration=None) -> dict:
     for f, t, r in per_frame:
         stats.add(r)
         obs.append((f, t, r["bubbles"]))
+    obs = halo.correct_observations(obs, opt.backlight_half_angle_deg)
     linked = _tracks.link(obs, opt)
     rows = _tracks.bubble_rows(linked.tracks, opt)
     summary = summarize(rows, linked, stats, opt, rig=rig, preprocessor=plan.preprocessor)

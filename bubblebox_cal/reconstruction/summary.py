@@ -5,7 +5,7 @@ import dataclasses
 
 import numpy as np
 
-from bubblebox_cal.reconstruction import validity
+from bubblebox_cal.reconstruction import halo, validity
 from bubblebox_cal.reconstruction.frame import corridor_distance_m
 
 
@@ -132,6 +132,7 @@ def summarize(rows, linked, stats: FrameStats, options, *, rig, preprocessor=Non
         "rise_speed_spread_m_s": linked.rise_speed_spread_m_s,
         "stereo_match_rate": match_rate,
         "flags": flags, "notes": notes, "shape_method": options.shape_method,
+        "halo_size_scale": halo.halo_scale(getattr(options, "backlight_half_angle_deg", None)),
         "shape_fits_failed": int(stats.shape_failed),
         "preprocessing": preprocessor.to_json() if preprocessor is not None else None,
         "prior": ("rotationally symmetric about the vertical, fixed pixel-to-mm ratio" if mono_mode else
