@@ -322,7 +322,20 @@ def reconstruct_frame(rig, images: dict, cams=("cam0", "cam1"), *, gate_px: floa
                                    merged=merged[c][k], positioned=False))
     stereo = {a: [dets[a][i] for i, _ in pairs], b: [dets[b][j] for _, j in pairs]}
     return {"bubbles": obs, "detections": {c: len(dets[c]) for c in cams}, "edge": n_edge, "overlap": n_overlap,
-            "quality": _quality(dets, stereo)}
+            "quality": _quality(dets, stereo), "bubble_sized": {c: _bubble_sized(rig, c, dets[c]) for c in cams}}
+
+
+# silhouettes smaller than this equivalent diameter (m) at the corridor centre are specks (particles, debris):
+# the stereo match rate is taken over the larger ones (a turbid sequence's specks pair with nothing)
+SPECK_DIAMETER_M = 0.001
+
+
+def _bubble_sized(rig, cam: str, dets) -> int:
+    """How many of `dets` are at least SPECK_DIAMETER_M across (area-equivalent, at the corridor centre)."""
+    if not dets:
+        return 0
+    a_min = np.pi / 4 * (SPECK_DIAMETER_M / mono_scale_m_per_px(rig, cam, corridor_distance_m(rig, cam))) ** 2
+    return int(sum(d.area_px >= a_min for d in dets))
 
 
 def _quality(dets, measured) -> dict:

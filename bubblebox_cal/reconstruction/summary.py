@@ -25,16 +25,20 @@ class FrameStats:
     edge_widths_px: list = dataclasses.field(default_factory=list)
     split_detections: int = 0
     light_spread: dict | None = None                                  # {camera: back-light (p98-p2)/median}
+    bubble_sized: dict = None         # {camera: kept detections larger than a speck (frame.SPECK_DIAMETER_M)}
 
     def __post_init__(self):
         if self.detections is None:
             self.detections = {c: 0 for c in self.cams}
+        if self.bubble_sized is None:
+            self.bubble_sized = {c: 0 for c in self.cams}
 
     def add(self, result: dict) -> None:
         """Count one frame's `frame.reconstruct_frame` result."""
         self.detections_per_frame.append([result["detections"][c] for c in self.cams])
         for c in self.cams:
             self.detections[c] += result["detections"][c]
+            self.bubble_sized[c] += result.get("bubble_sized", result["detections"])[c]
         self.edge_rejected += result["edge"]
         self.overlap += result["overlap"]
         self.stereo_pairs += sum(not o.monocular and not o.overlap for o in result["bubbles"])
@@ -56,8 +60,9 @@ def summarize(rows, linked, stats: FrameStats, options, *, rig, preprocessor=Non
     """The summary document (SI units; heights in the world frame) with its flags (data problems) and notes."""
     mono_mode, cams = options.mono, options.cams
     blank = [c for c in cams if stats.detections[c] == 0]
-    fewest = min(stats.detections.values())
-    match_rate = stats.stereo_pairs / fewest if fewest and not mono_mode else None
+    # the match rate over the detections larger than a speck: particles in turbid water pair with nothing
+    fewest = min(stats.bubble_sized.values())
+    match_rate = min(stats.stereo_pairs / fewest, 1.0) if fewest and not mono_mode else None
     duration = stats.duration_s
     vols = np.array([r["volume_m3"] for r in rows])
     vols_np = np.array([r["volume_noprior_m3"] for r in rows])

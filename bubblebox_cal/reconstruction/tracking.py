@@ -203,11 +203,18 @@ def rise_speed(tr: Track) -> float:
     return float(np.polyfit(t, z, 1)[0])
 
 
+def _weak(o) -> bool:
+    """An observation that may be a duplicate of a bubble's: a pairing with a merged silhouette (`overlap`) or a
+    part of a split one, neither sized (one silhouette of one view pairs with two of the other)."""
+    return bool(getattr(o, "overlap", False) or getattr(o, "split", False) or not getattr(o, "sized", True))
+
+
 def merge_interleaved(tracks: list[Track], *, gate_z_m: float = 0.003, gate_h_m: float = 0.008,
                       max_log_volume: float = 0.25) -> list[Track]:
     """Join tracks of one bubble that alternate frames (the tracker lost it for a frame, started a second
     track, and the observations then went to either): two tracks overlapping in time, never observed at the
-    same frame, of one volume (within `max_log_volume`), and the shorter one's centres on the longer one's
+    same frame (or only where one of the two observations is weak, `_weak`: a merged silhouette paired twice;
+    the joined track keeps the other), of one volume (within `max_log_volume`), and the shorter one's centres on the longer one's
     path (linear interpolation between its observations: within `gate_z_m` vertically, and horizontally within
     `gate_h_m` or twice the bubble's diameter, the reach of its zig-zag, which a straight line between frames
     does not follow) at >= 80 % of its observations inside the longer one's span. Returns the tracks."""
@@ -223,7 +230,13 @@ def merge_interleaved(tracks: list[Track], *, gate_z_m: float = 0.003, gate_h_m:
             gh = max(gate_h_m, 4.0 * float(np.max(np.median([o.semi_axes_m for o in A.obs], axis=0))))
             for b in order[ia + 1:]:
                 B = tracks[b]
-                if B.times[-1] < ta[0] or B.times[0] > ta[-1] or fa.intersection(B.frames):
+                if B.times[-1] < ta[0] or B.times[0] > ta[-1]:
+                    continue
+                shared = fa.intersection(B.frames)
+                # shared frames: at most half of B's (two bubbles side by side are both tracked at every
+                # frame), each with a weak observation (a merged silhouette paired twice)
+                if shared and (2 * len(shared) > len(B.frames) or not all(
+                        _weak(A.obs[A.frames.index(f)]) or _weak(B.obs[B.frames.index(f)]) for f in shared)):
                     continue
                 if abs(vol[a] - vol[b]) > max_log_volume:
                     continue
@@ -243,7 +256,11 @@ def merge_interleaved(tracks: list[Track], *, gate_z_m: float = 0.003, gate_h_m:
             return tracks
         a, b = join
         A, B = tracks[a], tracks[b]
-        rec = sorted(zip(A.frames + B.frames, A.times + B.times, A.obs + B.obs), key=lambda r: r[0])
+        recs = {}
+        for r in zip(A.frames + B.frames, A.times + B.times, A.obs + B.obs):   # a shared frame: the strong one
+            if r[0] not in recs or (_weak(recs[r[0]][2]) and not _weak(r[2])):
+                recs[r[0]] = r
+        rec = sorted(recs.values(), key=lambda r: r[0])
         tracks = [t for k, t in enumerate(tracks) if k not in (a, b)] + [
             Track(min(A.id, B.id), [r[0] for r in rec], [r[1] for r in rec], [r[2] for r in rec])]
         tracks.sort(key=lambda tr: tr.times[0])
