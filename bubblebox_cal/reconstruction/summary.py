@@ -131,6 +131,7 @@ def summarize(rows, linked, stats: FrameStats, options, *, rig, preprocessor=Non
         "single_view_observations_absorbed": linked.single_view_absorbed,
         "merged_single_view_silhouettes": linked.merged_single_view,
         "ghost_tracks_dropped": getattr(linked, "ghost_tracks_dropped", 0),
+        "duplicate_tracks_dropped": getattr(linked, "duplicate_tracks_dropped", 0),
         "single_view_specks_dropped": getattr(linked, "single_view_specks", 0),
         "track_fragments_joined": linked.fragments_joined, "merged_tracks_dropped": linked.merged_tracks_dropped,
         "track_end_observations_trimmed": linked.ends_trimmed, "rise_speed_prior_m_s": linked.rise_speed_prior_m_s,

@@ -25,6 +25,7 @@ class Linked:
     merged_single_view: int = 0
     ghost_tracks_dropped: int = 0
     single_view_specks: int = 0
+    duplicate_tracks_dropped: int = 0
 
 
 def link(per_frame, options) -> Linked:
@@ -46,6 +47,9 @@ def link(per_frame, options) -> Linked:
     ghosts = _ghost_tracks(tracks) if not mono_mode else set()
     out.ghost_tracks_dropped = len(ghosts)
     tracks = [tr for k, tr in enumerate(tracks) if k not in ghosts]
+    dups = _duplicate_tracks(tracks) if not mono_mode else set()
+    out.duplicate_tracks_dropped = len(dups)
+    tracks = [tr for k, tr in enumerate(tracks) if k not in dups]
     merged = _merged_tracks(tracks) if not mono_mode else set()
     out.merged_tracks_dropped = len(merged)
     tracks = [tr for k, tr in enumerate(tracks) if k not in merged]
@@ -284,6 +288,29 @@ def _positions_by_frame(tracks, ext_s: float = 0.1) -> dict:
             by.setdefault(f, []).append((i, p, r))
     return {f: (np.array([a for a, _, _ in v]), np.array([p for _, p, _ in v]), np.array([r for _, _, r in v]))
             for f, v in by.items()}
+
+
+def _duplicate_tracks(tracks, *, overlap: float = 0.9) -> set:
+    """Indices of 3D tracks that are a second track of a bubble another, longer track holds: at half or more of
+    their frames their centre lies inside that bubble (closer to a longer track's centre than `overlap` x the
+    sum of the two largest semi-axes; two bubbles touch at 1 and cannot interpenetrate). They come from
+    silhouettes of bubbles hidden behind each other paired or sized a second time (a dense plume at 20 Hz)."""
+    pos = _positions_by_frame(tracks)
+    length = np.array([len(tr.obs) for tr in tracks])
+    out = set()
+    for i, g in enumerate(tracks):
+        inside = 0
+        for f, o in zip(g.frames, g.obs):
+            if f not in pos:
+                continue
+            idx, X, r = pos[f]
+            ok = (idx != i) & (length[idx] > len(g.obs)) & ~np.isin(idx, list(out))
+            if ok.any() and np.any(np.linalg.norm(X[ok] - o.centre_m, axis=1)
+                                   < overlap * (r[ok] + float(np.max(o.semi_axes_m)))):
+                inside += 1
+        if inside and 2 * inside >= len(g.obs):
+            out.add(i)
+    return out
 
 
 def _ghost_tracks(tracks) -> set:
