@@ -2,6 +2,7 @@
 1024x1024 images, 15 bubbles in 3 plumes, 12 frames at 60 Hz)."""
 import csv
 import json
+import math
 import shutil
 
 import cv2
@@ -247,6 +248,19 @@ def test_camera_selection_and_mono_mode(run, tmp_path, capsys):
     assert main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(tmp_path / "x"),
                  "--mono-distance-m", "0.2", "--no-progress"]) == 2
     assert "--mono-distance-m" in capsys.readouterr().err
+    for bad in ("0", "95", "x"):   # argparse usage errors: exit 2 with the option named
+        with pytest.raises(SystemExit) as ex:
+            main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(tmp_path / "x"),
+                  "--backlight-deg", bad, "--no-progress"])
+        assert ex.value.code == 2 and "--backlight-deg" in capsys.readouterr().err
+    # the halo correction: every size / cos(alpha / 2), volumes / cos^3
+    out4 = tmp_path / "halo"
+    assert main(["reconstruct", str(run["bundle"]), str(run["seq"]), "--out", str(out4), "--backlight-deg", "20",
+                 "--no-progress"]) in (0, 1)
+    s4 = json.loads((out4 / "summary.json").read_text())
+    c = math.cos(math.radians(10.0))
+    assert s4["halo_size_scale"] == pytest.approx(c, rel=1e-12) and s4["count"] == run["summary"]["count"]
+    assert s4["total_volume_m3"] == pytest.approx(run["summary"]["total_volume_m3"] / c ** 3, rel=1e-6)
 
 
 def test_dropout_frames_are_flagged_and_bridged(run, tmp_path):
