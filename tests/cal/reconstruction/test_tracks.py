@@ -42,3 +42,29 @@ def test_merged_tracks_flags_the_shorter_track_inside_a_longer_one():
     later = _track(3, list(range(60, 80)), x0 + [0.001, 0.0, 0.0], radius=0.003)   # same place, other time
     assert tracks._merged_tracks([long, inside, beside, later]) == {1}
 
+
+
+def test_duplicate_tracks_inside_a_longer_bubble_are_dropped_touching_ones_kept():
+    """Two bubbles cannot interpenetrate: a shorter track whose centre lies inside a longer track's bubble (centre
+    distance 1.5 radii of two 3 mm bubbles, sum 6 mm) is that bubble again; one touching it (2 radii) is not."""
+    x0 = np.array([0.0, 0.0, -0.05])
+    long = _track(0, list(range(0, 40)), x0, radius=0.003)
+    dup = _track(1, list(range(10, 14)), x0 + [0.0045, 0.0, 0.0], radius=0.003)
+    touching = _track(2, list(range(10, 14)), x0 + [0.0, 0.0061, 0.0], radius=0.003)
+    assert tracks._duplicate_tracks([long, dup, touching]) == {1}
+
+
+def test_interleaved_tracks_sharing_only_weak_frames_are_joined():
+    """One bubble, two tracks alternating frames, both holding frame 6 where one pairing is a merged-silhouette
+    overlap: joined, keeping the sized observation; two bubbles side by side at every frame are not."""
+    from bubblebox_cal.reconstruction import tracking
+    x0 = np.array([0.0, 0.0, -0.05])
+    a = _track(0, [0, 1, 2, 3, 4, 5, 6, 8, 9, 11, 12, 13, 14], x0)
+    b = _track(1, [6, 7, 10], x0 + [0.0005, 0.0, 0.0])
+    b.obs[0].overlap, b.obs[0].sized = True, False
+    out = tracking.merge_interleaved([a, b])
+    assert len(out) == 1 and out[0].frames == list(range(15)) and out[0].obs[6].sized
+    c = _track(2, list(range(15)), x0 + [0.0005, 0.0, 0.0])
+    for o in c.obs:
+        o.overlap = True
+    assert len(tracking.merge_interleaved([_track(0, list(range(15)), x0), c])) == 2
