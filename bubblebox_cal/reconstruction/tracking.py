@@ -143,7 +143,8 @@ def merge_fragments(tracks: list[Track], *, prior_rise_m_s: float, max_gap_s: fl
     """Join fragments of one bubble: fragment B starts after fragment A ends (within `max_gap_s`), A's path
     extrapolated linearly in time (its fitted velocity, the rise prior for a one-frame fragment) meets B's
     first centre within `gate_m` (vertically; `gate_h_m` horizontally) + `gate_per_s_m` x gap, B's path extrapolated backwards meets A's last centre
-    as well, and their volumes agree within `max_log_volume`. Minimum-cost one-to-one joins, repeated until
+    as well, and their volumes agree within `max_log_volume`; B may begin at A's last frame or two where one of
+    each shared pair of observations is weak (`_weak`: a merged silhouette paired twice). Minimum-cost one-to-one joins, repeated until
     none is left. Returns the merged tracks (the earlier fragment's id)."""
     tracks = sorted(tracks, key=lambda tr: tr.times[0])
     while True:
@@ -155,18 +156,26 @@ def merge_fragments(tracks: list[Track], *, prior_rise_m_s: float, max_gap_s: fl
         for i, a in enumerate(tracks):
             va = a.velocity(prior_rise_m_s, n=8)
             for j, b in enumerate(tracks):
-                gap = b.times[0] - a.times[-1]
-                if i == j or gap <= 0 or gap > max_gap_s or abs(vol[i] - vol[j]) > max_log_volume:
+                if i == j:
                     continue
-                if b.frames[0] <= a.frames[-1] or (len(a.obs) < 2 and len(b.obs) < 2):
+                # b may start at a's last frame(s) where one of the two observations is weak (a merged
+                # silhouette paired twice: one pairing ends a, the other starts b); the path is then taken
+                # from their observations outside the shared frames
+                ia, jb = _boundary(a, b)
+                if ia is None:
+                    continue
+                gap = b.times[jb] - a.times[ia]
+                if gap <= 0 or gap > max_gap_s or abs(vol[i] - vol[j]) > max_log_volume:
+                    continue
+                if len(a.obs) < 2 and len(b.obs) < 2:
                     continue    # two single observations are too weak a path to join
                 vb = b.velocity(prior_rise_m_s, n=8) if len(b.obs) >= 2 else va
                 gz = gate_m + gate_per_s_m * gap
                 # the zig-zag makes a short fragment's horizontal velocity unreliable: its horizontal
                 # extrapolation may be off by up to that velocity x gap; the rise is steady (tight in z)
                 gh = gate_h_m + gate_per_s_m * gap + np.linalg.norm(va[:2]) * gap
-                pa = a.obs[-1]["centre_m"] + va * gap - b.obs[0]["centre_m"]
-                pb = b.obs[0]["centre_m"] - vb * gap - a.obs[-1]["centre_m"]
+                pa = a.obs[ia]["centre_m"] + va * gap - b.obs[jb]["centre_m"]
+                pb = b.obs[jb]["centre_m"] - vb * gap - a.obs[ia]["centre_m"]
                 ea = np.hypot(pa[2] / gz, np.linalg.norm(pa[:2]) / gh)
                 eb = np.hypot(pb[2] / gz, np.linalg.norm(pb[:2]) / gh)
                 if ea <= 1 and eb <= 2:
@@ -183,7 +192,7 @@ def merge_fragments(tracks: list[Track], *, prior_rise_m_s: float, max_gap_s: fl
             cur = h
             while cur in joins:
                 nxt = tracks[joins[cur]]
-                tr = Track(tr.id, tr.frames + nxt.frames, tr.times + nxt.times, tr.obs + nxt.obs)
+                tr = _joined(tr, nxt)
                 gone.add(cur)
                 cur = joins[cur]
                 gone.add(cur)
@@ -191,6 +200,33 @@ def merge_fragments(tracks: list[Track], *, prior_rise_m_s: float, max_gap_s: fl
         tracks = sorted([t for i, t in enumerate(tracks) if i not in gone] + merged, key=lambda tr: tr.times[0])
         if len(tracks) == n:
             return tracks
+
+
+def _boundary(a: Track, b: Track):
+    """(index of a's last, index of b's first observation) outside the frames they share, when b starts after
+    a ends or at a's last frames (at most 2) where one of each shared pair is weak (`_weak`); else (None, None)."""
+    if b.frames[0] > a.frames[-1]:
+        return len(a.obs) - 1, 0
+    shared = [f for f in b.frames if f <= a.frames[-1]]
+    if len(shared) > 2 or b.frames[0] < a.frames[0] or not set(shared) <= set(a.frames):
+        return None, None
+    if not all(_weak(a.obs[a.frames.index(f)]) or _weak(b.obs[b.frames.index(f)]) for f in shared):
+        return None, None
+    ia = a.frames.index(shared[0]) - 1
+    jb = len(shared)
+    if ia < 0 or jb >= len(b.obs):
+        return None, None
+    return ia, jb
+
+
+def _joined(a: Track, b: Track) -> Track:
+    """a followed by b; at a frame both hold, the strong observation (a's when both are weak or strong)."""
+    rec = {f: (f, t, o) for f, t, o in zip(a.frames, a.times, a.obs)}
+    for f, t, o in zip(b.frames, b.times, b.obs):
+        if f not in rec or (_weak(rec[f][2]) and not _weak(o)):
+            rec[f] = (f, t, o)
+    r = sorted(rec.values(), key=lambda x: x[0])
+    return Track(a.id, [x[0] for x in r], [x[1] for x in r], [x[2] for x in r])
 
 
 def rise_speed(tr: Track) -> float:
