@@ -68,3 +68,19 @@ def test_interleaved_tracks_sharing_only_weak_frames_are_joined():
     for o in c.obs:
         o.overlap = True
     assert len(tracking.merge_interleaved([_track(0, list(range(15)), x0), c])) == 2
+
+
+def test_fragments_sharing_a_weak_boundary_frame_are_joined():
+    """A merged silhouette paired twice at frame 10 ends one fragment and starts the next: joined into one track
+    holding each frame once; two fragments that both hold frame 10 with sized pairings are not."""
+    from bubblebox_cal.reconstruction import tracking
+    x0 = np.array([0.0, 0.0, -0.05])
+    a = _track(0, list(range(0, 11)), x0)
+    b = _track(1, list(range(10, 20)), x0 + [0.0, 0.0005, 0.0])
+    a.obs[-1].overlap, a.obs[-1].sized = True, False
+    b.obs[0].overlap, b.obs[0].sized = True, False
+    prior = V[2] * 120.0
+    out = tracking.merge_fragments([a, b], prior_rise_m_s=prior)
+    assert len(out) == 1 and out[0].frames == list(range(20))
+    c, d = _track(0, list(range(0, 11)), x0), _track(1, list(range(10, 20)), x0 + [0.0, 0.0005, 0.0])
+    assert len(tracking.merge_fragments([c, d], prior_rise_m_s=prior)) == 2
