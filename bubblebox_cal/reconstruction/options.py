@@ -36,6 +36,9 @@ class ReconstructionOptions:
         skips them (the `*_std*` columns are then absent). edge_sigma_px: an extra edge-location
         uncertainty (px, persistent over a track) in the silhouette share of the size error bars, from the
         user's own validation (default 0: none; the share comes from each track's data).
+    backlight_half_angle_deg: the back-light's angular radius seen from the bubbles (deg; a diffuser of radius
+        r at distance D: atan(r / D)); the sizes are corrected for the grazing-reflection halo it puts on the
+        bubbles' outline (`halo.py`: x 1 / cos(alpha / 2) in size). None: no correction.
     """
     cams: tuple = ("cam0", "cam1")
     fps: float | None = None
@@ -54,6 +57,7 @@ class ReconstructionOptions:
     max_ray_gap_m: float = 0.003
     error_bars: bool = True
     edge_sigma_px: float = 0.0
+    backlight_half_angle_deg: float | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "cams", tuple(self.cams))
