@@ -36,6 +36,10 @@ class DetectionError(InputError):
 DETECTORS = ("auto", "classic", "sb", "charuco")
 
 
+# the per-corner ChArUco marker check's limit grows to this fraction of a square's side in the image (px)
+MARKER_OFFSET_SQUARE_FRACTION = 0.01
+
+
 @dataclasses.dataclass(frozen=True)
 class DetectorSettings:
     """Acceptance thresholds. `max_blur_px`: largest edge blur (Gaussian sigma, px) accepted.
@@ -360,7 +364,14 @@ class _Detector:
         # (the limit grows with the residual of the markers' own fit: on large, blurred squares or through a
         # wide-angle lens the marker corners predict less precisely)
         off, fit_rms = charuco_marker_prediction_errors(self.board, ids, px, self.marker_obj, mcorners, mids)
-        slid = off > np.maximum(self.settings.max_marker_offset_px, 1.5 * fit_rms)  # NaN (no marker) is kept
+        # and with the squares' size in the image: the marker detector's quad corners (contour polygons, not
+        # sub-pixel refined) are located to a fraction of the marker's size, so on large squares (a board printed
+        # at 200 dpi: 236 px squares) they predict to ~1 px even on a perfect image
+        side_px = (np.median([np.mean(np.linalg.norm(np.roll(q.reshape(4, 2), -1, 0) - q.reshape(4, 2), axis=1))
+                              for q in mcorners]) * self.board.square_size / self.board.marker_size
+                   if mids is not None and len(mids) else 0.0)
+        limit = max(self.settings.max_marker_offset_px, MARKER_OFFSET_SQUARE_FRACTION * side_px)
+        slid = off > np.maximum(limit, 1.5 * fit_rms)  # NaN (no marker) is kept
         ids, px = ids[~slid], px[~slid]
         reason = self._check_layout(ids, px, mcorners, mids)
         if reason:

@@ -28,6 +28,7 @@ from typing import Sequence
 
 import numpy as np
 
+from bubblebox_cal.geometry._compiled import COMPILED_MIN_POINTS
 from bubblebox_cal.geometry.housings.base import HousingError, check_index
 from bubblebox_cal.geometry.refraction import refract
 
@@ -244,9 +245,11 @@ class FlatPort:
         """Points in the outer medium (N,3, camera frame, m) -> (unit directions from the projection centre
         (N,3), valid (N,)). Invalid (NaN, False): the point is not beyond the last surface (inside the port or
         behind the camera), unreachable (total internal reflection), or non-finite."""
+        P = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3))
+        if P.shape[0] < COMPILED_MIN_POINTS:
+            return self._solve_in_numpy(P)
         from bubblebox_cal.geometry.housings import _flat_kernel  # lazy: numba's import is ~0.3 s
 
-        P = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3))
         hs, ns = self._media()
         n_out = self.outer_index
         dirs = np.empty((P.shape[0], 3))

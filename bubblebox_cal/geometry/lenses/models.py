@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from bubblebox_cal.geometry._compiled import COMPILED_MIN_POINTS
 from bubblebox_core.errors import InputError
 
 PARAM_NAMES: dict[str, tuple[str, ...]] = {
@@ -521,7 +522,7 @@ def _distort(m: LensModel, xy: np.ndarray, want_jacobian: bool, want_dist_jacobi
         if m.is_fisheye:
             return _distort_fisheye(d, xy, want_jacobian, want_dist_jacobian)
         k1, k2, p1, p2, k3, k4, k5, k6 = (float(v) for v in d)
-        if not want_dist_jacobian:
+        if not want_dist_jacobian and n >= COMPILED_MIN_POINTS:
             from bubblebox_cal.geometry.lenses import _distort_kernel  # lazy: numba's import is ~0.3 s
 
             out = np.empty((n, 2))
