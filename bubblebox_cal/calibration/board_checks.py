@@ -75,8 +75,6 @@ def geometry_residuals(board, px: np.ndarray, predictions: bool = False):
     """Per corner (id order): distance from the homography of its neighbours (the corners at most 2 rows and 2
     columns away, itself left out), in squares (the local square size from that homography). With
     `predictions`, also the predicted pixels (N, 2)."""
-    import cv2
-
     nx, ny = board.inner_x, board.inner_y
     obj = board.corner_points()[:, :2] / board.square_size
     r, c = np.divmod(np.arange(nx * ny), nx)
@@ -87,16 +85,26 @@ def geometry_residuals(board, px: np.ndarray, predictions: bool = False):
         nb = nb[nb != i]
         if nb.size < 6:
             continue
-        H, _ = cv2.findHomography(obj[nb], px[nb], 0)
-        if H is None:
+        q, sq = _homography_prediction(obj[nb], px[nb], obj[i])
+        if q is None:
             out[i] = np.inf
             continue
-        q = cv2.perspectiveTransform(np.array([obj[i], obj[i] + [1, 0], obj[i] + [0, 1]]).reshape(-1, 1, 2),
-                                     H).reshape(-1, 2)
-        sq = min(np.linalg.norm(q[1] - q[0]), np.linalg.norm(q[2] - q[0]))
-        out[i] = np.linalg.norm(q[0] - px[i]) / max(sq, 1e-9)
-        pred[i] = q[0]
+        out[i] = np.linalg.norm(q - px[i]) / max(sq, 1e-9)
+        pred[i] = q
     return (out, pred) if predictions else out
+
+
+def _homography_prediction(obj_nb, px_nb, obj_i):
+    """The pixel of board point `obj_i` (in squares) predicted by the homography of its neighbours
+    (`obj_nb` -> `px_nb`), and the local square size there (px); (None, None) when no homography fits."""
+    import cv2
+
+    H, _ = cv2.findHomography(obj_nb, px_nb, 0)
+    if H is None:
+        return None, None
+    q = cv2.perspectiveTransform(np.array([obj_i, obj_i + [1, 0], obj_i + [0, 1]]).reshape(-1, 1, 2),
+                                 H).reshape(-1, 2)
+    return q[0], min(np.linalg.norm(q[1] - q[0]), np.linalg.norm(q[2] - q[0]))
 
 
 _SIDES = ("top", "bottom", "left", "right")
@@ -219,8 +227,6 @@ def charuco_geometry_residuals(board, ids: np.ndarray, px: np.ndarray) -> np.nda
     detected the prediction is a quadratic fit of them (it follows lens distortion: through the gopro-tank preset's wide-angle lens a
     homography of the 8 true corners around a true corner misses it by 0.10 squares, the 5 x 5 patch of
     `geometry_residuals` by 0.18)."""
-    import cv2
-
     ids = np.asarray(ids, int)
     obj = board.corner_points()[ids, :2] / board.square_size
     r, c = np.divmod(ids, board.inner_x)
@@ -233,14 +239,10 @@ def charuco_geometry_residuals(board, ids: np.ndarray, px: np.ndarray) -> np.nda
                 break
         else:
             continue
-        H, _ = cv2.findHomography(obj[nb], px[nb], 0)
-        if H is None:
+        pred, sq = _homography_prediction(obj[nb], px[nb], obj[i])
+        if pred is None:
             out[i] = np.inf
             continue
-        q = cv2.perspectiveTransform(np.array([obj[i], obj[i] + [1, 0], obj[i] + [0, 1]]).reshape(-1, 1, 2),
-                                     H).reshape(-1, 2)
-        sq = min(np.linalg.norm(q[1] - q[0]), np.linalg.norm(q[2] - q[0]))
-        pred = q[0]
         if (reach == 1 and nb.size == 8) or (reach == 2 and nb.size >= 10):
             d = obj[nb] - obj[i]
             A = np.column_stack([np.ones(nb.size), d[:, 0], d[:, 1], d[:, 0] ** 2, d[:, 0] * d[:, 1], d[:, 1] ** 2])

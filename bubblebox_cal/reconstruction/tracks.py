@@ -155,20 +155,8 @@ def _track_position(st, f, max_extrapolate: int = 2, *, t=None, max_extrapolate_
             ref = 0 if t < tt[0] else -1
             return X[ref] + v * (t - tt[ref])
         return np.array([np.interp(t, tt, X[:, k]) for k in range(3)])
-    if f < st.frames[0] - max_extrapolate or f > st.frames[-1] + max_extrapolate:
-        return None
-    fr = np.array([g for g, o in zip(st.frames, st.obs) if o.positioned], float)
-    X = np.array([o.centre_m for o in st.obs if o.positioned])
-    if len(fr) == 0:
-        return None
-    if len(fr) == 1:
-        return X[0]
-    if f < fr[0] or f > fr[-1]:   # the mean velocity of the 8 nearest observations (averages the zig-zag)
-        k = slice(0, 8) if f < fr[0] else slice(-8, None)
-        v = np.polyfit(fr[k], X[k], 1)[0]
-        ref = 0 if f < fr[0] else -1
-        return X[ref] + v * (f - fr[ref])
-    return np.array([np.interp(f, fr, X[:, k]) for k in range(3)])
+    X = _Positions([st]).many(0, np.array([f], float), max_extrapolate)[0]
+    return None if np.isnan(X[0]) else X
 
 
 def _trim_ends(tr, *, max_dz_m: float = 0.002, max_trim: int = 3) -> int:
